@@ -1,0 +1,18 @@
+"""mfpm_jax: a JAX-accelerated, differentiable Modified Finite Particle Method for elasticity.
+
+Importing the package changes no global JAX setting; enable float64 yourself with
+``jax.config.update("jax_enable_x64", True)`` for accuracy work.
+"""
+
+from ._cloud import Cloud as Cloud
+from ._neighbours import DEFAULT_K as DEFAULT_K
+from ._neighbours import knn as knn
+from ._neighbours import morton_order as morton_order
+from ._neighbours import neighbours as neighbours
+from ._operators import Operators as Operators
+from ._operators import condition_numbers as condition_numbers
+from ._operators import derivative_names as derivative_names
+from ._operators import operators as operators
+from ._volumes import voronoi_volumes as voronoi_volumes
+
+__version__ = "0.1.0"

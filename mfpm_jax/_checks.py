@@ -1,0 +1,73 @@
+"""Input validation shared by the host-side (numpy) stages.
+
+Every structural mistake is caught here, before anything is traced, with a message that names
+the argument, what was wrong, and the fix.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+
+def is_traced(x) -> bool:
+    """True if ``x`` (or any leaf of it) is a JAX tracer."""
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(x))
+
+
+def host_array(x, name: str, func: str) -> np.ndarray:
+    """Return ``x`` as a float64 numpy array, refusing tracers.
+
+    Host-only stages (neighbour search, Voronoi cells) cannot run under ``jit`` or ``grad``.
+    """
+    if is_traced(x):
+        raise ValueError(
+            f"{func}: `{name}` is a JAX tracer, but {func} is host-only (it runs numpy/scipy "
+            f"once, outside jit/grad). Call it on concrete arrays; to differentiate with "
+            f"respect to particle positions use `disc.with_points(points)` instead."
+        )
+    return np.asarray(x, dtype=np.float64)
+
+
+def check_points(points, func: str = "points", name: str = "points") -> np.ndarray:
+    """Validate a point cloud: ``[N, dim]``, dim in {1, 2, 3}, finite, no duplicates."""
+    p = host_array(points, name, func)
+    if p.ndim == 1:
+        raise ValueError(
+            f"{func}: `{name}` has shape {p.shape}; expected [N, dim]. "
+            f"For a 1D cloud pass points[:, None]."
+        )
+    if p.ndim != 2 or p.shape[1] not in (1, 2, 3):
+        raise ValueError(
+            f"{func}: `{name}` has shape {p.shape}; expected [N, dim] with dim in {{1, 2, 3}}."
+        )
+    if p.shape[0] < 2:
+        raise ValueError(f"{func}: `{name}` holds {p.shape[0]} point(s); at least 2 are needed.")
+    bad = np.flatnonzero(~np.isfinite(p).all(axis=1))
+    if bad.size:
+        raise ValueError(
+            f"{func}: `{name}` has NaN or inf coordinates at particle(s) "
+            f"{_head(bad)}; remove or fix them."
+        )
+    return p
+
+
+def check_no_duplicates(p: np.ndarray, tree, func: str, name: str = "points") -> None:
+    """Raise if two particles coincide (to 1e-12 of the cloud's extent)."""
+    extent = float(np.max(np.ptp(p, axis=0))) or 1.0
+    pairs = tree.query_pairs(1e-12 * extent, output_type="ndarray")
+    if len(pairs):
+        i, j = pairs[0]
+        raise ValueError(
+            f"{func}: `{name}` has {len(pairs)} duplicate pair(s), e.g. particles {i} and {j} "
+            f"at {p[i].tolist()}; remove duplicates (np.unique(points, axis=0))."
+        )
+
+
+def _head(idx, n: int = 8) -> str:
+    idx = np.asarray(idx).ravel()
+    s = ", ".join(str(int(i)) for i in idx[:n])
+    return s + (f", ... ({idx.size} in all)" if idx.size > n else "")
+
+
+head = _head
