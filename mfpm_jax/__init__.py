@@ -5,6 +5,8 @@ Importing the package changes no global JAX setting; enable float64 yourself wit
 """
 
 from ._cloud import Cloud as Cloud
+from ._discretize import Discretization as Discretization
+from ._discretize import discretize as discretize
 from ._neighbours import DEFAULT_K as DEFAULT_K
 from ._neighbours import knn as knn
 from ._neighbours import morton_order as morton_order
@@ -13,6 +15,16 @@ from ._operators import Operators as Operators
 from ._operators import condition_numbers as condition_numbers
 from ._operators import derivative_names as derivative_names
 from ._operators import operators as operators
+from ._problem import Displacement as Displacement
+from ._problem import Material as Material
+from ._problem import Mixed as Mixed
+from ._problem import Problem as Problem
+from ._problem import Symmetry as Symmetry
+from ._problem import Traction as Traction
+from ._solve import StaticSolution as StaticSolution
+from ._solve import solve_static as solve_static
+from ._solve import stress as stress
 from ._volumes import voronoi_volumes as voronoi_volumes
+from . import scenes as scenes
 
 __version__ = "0.1.0"

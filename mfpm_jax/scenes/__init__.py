@@ -1,0 +1,6 @@
+"""Benchmark scenes with exact solutions (METHOD.md section 3)."""
+
+from ._scene import Scene as Scene
+from ._scene import kirsch as kirsch
+from ._scene import lame_sphere as lame_sphere
+from ._scene import rod_1d as rod_1d

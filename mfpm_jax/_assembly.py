@@ -1,0 +1,153 @@
+"""Assembly of the collocated system K s = f.
+
+The sparsity pattern is fixed once in numpy from the neighbour table and the row plan; the
+values are computed in JAX from the operator weights and the material, so they are traceable
+(jit, grad, vmap over material and loads).
+
+Navier row for component c at interior particle i (paper eq. 10, static part):
+
+    (L s)_{i,c} = sum_j sum_e [mu delta_ce (sum_d D_dd,ij) + (lam + mu) D_ce,ij] s_{j,e}.
+
+Traction row with direction beta and normal n at boundary particle i:
+
+    beta . (sigma n) = sum_j sum_e sum_b D_b,ij C_eb s_{j,e},
+    C_eb = lam (beta . n) delta_eb + mu beta_e n_b + mu n_e beta_b.
+
+Value row: alpha . s_i. Unknowns are interleaved: dof = particle * dim + component.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._rows import RowPlan
+
+__all__ = ["Pattern", "build_pattern", "matrix_values", "second_names", "first_names"]
+
+_AX = "xyz"
+
+
+def first_names(dim: int) -> tuple[str, ...]:
+    return tuple(_AX[:dim])
+
+
+def second_name(c: int, e: int) -> str:
+    a, b = sorted((c, e))
+    return {(0, 2): "xz"}.get((a, b), _AX[a] + _AX[b])
+
+
+def second_names(dim: int) -> tuple[str, ...]:
+    return tuple(dict.fromkeys(second_name(c, e) for c in range(dim) for e in range(c, dim)))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Pattern:
+    """Fixed sparsity of K (host arrays) and the map from block values to CSR data.
+
+    Attributes:
+        shape: ``(N dim, N dim)``.
+        indptr, indices: CSR structure (int32 / int64 numpy).
+        row_ids: ``[nnz]`` row of each CSR entry (for JAX matvecs).
+        n_keep, t_keep: flat positions kept from the dense Navier ``[nI, dim, K, dim]`` and
+            traction ``[nT, K, dim]`` value blocks (padding dropped).
+        to_csr: ``[n_coo]`` CSR position of each kept COO entry (duplicates summed).
+        t_unique: ``[nT]`` position of each traction row's particle in ``plan.traction_particles``.
+    """
+
+    shape: tuple
+    indptr: np.ndarray
+    indices: np.ndarray
+    row_ids: np.ndarray
+    n_keep: np.ndarray
+    t_keep: np.ndarray
+    to_csr: np.ndarray
+    t_unique: np.ndarray
+
+    @property
+    def nnz(self) -> int:
+        return len(self.indices)
+
+
+def build_pattern(nbr: np.ndarray, mask: np.ndarray, plan: RowPlan, dim: int) -> Pattern:
+    """Fix the sparsity pattern of K from the neighbour table (numpy)."""
+    n, K = nbr.shape
+    ndof = n * dim
+    c = np.arange(dim)
+    # Navier block [nI, dim(c), K, dim(e)]
+    I = plan.interior
+    shape_n = (len(I), dim, K, dim)
+    rows_n = np.broadcast_to((I[:, None] * dim + c[None, :])[:, :, None, None], shape_n)
+    cols_n = np.broadcast_to((nbr[I][:, :, None] * dim + c)[:, None, :, :], shape_n)
+    keep_n = np.broadcast_to(mask[I][:, None, :, None], shape_n)
+    # Traction block [nT, K, dim(e)]
+    tp = plan.t_particle
+    rows_t = np.broadcast_to((tp * dim + plan.t_slot)[:, None, None], (len(tp), K, dim))
+    cols_t = nbr[tp][:, :, None] * dim + c[None, None, :]
+    keep_t = np.broadcast_to(mask[tp][:, :, None], rows_t.shape)
+    # Value block [nV, dim(e)]
+    vp = plan.v_particle
+    rows_v = np.broadcast_to((vp * dim + plan.v_slot)[:, None], (len(vp), dim))
+    cols_v = vp[:, None] * dim + c[None, :]
+    n_keep = np.flatnonzero(keep_n.ravel())
+    t_keep = np.flatnonzero(keep_t.ravel())
+    rows = np.concatenate([rows_n.ravel()[n_keep], rows_t.ravel()[t_keep], rows_v.ravel()])
+    cols = np.concatenate([cols_n.ravel()[n_keep], cols_t.ravel()[t_keep], cols_v.ravel()])
+    key = rows.astype(np.int64) * ndof + cols
+    uniq, to_csr = np.unique(key, return_inverse=True)
+    r_u, c_u = uniq // ndof, uniq % ndof
+    counts = np.bincount(r_u, minlength=ndof)
+    if np.any(counts == 0):
+        missing = np.flatnonzero(counts == 0)[:5]
+        raise RuntimeError(f"internal: equations {missing} have no entries")
+    indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    t_unique = np.searchsorted(plan.traction_particles, tp)
+    return Pattern((ndof, ndof), indptr, c_u.astype(np.int64), r_u.astype(np.int64),
+                   n_keep, t_keep, to_csr.astype(np.int64), t_unique)  # fmt: skip
+
+
+def matrix_values(pattern: Pattern, plan: RowPlan, d2: dict, d1: dict, lam, mu, dim: int):
+    """CSR data of K (JAX, traceable).
+
+    Args:
+        pattern: from :func:`build_pattern`.
+        plan: the row plan.
+        d2: second-derivative weights ``{name: [nI, K]}`` at the interior particles.
+        d1: first-derivative weights ``{name: [nU, K]}`` at ``plan.traction_particles``.
+        lam, mu: Lamé parameters (scalars, may be traced).
+        dim: spatial dimension.
+
+    Returns:
+        ``[nnz]`` CSR data.
+    """
+    parts = []
+    if len(plan.interior):
+        lap = sum(d2[second_name(c, c)] for c in range(dim))
+        blk = jnp.stack(
+            [jnp.stack([(lam + mu) * d2[second_name(c, e)] + (mu * lap if c == e else 0.0)
+                        for e in range(dim)], axis=-1) for c in range(dim)], axis=1,
+        )  # [nI, dim(c), K, dim(e)]  # fmt: skip
+        parts.append(blk.reshape(-1)[pattern.n_keep])
+    if len(plan.t_particle):
+        beta = jnp.asarray(plan.t_beta)
+        nrm = jnp.asarray(plan.t_normal)
+        eye = jnp.eye(dim)
+        bn = jnp.sum(beta * nrm, axis=1)
+        C = (lam * bn[:, None, None] * eye + mu * beta[:, :, None] * nrm[:, None, :]
+             + mu * nrm[:, :, None] * beta[:, None, :])  # [nT, e, b]  # fmt: skip
+        D1 = jnp.stack([d1[a] for a in first_names(dim)], axis=-1)[pattern.t_unique]  # [nT,K,b]
+        parts.append(jnp.einsum("tkb,teb->tke", D1, C).reshape(-1)[pattern.t_keep])
+    if len(plan.v_particle):
+        parts.append(jnp.asarray(plan.v_alpha).reshape(-1) * jnp.ones((), jnp.result_type(lam)))
+    coo = jnp.concatenate(parts)
+    return jax.ops.segment_sum(coo, jnp.asarray(pattern.to_csr), num_segments=pattern.nnz)
+
+
+def matvec(pattern: Pattern, data, x):
+    """``K x`` in JAX for CSR ``data``; ``x`` is ``[ndof]`` or ``[ndof, b]``."""
+    gathered = x[jnp.asarray(pattern.indices)]
+    prod = data[:, None] * gathered if x.ndim == 2 else data * gathered
+    return jax.ops.segment_sum(prod, jnp.asarray(pattern.row_ids), num_segments=pattern.shape[0])

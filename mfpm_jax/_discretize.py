@@ -1,0 +1,259 @@
+"""Discretisation: neighbour tables, volumes, row plan and pattern (numpy) + weights (JAX)."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._assembly import Pattern, build_pattern, first_names, second_names
+from ._checks import is_traced
+from ._linsolve import HostSolver
+from ._neighbours import DEFAULT_K, neighbours
+from ._operators import Operators, build_weights, check_stencils, operators
+from ._problem import Problem
+from ._rows import RowPlan, classify
+from ._volumes import voronoi_volumes
+
+__all__ = ["Discretization", "discretize", "WEIGHTS"]
+
+WEIGHTS = ("voronoi", "unit", "kernel")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Structure:
+    """The host-side, value-independent part shared by a discretisation and its
+    ``with_points`` copies (so that jitted kernels keyed on it are reused)."""
+
+    n: int
+    dim: int
+    k: int
+    weights: str
+    variant: str
+    neighbours: np.ndarray
+    mask: np.ndarray
+    volumes: np.ndarray | None
+    plan: RowPlan
+    pattern: Pattern
+    solver: HostSolver
+    tags: tuple
+
+    @functools.cached_property
+    def proj_weights(self):
+        """``[N, K]`` projection weights (volumes of the neighbours, 0 on padding)."""
+        vol = np.ones(self.n) if self.volumes is None else self.volumes
+        w = np.where(self.mask, vol[self.neighbours], 0.0)
+        if self.variant == "mfpm":
+            w[:, 0] = 0.0
+        return w
+
+
+class Discretization:
+    """An MFPM discretisation of a :class:`Problem` (build with :func:`discretize`).
+
+    Attributes:
+        problem: the problem.
+        points: ``[N, dim]`` particle positions (JAX; traced after ``with_points``).
+        neighbours: ``[N, K]`` int32 table, self first; ``mask``: ``[N, K]`` bool.
+        volumes: ``[N]`` Voronoi volumes (None unless ``weights="voronoi"``).
+        tags, normals: the cloud's ``[N, m]`` tags and ``[N, m, dim]`` normals.
+        k: the requested neighbour count; ``K = neighbours.shape[1]`` is the padded width.
+        d2: second-derivative weights ``{name: [nI, K]}`` at the interior particles.
+        d1: first-derivative weights ``{name: [nU, K]}`` at the particles with traction rows.
+        ops: the full :class:`Operators` (all derivatives at all particles; built on demand).
+    """
+
+    def __init__(self, problem: Problem, structure: Structure, points, d2, d1, pivot=None):
+        self.problem = problem
+        self.structure = structure
+        self.points = points
+        self.d2 = d2
+        self.d1 = d1
+        self.pivot = pivot
+        self.timings: dict = {}
+        self._cache: dict = {}
+
+    # -- API.md attributes --
+    neighbours = property(lambda self: self.structure.neighbours)
+    mask = property(lambda self: self.structure.mask)
+    volumes = property(lambda self: self.structure.volumes)
+    k = property(lambda self: self.structure.k)
+    dim = property(lambda self: self.structure.dim)
+    n = property(lambda self: self.structure.n)
+    tags = property(lambda self: self.problem.cloud.tags)
+    normals = property(lambda self: self.problem.cloud.normals)
+    plan = property(lambda self: self.structure.plan)
+
+    def _cached(self, name, build):
+        # Cache only concrete values: a value first asked for inside a user's jit must not
+        # leave a tracer behind, so concrete inputs are evaluated eagerly.
+        if name in self._cache:
+            return self._cache[name]
+        if is_traced(self.points):
+            return build()
+        with jax.ensure_compile_time_eval():
+            val = build()
+        self._cache[name] = val
+        return val
+
+    @property
+    def ops(self) -> Operators:
+        s = self.structure
+        vol = None if s.weights != "voronoi" else s.volumes
+        return self._cached("ops", lambda: operators(
+            self.points, s.neighbours, vol, s.mask, variant=s.variant,
+            kernel=s.weights == "kernel", check=False))  # fmt: skip
+
+    @property
+    def first_derivatives(self):
+        """``[N, K, dim]`` first-derivative weights at every particle (for stresses)."""
+        def build():
+            names = first_names(self.dim)
+            w, _, _ = _weights(self.structure, self.points, np.arange(self.n), names)
+            return jnp.stack([w[a] for a in names], axis=-1)
+
+        return self._cached("d1_all", build)
+
+    def with_points(self, new_points) -> Discretization:
+        """The same tables, volumes, tags and normals at new (possibly traced) positions.
+
+        Operator weights are recomputed, and boundary and body-force functions are evaluated
+        at ``new_points``, so ``jax.grad`` flows to particle positions.
+
+        Args:
+            new_points: ``[N, dim]`` in the cloud's order.
+        """
+        q = jnp.asarray(new_points, dtype=jnp.result_type(float))
+        if q.shape != (self.n, self.dim):
+            raise ValueError(
+                f"with_points: `new_points` has shape {q.shape}; expected {(self.n, self.dim)}."
+            )
+        d2, d1, pivot = _interior_and_traction_weights(self.structure, q)
+        return Discretization(self.problem, self.structure, q, d2, d1, pivot)
+
+    def stencil_quality(self) -> dict:
+        """Diagnostics: padded width, pivot ratios (~1/cond) and stencil asymmetry.
+
+        Asymmetry of particle i is ``|mean_j d_ij| / h_i``: 0 for point-symmetric stencils.
+        """
+        p = np.asarray(self.points)
+        nbr, mask = self.neighbours, self.mask
+        d = np.where(mask[..., None], p[nbr] - p[:, None], 0.0)
+        cnt = np.maximum(mask.sum(1) - 1, 1)
+        h = np.linalg.norm(d, axis=-1).sum(1) / cnt
+        asym = np.linalg.norm(d.sum(1) / cnt[:, None], axis=-1) / h
+        inner = self.plan.interior
+        piv = np.asarray(self.pivot) if self.pivot is not None else np.array([np.nan])
+        return {
+            "k": self.k, "K": int(nbr.shape[1]), "mean_neighbours": float(mask.sum(1).mean()),
+            "min_pivot": float(np.nanmin(piv)),
+            "asymmetry_interior_median": float(np.median(asym[inner])) if len(inner) else 0.0,
+            "asymmetry_interior_max": float(np.max(asym[inner])) if len(inner) else 0.0,
+        }  # fmt: skip
+
+
+def _weights(structure: Structure, points, rows, names):
+    x = jnp.asarray(points)
+    nbr = structure.neighbours[rows]
+    w = jnp.asarray(structure.proj_weights[rows], x.dtype)
+    return build_weights(x[rows], x[nbr], w, names=names, variant=structure.variant,
+                         kernel=structure.weights == "kernel")  # fmt: skip
+
+
+def _interior_and_traction_weights(structure: Structure, points):
+    """Only what the rows need: second derivatives inside, first at traction rows."""
+    dim, plan = structure.dim, structure.plan
+    d2, d1, piv = {}, {}, []
+    if len(plan.interior):
+        d2, _, p2 = _weights(structure, points, plan.interior, second_names(dim))
+        piv.append(p2)
+    tp = plan.traction_particles
+    if len(tp):
+        d1, _, p1 = _weights(structure, points, tp, first_names(dim))
+        piv.append(p1)
+    pivot = jnp.concatenate(piv) if piv else None
+    return d2, d1, pivot
+
+
+def discretize(
+    problem: Problem,
+    k: int | None = None,
+    weights: str = "voronoi",
+    variant: str = "mfpm",
+    tie_rtol: float = 1e-6,
+    *,
+    solver: str = "auto",
+) -> Discretization:
+    """Discretise a problem: tie-complete neighbour tables, volumes, rows and weights.
+
+    Args:
+        problem: the :class:`Problem`.
+        k: neighbours per particle including itself; None picks ``DEFAULT_K[dim]``
+            (5, 13, 27 for 1D, 2D, 3D: complete symmetric shells on regular layouts, and
+            robust on jittered ones; see ``mfpm_jax/_neighbours.py``).
+        weights: projection weights: ``"voronoi"`` (bounded Voronoi volumes, the paper),
+            ``"unit"``, or ``"kernel"`` (``exp(-(|d|/h_i)^2)``, no volumes needed).
+        variant: ``"mfpm"`` (u_i is not an unknown) or ``"msph"`` (it is).
+        tie_rtol: points within ``(1 + tie_rtol) r_k`` count as tied with the k-th and are kept.
+        solver: ``"auto"``, ``"direct"`` (SuperLU) or ``"iterative"`` (ILU-GMRES).
+
+    Returns:
+        :class:`Discretization`. Singular stencils raise ``ValueError`` naming the particles.
+    """
+    if not isinstance(problem, Problem):
+        raise ValueError("discretize: `problem` must be an mf.Problem.")
+    cloud = problem.cloud
+    if is_traced(cloud.points):
+        raise ValueError("discretize is host-only; use disc.with_points for traced positions.")
+    if weights not in WEIGHTS:
+        raise ValueError(f"discretize: `weights` = {weights!r}; use one of {WEIGHTS}.")
+    if variant not in ("mfpm", "msph"):
+        raise ValueError(f"discretize: `variant` = {variant!r}; use 'mfpm' or 'msph'.")
+    dim = cloud.dim
+    k = DEFAULT_K[dim] if k is None else k
+    clock = [time.perf_counter()]
+
+    def lap():
+        clock.append(time.perf_counter())
+        return clock[-1] - clock[-2]
+
+    nbr, mask = neighbours(cloud.points, k, tie_rtol)
+    timings = {"neighbours": lap()}
+    need = len(second_names(dim)) + len(first_names(dim)) + (variant == "mfpm")
+    if k < need:
+        raise ValueError(
+            f"discretize: `k` = {k} is below the {need} neighbours (self included) that the "
+            f"{dim}D {variant} moment matrix needs; use k >= {need}."
+        )
+    volumes = None
+    if weights == "voronoi":
+        volumes = cloud.volumes
+        if volumes is None:
+            volumes = voronoi_volumes(cloud.points, cloud.normals)
+    timings["volumes"] = lap()
+    plan = classify(cloud, problem.bcs)
+    pattern = build_pattern(nbr.astype(np.int64), mask, plan, dim)
+    timings["assemble"] = lap()
+    host = HostSolver(pattern, solver, dim)
+    structure = Structure(len(cloud.points), dim, int(k), weights, variant, nbr, mask,
+                          volumes, plan, pattern, host, cloud.boundary_tags)  # fmt: skip
+    points = jnp.asarray(cloud.points, dtype=jnp.result_type(float))
+    d2, d1, pivot = jax.block_until_ready(_interior_and_traction_weights(structure, points))
+    timings["operators"] = lap()
+    if pivot is not None:
+        rows = np.concatenate([plan.interior, plan.traction_particles])
+        _check(cloud.points, nbr, mask, rows, np.asarray(pivot), variant)
+    disc = Discretization(problem, structure, points, d2, d1, pivot)
+    disc.timings = timings
+    return disc
+
+
+def _check(points, nbr, mask, rows, pivot, variant):
+    """Host check of the pivots of the stencils that were built; names global indices."""
+    full = np.ones(len(points))
+    full[rows] = pivot
+    check_stencils(points, nbr, mask, full, variant)

@@ -1,0 +1,130 @@
+"""Differentiable sparse solves of K(theta) x = f(theta) with a host factorisation.
+
+The solve is a ``lax.custom_linear_solve`` whose matvec is the JAX CSR product and whose
+``solve`` / ``transpose_solve`` call scipy on the host through ``pure_callback``. JAX then
+differentiates by the implicit-function theorem: tangents cost one more solve with the same
+factorisation (forward mode), cotangents one transposed solve (reverse mode), and the two
+compose, so Hessian-vector products work. The factorisation is cached by the bytes of the
+matrix values, so the adjoint and tangent solves reuse the primal's LU.
+
+Default method: SuperLU (``scipy.sparse.linalg.splu``) up to ``DIRECT_MAX_DOFS`` unknowns,
+GMRES preconditioned by an incomplete LU beyond; both transpose cleanly.
+"""
+
+from __future__ import annotations
+
+import collections
+import hashlib
+import threading
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from ._assembly import Pattern, matvec
+
+__all__ = ["HostSolver", "linear_solve", "DIRECT_MAX_DOFS"]
+
+# Above this many unknowns the automatic choice is ILU-preconditioned GMRES (2D), and above a
+# third of it in 3D, where LU fill grows much faster. See benchmarks/README.md.
+DIRECT_MAX_DOFS = 600_000
+
+
+class HostSolver:
+    """Factorises CSR matrices of one pattern and caches the factors by value.
+
+    Args:
+        pattern: the fixed sparsity.
+        method: ``"direct"``, ``"iterative"`` or ``"auto"``.
+        dim: spatial dimension (for the automatic choice).
+        rtol: GMRES relative tolerance.
+    """
+
+    def __init__(self, pattern: Pattern, method: str = "auto", dim: int = 2, rtol=1e-12):
+        if method not in ("auto", "direct", "iterative"):
+            raise ValueError(f"solver: `method` = {method!r}; use 'auto', 'direct' or 'iterative'.")
+        if method == "auto":
+            limit = DIRECT_MAX_DOFS if dim < 3 else DIRECT_MAX_DOFS // 3
+            method = "direct" if pattern.shape[0] <= limit else "iterative"
+        self.pattern, self.method, self.rtol = pattern, method, rtol
+        self._cache: collections.OrderedDict = collections.OrderedDict()
+        self._lock = threading.Lock()
+        self.n_factorisations = 0
+
+    def matrix(self, data) -> sp.csr_matrix:
+        p = self.pattern
+        return sp.csr_matrix((np.asarray(data, np.float64), p.indices, p.indptr), shape=p.shape)
+
+    def factor(self, data):
+        data = np.ascontiguousarray(np.asarray(data, np.float64))
+        key = hashlib.blake2b(data.view(np.uint8), digest_size=16).digest()
+        with self._lock:
+            if key in self._cache:
+                self._cache.move_to_end(key)
+                return self._cache[key]
+        A = self.matrix(data)
+        if not np.all(np.isfinite(data)):
+            raise FloatingPointError("the stiffness matrix has NaN or inf entries")
+        if self.method == "direct":
+            try:
+                fac = ("lu", spla.splu(A.tocsc(), permc_spec="COLAMD"), A)
+            except RuntimeError as err:  # "Factor is exactly singular"
+                raise np.linalg.LinAlgError(
+                    f"the collocation matrix is singular ({err}); check that every boundary "
+                    f"set has a condition that pins rigid motions (a Displacement or Symmetry)."
+                ) from err
+        else:
+            ilu = spla.spilu(A.tocsc(), drop_tol=1e-5, fill_factor=20)
+            fac = ("ilu", ilu, A)
+        self.n_factorisations += 1
+        with self._lock:
+            self._cache[key] = fac
+            while len(self._cache) > 4:
+                self._cache.popitem(last=False)
+        return fac
+
+    def solve(self, data, b, trans: bool = False) -> np.ndarray:
+        """Solve ``K x = b`` (or ``K^T x = b``) on the host; ``b`` is ``[ndof]`` or ``[ndof, r]``."""
+        kind, fac, A = self.factor(data)
+        b64 = np.asarray(b, np.float64)
+        if kind == "lu":
+            return fac.solve(b64, trans="T" if trans else "N")
+        op = A.T.tocsr() if trans else A
+        M = spla.LinearOperator(op.shape, lambda v: fac.solve(v, trans="T" if trans else "N"))
+        cols = b64.reshape(b64.shape[0], -1)
+        out = np.empty_like(cols)
+        for j in range(cols.shape[1]):
+            x, info = spla.gmres(op, cols[:, j], M=M, rtol=self.rtol, atol=0.0,
+                                 restart=200, maxiter=50)  # fmt: skip
+            if info != 0:
+                res = np.linalg.norm(op @ x - cols[:, j]) / max(np.linalg.norm(cols[:, j]), 1e-300)
+                raise RuntimeError(
+                    f"GMRES did not converge (info={info}, relative residual {res:.1e}); "
+                    f"use method='direct' or a larger k."
+                )
+            out[:, j] = x
+        return out.reshape(b64.shape)
+
+
+def _callback(host: HostSolver, data, b, trans: bool):
+    def run(d, bb):
+        return host.solve(d, bb, trans).astype(bb.dtype)
+
+    return jax.pure_callback(
+        run, jax.ShapeDtypeStruct(b.shape, b.dtype), data, b, vmap_method="sequential"
+    )
+
+
+def linear_solve(host: HostSolver, data, b):
+    """``x = K(data)^{-1} b``, differentiable in ``data`` and ``b`` (all modes, vmap)."""
+    pattern = host.pattern
+    data = jnp.asarray(data)
+    b = jnp.asarray(b, data.dtype)
+    return jax.lax.custom_linear_solve(
+        lambda v: matvec(pattern, data, v),
+        b,
+        solve=lambda _, r: _callback(host, data, r, False),
+        transpose_solve=lambda _, r: _callback(host, data, r, True),
+    )

@@ -1,0 +1,58 @@
+"""Plot helpers (optional ``plot`` extra, matplotlib)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["scatter", "plot_scene"]
+
+
+def _plt():
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg", force=False)
+        import matplotlib.pyplot as plt
+    except ImportError as err:  # pragma: no cover
+        raise ImportError("plotting needs matplotlib: pip install 'mfpm_jax[plot]'") from err
+    return plt
+
+
+def scatter(ax, points, values, *, s=4, cmap="viridis", label=None):
+    """Particles coloured by a field (2D, or the first two coordinates)."""
+    p = np.asarray(points)
+    sc = ax.scatter(p[:, 0], p[:, 1] if p.shape[1] > 1 else np.zeros(len(p)),
+                    c=np.asarray(values), s=s, cmap=cmap)  # fmt: skip
+    ax.set_aspect("equal")
+    ax.figure.colorbar(sc, ax=ax, label=label)
+    return sc
+
+
+def plot_scene(scene, disc, sol, path) -> None:
+    """sigma_xx over the particles; for kirsch also sigma_xx along the hole edge vs exact."""
+    plt = _plt()
+    x = np.asarray(disc.points)
+    sxx = np.asarray(sol.stress[:, 0, 0])
+    if scene.name == "kirsch":
+        fig, (a0, a1) = plt.subplots(1, 2, figsize=(11, 4.5))
+        scatter(a0, x, sxx, label="sigma_xx")
+        a0.set_title(f"kirsch: sigma_xx, N = {len(x)}")
+        r = np.hypot(x[:, 0], x[:, 1])
+        on = np.abs(r - r.min()) < 1e-9
+        th = np.arctan2(x[on, 1], x[on, 0])
+        o = np.argsort(th)
+        tt = np.linspace(0, np.pi / 2, 200)
+        ex = np.asarray(scene.exact_stress(np.stack([r.min() * np.cos(tt), r.min() * np.sin(tt)],
+                                                    1)))[:, 0, 0]  # fmt: skip
+        a1.plot(np.degrees(tt), ex, "k-", label="exact")
+        a1.plot(np.degrees(th[o]), sxx[on][o], "o", ms=3, label="MFPM")
+        a1.set_xlabel("theta [deg]")
+        a1.set_ylabel("sigma_xx on the hole")
+        a1.legend()
+    else:
+        fig, a0 = plt.subplots(figsize=(6, 5))
+        scatter(a0, x, sxx, label="sigma_xx")
+        a0.set_title(f"{scene.name}: sigma_xx, N = {len(x)}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,184 @@
+"""Benchmark scenes with exact solutions (METHOD.md section 3) and their reports."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._cloud import Cloud
+from .._discretize import discretize
+from .._problem import Displacement, Material, Problem, Symmetry, Traction
+from .._solve import solve_static
+from . import _exact, _layouts
+
+__all__ = ["Scene", "kirsch", "lame_sphere", "rod_1d", "rel_l2"]
+
+
+def rel_l2(num, exact) -> float:
+    """``||num - exact||_2 / ||exact||_2`` over all particles and components."""
+    num, exact = np.asarray(num), np.asarray(exact)
+    return float(np.linalg.norm(num - exact) / np.linalg.norm(exact))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Scene:
+    """A benchmark problem with its exact solution.
+
+    Attributes:
+        name: the scene's name (``"kirsch"``, ...).
+        problem: the :class:`mfpm_jax.Problem`.
+        exact_displacement: ``f(x, t=0.0) -> [n, dim]``.
+        exact_stress: ``f(x, t=0.0) -> [n, dim, dim]``.
+        defaults: default options of :meth:`run` (k, weights, t_end, ...).
+    """
+
+    name: str
+    problem: Problem
+    exact_displacement: Callable
+    exact_stress: Callable
+    defaults: dict
+    report: Callable  # (scene, disc, result, options) -> (errors, quantities)
+    dynamic: bool = False
+
+    def run(self, **options) -> dict:
+        """Solve (or simulate) with the scene's defaults and return the report dict (API.md)."""
+        opts = {**self.defaults, **{k: v for k, v in options.items() if v is not None}}
+
+        if self.dynamic:
+            from .._dynamics import run_dynamic_scene
+
+            return run_dynamic_scene(self, opts)
+        return run_static_scene(self, opts)
+
+
+def run_static_scene(scene: Scene, opts: dict) -> dict:
+    t0 = time.perf_counter()
+    disc = discretize(scene.problem, k=opts.get("k"), weights=opts.get("weights", "voronoi"),
+                      variant=opts.get("variant", "mfpm"), solver=opts.get("solver", "auto"))  # fmt: skip
+    t1 = time.perf_counter()
+    sol = solve_static(disc)
+    jax.block_until_ready(sol.displacement)
+    t2 = time.perf_counter()
+    # A second solve with fresh values times the warm path (no compile, no cached LU).
+    warm = solve_static(disc, material=dataclasses.replace(
+        scene.problem.material, E=scene.problem.material.E * (1 + 1e-12)))  # fmt: skip
+    jax.block_until_ready(warm.displacement)
+    t3 = time.perf_counter()
+    errors, quantities = scene.report(scene, disc, sol, opts)
+    tim = dict(disc.timings)
+    solve_t = t3 - t2
+    tim.update({"solve": solve_t, "compile": max(t2 - t1 - solve_t, 0.0),
+                "total": (t1 - t0) + (t2 - t1)})  # fmt: skip
+    return {
+        "scene": scene.name, "dim": disc.dim, "n_particles": disc.n, "k": disc.k,
+        "weights": opts["weights"], "errors": errors, "quantities": quantities,
+        "timings": tim, "dt": None, "n_steps": 0, "stable": True, "growth_rate": None,
+        "stencils": disc.stencil_quality(),
+        "_disc": disc, "_solution": sol,
+    }  # fmt: skip
+
+
+def _cloud(points, tags, normals):
+    return Cloud(points, tags=tags, normals=normals)
+
+
+# -- kirsch --------------------------------------------------------------------------------------
+
+KIRSCH = {"E": 1e5, "nu": 0.33, "sigma0": 100.0, "a": 0.2}
+
+
+def kirsch(n=4000, layout=None, jitter=0.0, seed=0, *, plane="stress", grading=1.0) -> Scene:
+    """Quarter plate with a hole under remote tension (paper 4.1), plane stress by default.
+
+    Tags: 1 hole (traction-free), 2 x=0 and 3 y=0 (symmetry), 4 x=1 and 5 y=1 (exact
+    traction). The default layout is the graded O-grid (``_layouts.kirsch_layout``).
+    """
+    E, nu, s0, a = KIRSCH["E"], KIRSCH["nu"], KIRSCH["sigma0"], KIRSCH["a"]
+    p, tags, nrm = _layouts.kirsch_layout(n, layout, jitter, seed, a=a, grading=grading)
+    face = lambda n_: (lambda x, t: _exact.kirsch_stress(x, s0, a) @ jnp.asarray(n_, x.dtype))
+    bcs = {1: Traction(0.0), 2: Symmetry(), 3: Symmetry(),
+           4: Traction(face([1.0, 0.0])), 5: Traction(face([0.0, 1.0]))}  # fmt: skip
+    problem = Problem(_cloud(p, tags, nrm), Material(E=E, nu=nu, rho=1.0, plane=plane), bcs)
+    # Defaults by measurement (issue 3 note): k = 21 with kernel weights on the radially
+    # refined O-grid beat k = 13 / voronoi by 2.5-9x in SIF and 5-6x in displacement.
+    return Scene(
+        "kirsch", problem,
+        lambda x, t=0.0: _exact.kirsch_displacement(jnp.asarray(x), E, nu, s0, a, plane),
+        lambda x, t=0.0: _exact.kirsch_stress(jnp.asarray(x), s0, a),
+        {"k": 21, "weights": "kernel"}, _kirsch_report,
+    )  # fmt: skip
+
+
+def _kirsch_report(scene, disc, sol, opts):
+    x = np.asarray(disc.points)
+    sxx = np.asarray(sol.stress[:, 0, 0])
+    sif = float(sxx.max() / KIRSCH["sigma0"])
+    errors = {
+        "sif_error": abs(3.0 - sif) / 3.0,
+        "displacement_l2": rel_l2(sol.displacement, scene.exact_displacement(x)),
+        "stress_l2": rel_l2(sol.stress, scene.exact_stress(x)),
+    }
+    return errors, {"sif": sif}
+
+
+# -- lame_sphere ---------------------------------------------------------------------------------
+
+
+def lame_sphere(n=20000, layout=None, jitter=0.0, seed=0) -> Scene:
+    """Octant of a thick sphere under internal pressure p = 1 (E = 1, nu = 0.3).
+
+    Tags: 1 inner r=1 (pressure), 2 outer r=2 (free), 3/4/5 the planes x/y/z = 0 (symmetry).
+    """
+    E, nu, pr = 1.0, 0.3, 1.0
+    p, tags, nrm = _layouts.lame_sphere_layout(n, layout, jitter, seed)
+    inner = lambda x, t: pr * x / jnp.linalg.norm(x, axis=1, keepdims=True)  # -p n, n = -x/r
+    bcs = {1: Traction(inner), 2: Traction(0.0), 3: Symmetry(), 4: Symmetry(), 5: Symmetry()}
+    problem = Problem(_cloud(p, tags, nrm), Material(E=E, nu=nu, rho=1.0), bcs)
+    return Scene(
+        "lame_sphere", problem,
+        lambda x, t=0.0: _exact.lame_displacement(jnp.asarray(x), E, nu, pr),
+        lambda x, t=0.0: _exact.lame_stress(jnp.asarray(x), pr),
+        {"k": None, "weights": "voronoi"}, _l2_report,
+    )  # fmt: skip
+
+
+def _l2_report(scene, disc, sol, opts):
+    x = np.asarray(disc.points)
+    return {
+        "displacement_l2": rel_l2(sol.displacement, scene.exact_displacement(x)),
+        "stress_l2": rel_l2(sol.stress, scene.exact_stress(x)),
+    }, {}
+
+
+# -- rod_1d --------------------------------------------------------------------------------------
+
+
+def rod_1d(n=200, layout=None, jitter=0.0, seed=0) -> Scene:
+    """1D rod: statics ``u'' = f`` on [0, 1] with u(0) and u'(1) given (E = rho = 1).
+
+    In elasticity form ``E u'' + b = 0`` with ``b = -f``; the traction at x = 1 is ``u'(1)``.
+    The dynamic part (fixed-free vibration) is reported by ``run(t_end=...)`` once dynamics
+    are available.
+    """
+    p, tags, nrm = _layouts.rod_layout(n, layout, jitter, seed)
+    u0 = lambda x, t: _exact.rod_displacement(x)
+    tr = lambda x, t: _exact.rod_strain(x)
+    body = lambda x, t: -_exact.rod_rhs(x)
+    bcs = {1: Displacement(u0), 2: Traction(tr)}
+    problem = Problem(_cloud(p, tags, nrm), Material(E=1.0, nu=0.0, rho=1.0), bcs, body)
+    return Scene(
+        "rod_1d", problem,
+        lambda x, t=0.0: _exact.rod_displacement(jnp.asarray(x)),
+        lambda x, t=0.0: _exact.rod_strain(jnp.asarray(x))[..., None],
+        {"k": None, "weights": "voronoi"}, _rod_report,
+    )  # fmt: skip
+
+
+def _rod_report(scene, disc, sol, opts):
+    x = np.asarray(disc.points)
+    return {"displacement_l2": rel_l2(sol.displacement, scene.exact_displacement(x))}, {}

@@ -1,0 +1,211 @@
+"""Elastostatics: patch tests, convergence rates on the scenes, gradients, bad input, CLI."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mfpm_jax as mf
+from mfpm_jax.scenes import _layouts
+
+
+def fitted_order(ns, errs, dim):
+    h = np.asarray(ns, float) ** (-1.0 / dim)
+    return np.polyfit(np.log(h), np.log(errs), 1)[0]
+
+
+def linear_field(G, mat, dim):
+    G = jnp.asarray(G)
+    lam, mu = mat.lame(dim)
+    eps = 0.5 * (G + G.T)
+    sig = lam * jnp.trace(eps) * jnp.eye(dim) + 2 * mu * eps
+    return (lambda x, t=0.0: x @ G.T + 0.01), sig
+
+
+def unit(x):
+    return x / jnp.linalg.norm(x, axis=1, keepdims=True)
+
+
+def test_patch_2d_every_condition_kind():
+    p, tags, nrm = _layouts.kirsch_layout(700, jitter=0.2, seed=3)
+    mat = mf.Material(E=1e5, nu=0.33, plane="stress")
+    u, sig = linear_field([[1e-3, 2e-3], [-5e-4, 3e-3]], mat, 2)
+    bcs = {
+        1: mf.Traction(lambda x, t: -unit(x) @ sig.T),  # hole: function traction
+        2: mf.Displacement(u),
+        3: mf.Mixed(displacement={1: lambda x, t: u(x)[:, 1]}, traction={0: -sig[0, 1]}),
+        4: mf.Traction(sig @ jnp.array([1.0, 0.0])),  # constant traction
+        5: mf.Traction(lambda x, t: jnp.broadcast_to(sig @ jnp.array([0.0, 1.0]), x.shape)),
+    }
+    disc = mf.discretize(mf.Problem(mf.Cloud(p, tags=tags, normals=nrm), mat, bcs))
+    sol = mf.solve_static(disc)
+    x = jnp.asarray(p)
+    assert float(jnp.max(jnp.abs(sol.displacement - u(x)))) <= 1e-12 * 1e3
+    assert float(jnp.max(jnp.abs(sol.stress - sig))) <= 1e-9 * float(jnp.max(jnp.abs(sig)))
+
+
+def test_patch_2d_symmetry_rows():
+    p, tags, nrm = _layouts.kirsch_layout(700)
+    mat = mf.Material(E=2.0, nu=0.25)
+    G = np.diag([1e-2, -3e-3])  # u.n = 0 and no shear on both symmetry edges
+    u, sig = linear_field(G, mat, 2)
+    u0 = lambda x, t=0.0: x @ jnp.asarray(G).T
+    bcs = {1: mf.Traction(lambda x, t: -unit(x) @ sig.T), 2: mf.Symmetry(), 3: mf.Symmetry(),
+           4: mf.Traction(sig[:, 0]), 5: mf.Traction(sig[:, 1])}  # fmt: skip
+    sol = mf.solve_static(mf.Problem(mf.Cloud(p, tags=tags, normals=nrm), mat, bcs))
+    assert float(jnp.max(jnp.abs(sol.displacement - u0(jnp.asarray(p))))) <= 1e-13
+
+
+def test_patch_3d_every_condition_kind():
+    p, tags, nrm = _layouts.lame_sphere_layout(1500, layout="graded")
+    mat = mf.Material(E=1.0, nu=0.3)
+    G = np.diag([1e-3, 2e-3, -1e-3])
+    _, sig = linear_field(G, mat, 3)
+    u0 = lambda x, t=0.0: x @ jnp.asarray(G).T
+    bcs = {1: mf.Traction(lambda x, t: -unit(x) @ sig.T), 2: mf.Traction(lambda x, t: unit(x) @ sig.T),
+           3: mf.Symmetry(), 4: mf.Displacement(u0),
+           5: mf.Mixed(displacement={2: 0.0}, traction={0: 0.0, 1: 0.0})}  # fmt: skip
+    sol = mf.solve_static(mf.Problem(mf.Cloud(p, tags=tags, normals=nrm), mat, bcs))
+    assert float(jnp.max(jnp.abs(sol.displacement - u0(jnp.asarray(p))))) <= 1e-13
+
+
+def test_kirsch_second_order_in_sif_and_displacement():
+    ns, sif, disp = [], [], []
+    for n in (1000, 2000, 4000, 8000):
+        rep = mf.scenes.kirsch(n=n).run()
+        ns.append(rep["n_particles"])
+        sif.append(rep["errors"]["sif_error"])
+        disp.append(rep["errors"]["displacement_l2"])
+    assert fitted_order(ns, sif, 2) >= 1.8, sif
+    assert fitted_order(ns, disp, 2) >= 1.8, disp
+
+
+def test_kirsch_sif_error_at_16k_particles():
+    rep = mf.scenes.kirsch(n=16000).run()
+    assert 14000 <= rep["n_particles"] <= 18000
+    assert rep["errors"]["sif_error"] <= 1e-3, rep["errors"]
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_kirsch_jittered_still_converges(seed):
+    errs = [mf.scenes.kirsch(n=n, jitter=0.2, seed=seed).run()["errors"] for n in (1000, 4000)]
+    assert errs[1]["displacement_l2"] < 0.6 * errs[0]["displacement_l2"], errs
+    assert errs[1]["stress_l2"] < 0.6 * errs[0]["stress_l2"], errs
+
+
+def test_rod_statics_second_order():
+    ns = (50, 100, 200, 400)
+    errs = [mf.scenes.rod_1d(n=n).run()["errors"]["displacement_l2"] for n in ns]
+    assert fitted_order(ns, errs, 1) >= 1.9, errs
+
+
+def test_lame_sphere_converges():
+    # Measured: 0.41 (570 particles), 0.23 (1.5k), 0.24 (2.9k), 0.10 (12.6k) -- slow; see the
+    # note on issue 3. This guards that the 3D scene keeps converging.
+    e = [mf.scenes.lame_sphere(n=n, layout="graded").run()["errors"] for n in (600, 2900)]
+    assert e[1]["displacement_l2"] < 0.7 * e[0]["displacement_l2"], e
+    assert e[1]["stress_l2"] < 0.9 * e[0]["stress_l2"], e
+
+
+def _rod_problem():
+    return mf.scenes.rod_1d(n=40).problem
+
+
+def test_gradient_wrt_E_and_traction_matches_finite_differences():
+    prob = _rod_problem()
+    disc = mf.discretize(prob)
+
+    def loss(E, tr):
+        bcs = {**prob.bcs, 2: mf.Traction(jnp.array([tr]))}
+        sol = mf.solve_static(disc, material=mf.Material(E=E, nu=0.0), bcs=bcs)
+        return jnp.sum(sol.displacement**2) + jnp.sum(sol.stress[:, 0, 0])
+
+    E, tr = 2.0, 0.7
+    gE, gt = jax.grad(loss, argnums=(0, 1))(E, tr)
+    eps = 1e-6
+    fdE = (loss(E + eps, tr) - loss(E - eps, tr)) / (2 * eps)
+    fdt = (loss(E, tr + eps) - loss(E, tr - eps)) / (2 * eps)
+    np.testing.assert_allclose(gE, fdE, rtol=1e-5)
+    np.testing.assert_allclose(gt, fdt, rtol=1e-5)
+    # forward mode through the same solve
+    _, tE = jax.jvp(lambda e: loss(e, tr), (E,), (1.0,))
+    np.testing.assert_allclose(tE, fdE, rtol=1e-5)
+
+
+def test_vmap_over_E_matches_loop_and_no_recompile():
+    disc = mf.discretize(_rod_problem())
+    f = jax.jit(lambda E: mf.solve_static(disc, material=mf.Material(E=E, nu=0.0)).displacement)
+    Es = jnp.array([0.5, 1.0, 2.0])
+    batched = jax.vmap(f)(Es)
+    for i, E in enumerate(Es):
+        np.testing.assert_allclose(batched[i], f(E), rtol=1e-12)
+    n = f._cache_size()
+    f(Es[0] * 3.0)  # same shape, dtype and placement as the calls above
+    assert f._cache_size() == n
+
+
+def test_with_points_gradient_matches_finite_differences():
+    disc = mf.discretize(_rod_problem())
+    p0 = jnp.asarray(disc.points)
+
+    def loss(q):
+        return jnp.sum(mf.solve_static(disc.with_points(q)).displacement ** 2)
+
+    g = jax.grad(loss)(p0)
+    for i in (5, 17):
+        e = jnp.zeros_like(p0).at[i, 0].set(1e-6)
+        fd = (loss(p0 + e) - loss(p0 - e)) / 2e-6
+        np.testing.assert_allclose(g[i, 0], fd, rtol=1e-5, atol=1e-9)
+
+
+def test_bad_problem_definitions_raise():
+    p, tags, nrm = _layouts.rod_layout(20)
+    cloud = mf.Cloud(p, tags=tags, normals=nrm)
+    mat = mf.Material(E=1.0, nu=0.0)
+    with pytest.raises(ValueError, match="tag"):
+        mf.Problem(cloud, mat, {1: mf.Displacement(0.0)})  # tag 2 missing
+    with pytest.raises(ValueError, match="7"):
+        mf.Problem(cloud, mat, {1: mf.Displacement(0.0), 2: mf.Traction(0.0), 7: mf.Symmetry()})
+    with pytest.raises(ValueError, match="nu"):
+        mf.Material(E=1.0, nu=0.5)
+    with pytest.raises(ValueError, match="E"):
+        mf.Material(E=-1.0)
+    with pytest.raises(ValueError, match="plane"):
+        mf.Material(plane="membrane")
+    with pytest.raises(ValueError, match="normals"):
+        mf.Cloud(p, tags=tags)
+    prob = mf.Problem(cloud, mat, {1: mf.Displacement(0.0), 2: mf.Traction(0.0)})
+    disc = mf.discretize(prob)
+    with pytest.raises(ValueError, match="Traction"):
+        mf.solve_static(disc, bcs={1: mf.Traction(0.0), 2: mf.Traction(0.0)})
+    with pytest.raises(ValueError, match="k"):
+        mf.discretize(prob, k=2)
+
+
+def test_cli_json_reports_one_object(capsys):
+    from mfpm_jax._cli import main
+
+    assert main(["rod_1d", "--n", "60", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    for key in ("scene", "dim", "n_particles", "k", "weights", "errors", "quantities",
+                "timings", "dt", "n_steps", "stable", "growth_rate"):  # fmt: skip
+        assert key in rep
+    assert set(rep["timings"]) >= {"neighbours", "operators", "assemble", "solve", "compile",
+                                   "total"}  # fmt: skip
+    assert rep["errors"]["displacement_l2"] < 1e-3
+
+
+def test_cli_kirsch_summary_plot_and_vtk(tmp_path, capsys):
+    from mfpm_jax._cli import main
+
+    png, vtu = tmp_path / "k.png", tmp_path / "k.vtu"
+    assert main(["kirsch", "--n", "600", "--plot", str(png), "--vtk", str(vtu)]) == 0
+    out = capsys.readouterr().out
+    assert "sif" in out and "timings" in out
+    assert png.stat().st_size > 1000 and vtu.stat().st_size > 1000
+    import meshio
+
+    m = meshio.read(vtu)
+    assert m.point_data["displacement"].shape == (m.points.shape[0], 3)
