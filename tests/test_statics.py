@@ -209,3 +209,21 @@ def test_cli_kirsch_summary_plot_and_vtk(tmp_path, capsys):
 
     m = meshio.read(vtu)
     assert m.point_data["displacement"].shape == (m.points.shape[0], 3)
+
+
+def test_iterative_solver_matches_direct_and_gradients_agree():
+    prob = mf.scenes.kirsch(n=900).problem
+    direct = mf.discretize(prob, k=21, weights="kernel", solver="direct")
+    iterative = mf.discretize(prob, k=21, weights="kernel", solver="iterative")
+    assert iterative.structure.solver.method == "iterative"
+    u_d = mf.solve_static(direct).displacement
+    u_i = mf.solve_static(iterative).displacement
+    assert float(jnp.max(jnp.abs(u_i - u_d))) <= 1e-8 * float(jnp.max(jnp.abs(u_d)))
+
+    def loss(disc, E):
+        mat = mf.Material(E=E, nu=0.33, plane="stress")
+        return jnp.sum(mf.solve_static(disc, material=mat).displacement ** 2)
+
+    g_d = jax.grad(lambda E: loss(direct, E))(1e5)
+    g_i = jax.grad(lambda E: loss(iterative, E))(1e5)
+    np.testing.assert_allclose(g_i, g_d, rtol=1e-6)
