@@ -25,6 +25,9 @@ from ._solve import StaticSolution as StaticSolution
 from ._solve import solve_static as solve_static
 from ._solve import stress as stress
 from ._volumes import voronoi_volumes as voronoi_volumes
+from ._dynamics import Trajectory as Trajectory
+from ._dynamics import critical_dt as critical_dt
+from ._dynamics import simulate as simulate
 from . import scenes as scenes
 
 __version__ = "0.1.0"

@@ -55,11 +55,7 @@ def main(argv=None) -> int:
         from ._bench import run_bench
 
         return run_bench(quick=args.quick)
-    if args.scene in DYNAMIC_SCENES:
-        print(f"mfpm-jax: scene {args.scene!r} needs the dynamics module, which is not in "
-              f"this release yet (statics scenes: {', '.join(STATIC_SCENES)}).", file=sys.stderr)  # fmt: skip
-        return 2
-    if args.scene not in STATIC_SCENES:
+    if args.scene not in STATIC_SCENES + DYNAMIC_SCENES:
         print(f"mfpm-jax: unknown scene {args.scene!r}; choose from "
               f"{', '.join(STATIC_SCENES + DYNAMIC_SCENES)} or bench.", file=sys.stderr)  # fmt: skip
         return 2
@@ -69,19 +65,26 @@ def main(argv=None) -> int:
         kw["n"] = args.n
     try:
         scene = make(**kw)
-        rep = scene.run(k=args.k, weights=args.weights)
+        opts = {"k": args.k, "weights": args.weights}
+        if args.scene in DYNAMIC_SCENES:
+            opts.update(t_end=args.t_end, dt=args.dt)
+        rep = scene.run(**opts)
     except ValueError as err:
         print(f"mfpm-jax: {err}", file=sys.stderr)
         return 2
     disc, sol = rep.pop("_disc"), rep.pop("_solution")
-    if args.plot:
+    if args.plot and args.scene not in DYNAMIC_SCENES:
         from .plot import plot_scene
 
         plot_scene(scene, disc, sol, args.plot)
     if args.vtk:
         from .io import write_vtu
 
-        write_vtu(args.vtk, disc.points, {"displacement": sol.displacement, "stress": sol.stress})
+        if args.scene in DYNAMIC_SCENES:
+            fields = {"displacement": sol.displacement[-1]} if sol.displacement is not None else {}
+        else:
+            fields = {"displacement": sol.displacement, "stress": sol.stress}
+        write_vtu(args.vtk, disc.points, fields)
     if args.json:
         print(json.dumps(rep))
     else:

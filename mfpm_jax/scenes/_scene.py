@@ -50,7 +50,7 @@ class Scene:
         opts = {**self.defaults, **{k: v for k, v in options.items() if v is not None}}
 
         if self.dynamic:
-            from .._dynamics import run_dynamic_scene
+            from ._dynamic import run_dynamic_scene
 
             return run_dynamic_scene(self, opts)
         return run_static_scene(self, opts)
@@ -162,8 +162,8 @@ def rod_1d(n=200, layout=None, jitter=0.0, seed=0) -> Scene:
     """1D rod: statics ``u'' = f`` on [0, 1] with u(0) and u'(1) given (E = rho = 1).
 
     In elasticity form ``E u'' + b = 0`` with ``b = -f``; the traction at x = 1 is ``u'(1)``.
-    The dynamic part (fixed-free vibration) is reported by ``run(t_end=...)`` once dynamics
-    are available.
+    The report also gives the first 5 angular frequencies of the fixed-free rod on the same
+    layout (``frequency_error``, max relative error against ``(2n - 1) pi / 2``).
     """
     p, tags, nrm = _layouts.rod_layout(n, layout, jitter, seed)
     u0 = lambda x, t: _exact.rod_displacement(x)
@@ -180,5 +180,9 @@ def rod_1d(n=200, layout=None, jitter=0.0, seed=0) -> Scene:
 
 
 def _rod_report(scene, disc, sol, opts):
+    from ._dynamic import rod_frequencies
+
     x = np.asarray(disc.points)
-    return {"displacement_l2": rel_l2(sol.displacement, scene.exact_displacement(x))}, {}
+    omega, ferr = rod_frequencies(disc.n, k=opts.get("k"))
+    return {"displacement_l2": rel_l2(sol.displacement, scene.exact_displacement(x)),
+            "frequency_error": ferr}, {"frequencies": [float(w) for w in omega]}  # fmt: skip

@@ -1,0 +1,162 @@
+"""Exact static condensation of the boundary rows (paper eqs. 15-17), without forming K~.
+
+Split dofs and rows into interior (I, Navier rows) and boundary (B, BC rows):
+
+    [K_II K_IB] [s_I]   [rho s_I'' - b_I]
+    [K_BI K_BB] [s_B] = [      g        ]
+
+so s_B = K_BB^{-1} (g - K_BI s_I) and rho s_I'' = K~ s_I + K_IB K_BB^{-1} g + b_I with
+K~ = K_II - K_IB K_BB^{-1} K_BI. K~ is never formed: each step applies K_BI, one K_BB solve,
+K_IB and K_II. The K_BB solve is
+
+* skipped when every boundary row is a value row on the particle's own dofs (pure
+  displacement / symmetry-normal boundaries): K_BB is block diagonal and its dim x dim blocks are
+  inverted once, in JAX, so the per-step cost is a batched tiny matvec;
+* the same block inverse when traction stencils do not reach other boundary particles
+  (``discretize(..., boundary_stencils="interior")``);
+* otherwise a sparse LU of K_BB on the host, reused every step (``pure_callback``; exact to
+  round-off and transposable for gradients). K_BB has O(N^(1/2)) rows in 2D and O(N^(2/3)) in
+  3D, so its solve stays a small part of a step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._assembly import Pattern, matrix_values
+from ._discretize import Structure
+from ._linsolve import HostSolver, linear_solve
+
+__all__ = ["Blocks", "blocks", "condensed_operator"]
+
+
+def _sub_pattern(rows_local, cols_local, n_rows, n_cols) -> Pattern:
+    counts = np.bincount(rows_local, minlength=n_rows)
+    indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    e = np.zeros(0, np.int64)
+    return Pattern((n_rows, n_cols), indptr, cols_local.astype(np.int64),
+                   rows_local.astype(np.int64), e, e, e, e)  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Blocks:
+    """Host index maps from the CSR data of K into its four blocks.
+
+    Attributes:
+        I, B: ``[nI]``, ``[nB]`` interior and boundary dofs (rows = dofs).
+        pos: dict block name -> ``[nnz_block]`` positions in the CSR data.
+        rows, cols: dict block name -> local row / column indices.
+        block_local: K_BB couples only dofs of the same particle.
+        bb_block: ``(particle_index, c, e)`` of each K_BB entry for the block inverse.
+        n_bp: number of boundary particles.
+        bb_solver: host LU for the general K_BB (None when block-local).
+    """
+
+    I: np.ndarray
+    B: np.ndarray
+    pos: dict
+    rows: dict
+    cols: dict
+    block_local: bool
+    bb_block: tuple
+    n_bp: int
+    bb_solver: HostSolver | None
+    ell: dict
+
+
+@functools.lru_cache(maxsize=8)
+def blocks(structure: Structure) -> Blocks:
+    dim, n = structure.dim, structure.n
+    p = structure.pattern
+    is_b = np.zeros(n * dim, bool)
+    bparts = np.setdiff1d(np.arange(n), structure.plan.interior)
+    is_b[(bparts[:, None] * dim + np.arange(dim)).ravel()] = True
+    I, B = np.flatnonzero(~is_b), np.flatnonzero(is_b)
+    loc = np.empty(n * dim, np.int64)
+    loc[I], loc[B] = np.arange(len(I)), np.arange(len(B))
+    r, c = p.row_ids, p.indices
+    pos, rows, cols = {}, {}, {}
+    for name, rb, cb in (("II", False, False), ("IB", False, True),
+                         ("BI", True, False), ("BB", True, True)):  # fmt: skip
+        sel = np.flatnonzero((is_b[r] == rb) & (is_b[c] == cb))
+        pos[name], rows[name], cols[name] = sel, loc[r[sel]], loc[c[sel]]
+    rb_, cb_ = r[pos["BB"]], c[pos["BB"]]
+    block_local = bool(np.all(rb_ // dim == cb_ // dim))
+    bpart_loc = np.searchsorted(bparts, rb_ // dim)
+    solver = None
+    if not block_local:
+        sub = _sub_pattern(rows["BB"], cols["BB"], len(B), len(B))
+        solver = HostSolver(sub, "direct", dim)
+    n_rows = {"II": len(I), "IB": len(I), "BI": len(B), "BB": len(B)}
+    ell = {k: _ell(rows[k], cols[k], n_rows[k]) for k in ("II", "IB", "BI")}
+    return Blocks(I, B, pos, rows, cols, block_local,
+                  (bpart_loc, rb_ % dim, cb_ % dim), len(bparts), solver, ell)  # fmt: skip
+
+
+def _ell(rows, cols, n_rows):
+    """Padded-row (ELL) layout of a COO block: gathers instead of scatter-adds per step."""
+    counts = np.bincount(rows, minlength=n_rows)
+    width = max(int(counts.max(initial=0)), 1)
+    order = np.argsort(rows, kind="stable")
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.arange(len(rows)) - start[rows[order]]
+    pos = np.full((n_rows, width), len(rows), np.int64)  # sentinel -> an appended zero
+    col = np.zeros((n_rows, width), np.int64)
+    pos[rows[order], slot] = order
+    col[rows[order], slot] = cols[order]
+    return pos, col
+
+
+def _ell_matvec(vals, cols, x):
+    return jnp.sum(vals * x[cols], axis=1)
+
+
+def condensed_operator(structure: Structure, d2, d1, lam, mu):
+    """Closures for the condensed dynamics (JAX, traceable in the material).
+
+    Returns:
+        ``(boundary, accel_I)`` where ``boundary(s_I, g) -> s_B`` solves the boundary rows and
+        ``accel_I(s_I, s_B) -> K_II s_I + K_IB s_B`` is the elastic force on interior dofs.
+    """
+    bl = blocks(structure)
+    data = matrix_values(structure.pattern, structure.plan, d2, d1, lam, mu, structure.dim)
+    nI, nB = len(bl.I), len(bl.B)
+    dII, dIB, dBI, dBB = (data[bl.pos[k]] for k in ("II", "IB", "BI", "BB"))
+    # Equilibrate boundary rows (value rows ~1, traction rows ~E/h): exact, better conditioned.
+    scale = jax.lax.stop_gradient(jax.ops.segment_max(
+        jnp.abs(jnp.concatenate([dBB, dBI])),
+        np.concatenate([bl.rows["BB"], bl.rows["BI"]]), num_segments=nB))  # fmt: skip
+    dBB = dBB / scale[bl.rows["BB"]]
+    dBI = dBI / scale[bl.rows["BI"]]
+    dim = structure.dim
+    if bl.block_local:
+        pb, cc, ee = bl.bb_block
+        blk = jnp.zeros((bl.n_bp, dim, dim), data.dtype).at[pb, cc, ee].add(dBB)
+        inv = jnp.linalg.inv(blk)
+
+        def solve_bb(r):
+            return jnp.einsum("pce,pe->pc", inv, r.reshape(bl.n_bp, dim)).reshape(-1)
+    else:
+        def solve_bb(r):
+            return linear_solve(bl.bb_solver, dBB, r)
+
+    def ell_vals(d, name):
+        pos, col = bl.ell[name]
+        return jnp.concatenate([d, jnp.zeros((1,), d.dtype)])[pos], col
+
+    vII, cII = ell_vals(dII, "II")
+    vIB, cIB = ell_vals(dIB, "IB")
+    vBI, cBI = ell_vals(dBI, "BI")
+
+    def boundary(s_I, g):
+        return solve_bb(g / scale - _ell_matvec(vBI, cBI, s_I))
+
+    def force_I(s_I, s_B):
+        return _ell_matvec(vII, cII, s_I) + _ell_matvec(vIB, cIB, s_B)
+
+    return boundary, force_I

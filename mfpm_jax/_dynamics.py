@@ -1,0 +1,355 @@
+"""Explicit elastodynamics: central differences on the condensed system (paper eqs. 12-17).
+
+    rho (s_I^{n+1} - 2 s_I^n + s_I^{n-1}) / dt^2 = K_II s_I^n + K_IB s_B^n + b_I(t_n),
+    s_B^n = K_BB^{-1} (g(t_n) - K_BI s_I^n)
+
+(leapfrog). The loop runs as ``lax.scan`` over saved frames inside jitted chunks; between chunks
+the host checks for blow-up, so a long run keeps every frame computed before a failure.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse.linalg as spla
+
+from ._checks import is_traced
+from ._condense import blocks, condensed_operator
+from ._discretize import Discretization
+from ._problem import evaluate
+from ._solve import as_discretization, body_force_at, boundary_rhs, resolve, stress
+
+__all__ = ["Trajectory", "simulate", "critical_dt", "SAFETY", "GROWTH_BOUND"]
+
+SAFETY = 0.9  # dt = SAFETY * critical step when dt is None
+GROWTH_BOUND = 1e6  # a state larger than this times the problem's displacement scale has blown up
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["times", "displacement", "observed", "result", "failed_step"],
+    meta_fields=["disc", "material", "dt", "n_steps"],
+)
+@dataclasses.dataclass(frozen=True)
+class Trajectory:
+    """Result of :func:`simulate`.
+
+    Attributes:
+        times: ``[T]`` saved times (every ``save_every``-th step, the first and the last).
+        displacement: ``[T, N, dim]`` frames, boundary values included (None with ``observe``).
+        observed: what ``observe(t, u)`` returned, stacked over saved times, or None.
+        result: 0 ok, 1 non-finite state, 2 growth past the bound.
+        failed_step: first failing step, -1 if none. Frames after it are NaN.
+        dt: the step used; n_steps: the number of steps.
+    """
+
+    times: jax.Array
+    displacement: jax.Array | None
+    observed: object
+    result: jax.Array
+    failed_step: jax.Array
+    disc: Discretization = None
+    material: object = None
+    dt: float = 0.0
+    n_steps: int = 0
+
+    def stress(self, i: int):
+        """``[N, dim, dim]`` stress at saved frame i."""
+        if self.displacement is None:
+            raise ValueError("Trajectory.stress: frames were not stored (observe= was given).")
+        return stress(self.disc, self.displacement[i], self.material)
+
+
+def _full(disc, bl, s_I, s_B):
+    u = jnp.zeros((disc.n * disc.dim,), s_I.dtype).at[bl.I].set(s_I).at[bl.B].set(s_B)
+    return u.reshape(disc.n, disc.dim)
+
+
+def _g_boundary(disc, bl, bcs, t, loc):
+    gT, gV = boundary_rhs(disc, bcs, t)
+    g = jnp.zeros((len(bl.B),), disc.points.dtype)
+    return g.at[loc["t"]].set(gT).at[loc["v"]].set(gV)
+
+
+def _interior_force(disc, body_force, t):
+    return body_force_at(disc, body_force, t).reshape(-1)
+
+
+def _initial(value, x, dim):
+    if value is None:
+        return jnp.zeros_like(x)
+    if callable(value):
+        return evaluate(lambda y, t: value(y), x, 0.0, dim)
+    v = jnp.asarray(value, x.dtype)
+    if v.shape != x.shape:
+        raise ValueError(f"initial condition has shape {v.shape}; expected {x.shape}.")
+    return v
+
+
+def _displacement_scale(disc, material, bcs, body_force, t_end, u0, v0):
+    """A characteristic displacement, for the growth bound (host; None if traced)."""
+    try:
+        ts = np.linspace(0.0, float(t_end), 33)
+        x = disc.points
+        L = float(np.max(np.ptp(np.asarray(x), axis=0)))
+        E = float(material.E)
+        c = float(material.wave_speed(disc.dim))
+        scale = 0.0
+        for t in ts:
+            gT, gV = boundary_rhs(disc, bcs, float(t))
+            scale = max(scale, float(jnp.max(jnp.abs(gV), initial=0.0)),
+                        float(jnp.max(jnp.abs(gT), initial=0.0)) * L / E)  # fmt: skip
+            if body_force is not None:
+                scale = max(scale, float(jnp.max(jnp.abs(body_force_at(disc, body_force, t))))
+                            * L * L / E)  # fmt: skip
+        scale = max(scale, float(jnp.max(jnp.abs(u0))), float(jnp.max(jnp.abs(v0))) * L / c)
+        return scale if scale > 0 else 1.0
+    except (jax.errors.ConcretizationTypeError, TypeError):
+        return None
+
+
+def critical_dt(problem_or_disc, material=None) -> float:
+    """``2 / omega_max`` of the condensed operator ``K~ / rho`` (ARPACK, host-only).
+
+    ``omega_max^2`` is the largest eigenvalue magnitude of ``K~ / rho``, found by
+    ``scipy.sparse.linalg.eigs`` on a matrix-free operator (no dense eigensolve, no K~).
+    """
+    disc = as_discretization(problem_or_disc)
+    material, _, _ = resolve(disc, material, None, None)
+    if is_traced((material.E, material.nu, material.rho)):
+        raise ValueError("critical_dt is host-only: pass concrete material values.")
+    key = (float(material.E), float(material.nu), float(material.rho), material.plane)
+    cache = disc._cache.setdefault("critical_dt", {})
+    if key not in cache:
+        op = _condensed_matvec(disc, material)
+        nI = len(blocks(disc.structure).I)
+        A = spla.LinearOperator((nI, nI), matvec=lambda v: np.asarray(op(jnp.asarray(v))))
+        v0 = np.random.default_rng(0).standard_normal(nI)
+        lam = spla.eigs(A, k=1, which="LM", v0=v0, tol=1e-6, return_eigenvectors=False,
+                        ncv=min(nI, 40), maxiter=5000)  # fmt: skip
+        cache[key] = 2.0 / math.sqrt(abs(complex(lam[0])))
+    return cache[key]
+
+
+def _condensed_matvec(disc, material):
+    lam, mu = material.lame(disc.dim)
+    boundary, force = condensed_operator(disc.structure, disc.d2, disc.d1, lam, mu)
+    nB = len(blocks(disc.structure).B)
+    rho = jnp.asarray(material.rho)
+
+    @jax.jit
+    def op(s_I):
+        s_B = boundary(s_I, jnp.zeros((nB,), s_I.dtype))
+        return force(s_I, s_B) / rho
+
+    return op
+
+
+def simulate(
+    problem_or_disc,
+    t_end,
+    dt=None,
+    save_every: int = 1,
+    material=None,
+    bcs=None,
+    body_force=None,
+    u0=None,
+    v0=None,
+    observe=None,
+    throw: bool = True,
+    *,
+    chunk: int | None = None,
+    progress: bool = False,
+    checkpoint: bool = True,
+) -> Trajectory:
+    """Central-difference time stepping of the condensed collocated system.
+
+    Args:
+        problem_or_disc: a problem or discretisation.
+        t_end: end time (static). ``n_steps = ceil(t_end / dt)``; the step used is
+            ``t_end / n_steps``.
+        dt: time step (static); None takes ``SAFETY * critical_dt``. A dt above the critical
+            step raises ``ValueError``.
+        save_every: store every ``save_every``-th step (the first and last always).
+        material, bcs, body_force: per-call replacements (traced values allowed).
+        u0, v0: initial displacement and velocity: ``[N, dim]`` arrays or ``f(x) -> [n, dim]``;
+            interior values are used, boundary values follow from the BCs.
+        observe: optional ``f(t, u) -> pytree`` stored instead of the frames.
+        throw: outside jit, raise ``RuntimeError`` on blow-up (the frames computed so far are
+            attached as ``err.trajectory``).
+        chunk: saved frames per jitted chunk (host checks and progress between chunks).
+        progress: print a progress bar on stderr.
+        checkpoint: ``jax.checkpoint`` each saved group of steps, so reverse-mode memory grows
+            with the number of saved frames, not of steps.
+
+    Returns:
+        :class:`Trajectory`.
+    """
+    disc = as_discretization(problem_or_disc)
+    material, bcs, body_force = resolve(disc, material, bcs, body_force)
+    t_end = float(t_end)
+    if not (t_end > 0 and math.isfinite(t_end)):
+        raise ValueError(f"simulate: `t_end` = {t_end}; use a finite time > 0.")
+    if isinstance(save_every, bool) or int(save_every) != save_every or save_every < 1:
+        raise ValueError(f"simulate: `save_every` = {save_every!r}; use an int >= 1.")
+    save_every = int(save_every)
+    base = disc.problem.material  # the check uses the problem's concrete material (API.md)
+    dt_crit = critical_dt(disc, dataclasses.replace(base, plane=base.plane))
+    if dt is None:
+        dt = SAFETY * dt_crit
+    dt = float(dt)
+    if not dt > 0:
+        raise ValueError(f"simulate: `dt` = {dt}; use dt > 0 or dt=None.")
+    if dt > dt_crit * (1 + 1e-9):
+        raise ValueError(
+            f"simulate: `dt` = {dt:.4g} exceeds the critical step {dt_crit:.4g} of the "
+            f"condensed operator (2/omega_max); use dt <= {dt_crit:.4g} or dt=None."
+        )
+    n_steps = max(1, math.ceil(t_end / dt - 1e-9))
+    dt = t_end / n_steps
+
+    bl = blocks(disc.structure)
+    plan, dim = disc.plan, disc.dim
+    locmap = np.empty(disc.n * dim, np.int64)
+    locmap[bl.B] = np.arange(len(bl.B))
+    loc = {"t": locmap[plan.t_particle * dim + plan.t_slot],
+           "v": locmap[plan.v_particle * dim + plan.v_slot]}  # fmt: skip
+    x = disc.points
+    U0, V0 = _initial(u0, x, dim).reshape(-1)[bl.I], _initial(v0, x, dim).reshape(-1)[bl.I]
+    scale = _displacement_scale(disc, material, bcs, body_force, t_end, U0, V0)
+    bound = jnp.inf if scale is None else GROWTH_BOUND * scale
+    lam, mu = material.lame(dim)
+    rho = jnp.asarray(material.rho)
+    params = (jnp.asarray(lam, x.dtype), jnp.asarray(mu, x.dtype), jnp.asarray(rho, x.dtype),
+              jnp.asarray(bound, x.dtype))  # fmt: skip
+
+    def operator(p):
+        # Matrix values and the K_BB factor/inverse are built once per chunk, outside the
+        # step loop: p = (lam, mu, rho, bound).
+        return condensed_operator(disc.structure, disc.d2, disc.d1, p[0], p[1]), p[2], p[3]
+
+    def accel(op, s_I, t):
+        (boundary, force), rho_, _ = op
+        s_B = boundary(s_I, _g_boundary(disc, bl, bcs, t, loc))
+        return (force(s_I, s_B) + _interior_force(disc, body_force, t)) / rho_, s_B
+
+    def record(t, s_I, s_B):
+        u = _full(disc, bl, s_I, s_B)
+        return observe(t, u) if observe is not None else u
+
+    def one_step(op, carry):
+        # carry: s_prev [nI], s_cur [nI], status [] int32, failed [] int32, step [] int32
+        s_prev, s_cur, status, failed, step = carry
+        a, _ = accel(op, s_cur, step * dt)
+        s_next = 2 * s_cur - s_prev + dt * dt * a
+        finite = jnp.all(jnp.isfinite(s_next))
+        big = jnp.max(jnp.abs(s_next)) > op[2]
+        new = jnp.where(finite, jnp.where(big, 2, 0), 1)
+        fail_now = (status == 0) & (new > 0)
+        status = jnp.where(status == 0, new, status).astype(jnp.int32)
+        failed = jnp.where(fail_now, step + 1, failed).astype(jnp.int32)
+        s_next = jnp.where(status > 0, jnp.nan, s_next)
+        return (s_cur, s_next, status, failed, step + 1)
+
+    def group(op, carry, n):
+        return jax.lax.fori_loop(0, n, lambda _, c: one_step(op, c), carry)
+
+    def chunk_fn(p, carry, m):
+        op = operator(p)
+
+        def saved_group(c, _):
+            g = functools.partial(group, op, n=save_every)
+            c = (jax.checkpoint(g) if checkpoint else g)(c)
+            _, s_B = accel(op, c[1], c[4] * dt)
+            return c, record(c[4] * dt, c[1], s_B)
+
+        return jax.lax.scan(saved_group, carry, None, length=m)
+
+    # start: s^{-1} from a Taylor step so that the scheme is second order with v0
+    op0 = operator(params)
+    a0, sB0 = accel(op0, U0, 0.0)
+    s_prev = U0 - dt * V0 + 0.5 * dt * dt * a0
+    carry = (s_prev, U0, jnp.int32(0), jnp.int32(-1), jnp.int32(0))
+    frames = [jax.tree_util.tree_map(lambda v: v[None], record(jnp.asarray(0.0), U0, sB0))]
+    times = [np.zeros(1)]
+    n_saves, rest = divmod(n_steps, save_every)
+    chunk = chunk or max(1, min(n_saves, 200))
+    traced = is_traced((U0, V0, params, x))
+    if traced:
+        run_chunk = chunk_fn
+    else:
+        # One compiled chunk per (discretisation, loads, observer, dt, save_every): repeated
+        # calls with new material values reuse it.
+        key = ("simulate", id(bcs), id(body_force), id(observe), dt, save_every, checkpoint)
+        run_chunk = disc._cache.get(key)
+        if run_chunk is None:
+            run_chunk = disc._cache[key] = jax.jit(chunk_fn, static_argnums=2)
+
+    done, t0 = 0, time.perf_counter()
+    fail_msg = None
+    while done < n_saves:
+        m = min(chunk, n_saves - done)
+        carry, out = run_chunk(params, carry, m)
+        frames.append(out)
+        times.append((done + 1 + np.arange(m)) * save_every * dt)
+        done += m
+        if progress and not traced:
+            _bar(done / max(n_saves, 1), time.perf_counter() - t0)
+        if not traced and int(carry[2]) != 0:
+            fail_msg = int(carry[2])
+            break
+    if rest and fail_msg is None:
+        carry = group(op0, carry, rest)
+        _, s_B = accel(op0, carry[1], carry[4] * dt)
+        frames.append(jax.tree_util.tree_map(lambda v: v[None], record(n_steps * dt, carry[1],
+                                                                       s_B)))  # fmt: skip
+        times.append(np.array([n_steps * dt]))
+    if progress and not traced:
+        sys.stderr.write("\n")
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *frames)
+    traj = Trajectory(
+        jnp.asarray(np.concatenate(times)), None if observe is not None else stacked,
+        stacked if observe is not None else None, carry[2], carry[3], disc, material, dt, n_steps,
+    )  # fmt: skip
+    if fail_msg is not None and throw:
+        what = "a non-finite state" if fail_msg == 1 else (
+            f"the displacement grew past {GROWTH_BOUND:.0e} x its scale {scale:.3g}")
+        err = RuntimeError(
+            f"simulate: {what} at step {int(carry[3])} (t = {int(carry[3]) * dt:.4g}) with "
+            f"dt = {dt:.4g}; the critical step is {dt_crit:.4g}. The semi-discrete operator "
+            f"may have growing modes (mf.stability.spectrum); frames so far are in "
+            f"err.trajectory."
+        )
+        err.trajectory = traj
+        raise err
+    return traj
+
+
+def _bar(frac, elapsed):
+    w = 30
+    k = int(round(w * frac))
+    eta = elapsed / frac - elapsed if frac > 0 else 0.0
+    sys.stderr.write(f"\r[{'#' * k}{'.' * (w - k)}] {100 * frac:5.1f}%  eta {eta:6.1f} s")
+    sys.stderr.flush()
+
+
+def dense_condensed(problem_or_disc, material=None) -> np.ndarray:
+    """The dense condensed operator ``K~ / rho`` on interior dofs (small problems only).
+
+    Built column by column from the matrix-free operator, for spectra and tests.
+    """
+    disc = as_discretization(problem_or_disc)
+    material, _, _ = resolve(disc, material, None, None)
+    nI = len(blocks(disc.structure).I)
+    if nI > 20000:
+        raise ValueError(f"dense_condensed: {nI} interior dofs is too many for a dense matrix.")
+    op = _condensed_matvec(disc, material)
+    cols = jax.vmap(op, in_axes=1, out_axes=1)(jnp.eye(nI, dtype=disc.points.dtype))
+    return np.asarray(cols)

@@ -1,0 +1,186 @@
+"""Dynamic benchmark scenes: impulse bar (2D, 3D), annulus, and the rod's vibration."""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._discretize import discretize
+from .._dynamics import critical_dt, dense_condensed, simulate
+from .._operators import build_weights
+from .._problem import Displacement, Material, Problem, Symmetry, Traction
+from . import _exact, _layouts
+from ._scene import Scene, _cloud, rel_l2
+
+__all__ = ["impulse_bar", "impulse_bar_3d", "annulus", "rod_frequencies"]
+
+BAR = {"E": 100.0, "rho": 100.0, "nu": 0.0, "sigma0": -100.0, "b": 100.0, "t0": 0.3,
+       "L": 1.0, "H": 0.2}  # fmt: skip
+
+
+def _bar_scene(name, n, layout, jitter, seed, dim):
+    B = BAR
+    p, tags, nrm = _layouts.bar_layout(n, dim, layout, jitter, seed, L=B["L"], H=B["H"])
+    e0 = np.eye(dim)[0]
+
+    def load(x, t):
+        s = _exact.bar_load(t, B["sigma0"], B["b"], B["t0"])
+        return jnp.broadcast_to(s * jnp.asarray(e0, x.dtype), x.shape)
+
+    bcs = {1: Displacement(0.0), 2: Traction(0.0), 3: Traction(load)}
+    mat = Material(E=B["E"], nu=B["nu"], rho=B["rho"], plane="strain")
+    problem = Problem(_cloud(p, tags, nrm), mat, bcs)
+    c = float(np.sqrt(B["E"] / B["rho"]))
+
+    def exact_u(x, t=0.0):
+        x = jnp.asarray(x)
+        ux = _exact.bar_displacement_x(x[:, 0], t, B["E"], B["L"], c, B["sigma0"], B["b"],
+                                       B["t0"], n_terms=8)  # fmt: skip
+        return jnp.zeros_like(x).at[:, 0].set(ux)
+
+    def exact_s(x, t=0.0):
+        x = jnp.asarray(x)
+        sxx = _exact.bar_stress_xx(x[:, 0], t, B["L"], c, B["sigma0"], B["b"], B["t0"],
+                                   n_terms=8)  # fmt: skip
+        return jnp.zeros((len(x), dim, dim), x.dtype).at[:, 0, 0].set(sxx)
+
+    # k: complete symmetric shells of the grid (8 / 18 neighbours). k = 13 on the 2D bar gave
+    # growing modes (growth rate ~3-4 per unit time, against ~0.5 for k = 9; see issue 4 note).
+    k = 9 if dim == 2 else 19
+    return Scene(name, problem, exact_u, exact_s,
+                 {"k": k, "weights": "voronoi", "t_end": 3.0, "dt": None, "save_every": None},
+                 _bar_report, dynamic=True)  # fmt: skip
+
+
+def impulse_bar(n=2000, layout=None, jitter=0.0, seed=0) -> Scene:
+    """2D bar under a quasi-impulsive end load (paper 4.2), plane strain, nu = 0, c = 1.
+
+    Tags: 1 x=0 (clamped), 2 y=0 and y=H (free), 3 x=L (sigma_xx = sigma(t)).
+    """
+    return _bar_scene("impulse_bar", n, layout, jitter, seed, 2)
+
+
+def impulse_bar_3d(n=20000, layout=None, jitter=0.0, seed=0) -> Scene:
+    """The impulse bar in 3D (L x H x H); with nu = 0 the exact solution is the 1D one."""
+    return _bar_scene("impulse_bar_3d", n, layout, jitter, seed, 3)
+
+
+def _axis(disc):
+    """Particles on the row nearest the bar's axis, sorted by x."""
+    x = np.asarray(disc.points)
+    mid = 0.5 * BAR["H"]
+    dist = np.linalg.norm(x[:, 1:] - mid, axis=1)
+    row = np.flatnonzero(dist <= dist.min() + 1e-9)
+    return row[np.argsort(x[row, 0])]
+
+
+def _sigma_xx_observer(disc, material, rows):
+    """``observe(t, u) -> sigma_xx [n_rows]`` using first-derivative weights at ``rows`` only."""
+    s = disc.structure
+    names = ("x", "y", "z")[: disc.dim]
+    x = disc.points
+    w = jnp.asarray(s.proj_weights[rows], x.dtype)
+    D, _, _ = build_weights(x[rows], x[s.neighbours[rows]], w, names=names, variant=s.variant,
+                            kernel=s.weights == "kernel")  # fmt: skip
+    nbr = s.neighbours[rows]
+    lam, mu = material.lame(disc.dim)
+
+    def observe(t, u):
+        g = u[nbr]  # [r, K, dim]
+        div = sum(jnp.sum(D[a] * g[..., i], axis=1) for i, a in enumerate(names))
+        return lam * div + 2 * mu * jnp.sum(D["x"] * g[..., 0], axis=1)
+
+    return observe
+
+
+def _bar_report(scene, disc, opts):
+    rows = _axis(disc)
+    mat = scene.problem.material
+    traj = simulate(disc, opts["t_end"], dt=opts.get("dt"), save_every=opts.get("save_every") or 1,
+                    observe=_sigma_xx_observer(disc, mat, rows), throw=False)  # fmt: skip
+    x = np.asarray(disc.points)[rows, 0]
+    t = np.asarray(traj.times)
+    ex = np.asarray(_exact.bar_stress_xx(x[None, :], t[:, None], BAR["L"], 1.0, BAR["sigma0"],
+                                         BAR["b"], BAR["t0"], n_terms=8))  # fmt: skip
+    num = np.asarray(traj.observed)
+    s0 = abs(BAR["sigma0"])
+    errors = {"stress_l2": float(np.sqrt(np.mean((num - ex) ** 2)) / s0),
+              "stress_max": float(np.max(np.abs(num - ex)) / s0)}  # fmt: skip
+    return traj, errors, {"critical_dt": critical_dt(disc)}, {"x": x, "t": t, "num": num,
+                                                               "exact": ex}  # fmt: skip
+
+
+def annulus(n=4000, layout=None, jitter=0.0, seed=0) -> Scene:
+    """Quarter annulus 1 <= r <= 2 under a sinusoidal body load, plane strain (METHOD.md).
+
+    Tags: 1 r=1 (exact displacement), 2 r=2 (exact traction), 3 x=0 and 4 y=0 (symmetry).
+    Starts from s = 0 with the exact velocity. ``displacement_l2`` is
+    ``||u - u_exact||(t_end) / max_t ||u_exact(t)||`` (the exact field vanishes at t = 1).
+    """
+    E, nu, rho = 1.0, 0.25, 1.0
+    p, tags, nrm = _layouts.annulus_layout(n, layout, jitter, seed)
+    unit = lambda x: x / jnp.linalg.norm(x, axis=1, keepdims=True)
+    trac = lambda x, t: jnp.einsum("nab,nb->na", _exact.annulus_stress(x, t, E, nu, "strain"),
+                                   unit(x))  # fmt: skip
+    bcs = {1: Displacement(lambda x, t: _exact.annulus_displacement(x, t)), 2: Traction(trac),
+           3: Symmetry(), 4: Symmetry()}  # fmt: skip
+    body = lambda x, t: _exact.annulus_body_force(x, t, E, nu, rho, "strain")
+    problem = Problem(_cloud(p, tags, nrm), Material(E=E, nu=nu, rho=rho), bcs, body)
+    return Scene(
+        "annulus", problem,
+        lambda x, t=0.0: _exact.annulus_displacement(jnp.asarray(x), t),
+        lambda x, t=0.0: _exact.annulus_stress(jnp.asarray(x), t, E, nu, "strain"),
+        {"k": 9, "weights": "voronoi", "t_end": 1.0, "dt": None, "save_every": None},
+        _annulus_report, dynamic=True,
+    )  # fmt: skip
+
+
+def _annulus_report(scene, disc, opts):
+    v0 = lambda x: _exact.annulus_velocity(x, 0.0)
+    traj = simulate(disc, opts["t_end"], dt=opts.get("dt"), save_every=opts.get("save_every") or 1,
+                    v0=v0, throw=False)  # fmt: skip
+    x = np.asarray(disc.points)
+    t = np.asarray(traj.times)
+    u = np.asarray(traj.displacement)
+    # The exact field is s(x) sin(2 pi t): it vanishes at t = 0 and t = 1, so errors are
+    # relative to the largest exact norm over the saved times, not to the norm at that time.
+    ex = [np.asarray(scene.exact_displacement(x, t[i])) for i in range(len(t))]
+    ref = max(np.linalg.norm(e) for e in ex)
+    errs = [float(np.linalg.norm(u[i] - ex[i]) / ref) for i in range(1, len(t))]
+    return traj, {"displacement_l2": errs[-1], "displacement_l2_max": max(errs)}, {
+        "critical_dt": critical_dt(disc)}, {"t": t[1:], "err": np.array(errs)}
+
+
+def rod_frequencies(n=200, layout=None, jitter=0.0, seed=0, k=None, n_modes=5):
+    """Angular frequencies of the fixed-free rod (E = rho = 1) from the condensed operator."""
+    p, tags, nrm = _layouts.rod_layout(n, layout, jitter, seed)
+    prob = Problem(_cloud(p, tags, nrm), Material(E=1.0, nu=0.0, rho=1.0),
+                   {1: Displacement(0.0), 2: Traction(0.0)})  # fmt: skip
+    A = dense_condensed(discretize(prob, k=k))
+    lam = np.linalg.eigvals(A)
+    omega = np.sort(np.sqrt(np.abs(lam)))[:n_modes]
+    exact = np.asarray(_exact.rod_frequencies(n_modes))
+    return omega, float(np.max(np.abs(omega - exact) / exact))
+
+
+def run_dynamic_scene(scene: Scene, opts: dict) -> dict:
+    t0 = time.perf_counter()
+    disc = discretize(scene.problem, k=opts.get("k"), weights=opts.get("weights", "voronoi"),
+                      variant=opts.get("variant", "mfpm"))  # fmt: skip
+    t1 = time.perf_counter()
+    traj, errors, quantities, _ = scene.report(scene, disc, opts)
+    jax.block_until_ready(traj.result)
+    t2 = time.perf_counter()
+    tim = dict(disc.timings)
+    tim.update({"solve": t2 - t1, "compile": 0.0, "total": t2 - t0})
+    crit = quantities.get("critical_dt")
+    stable = int(traj.result) == 0 and (crit is None or traj.dt <= crit * (1 + 1e-9))
+    return {
+        "scene": scene.name, "dim": disc.dim, "n_particles": disc.n, "k": disc.k,
+        "weights": opts.get("weights", "voronoi"), "errors": errors, "quantities": quantities,
+        "timings": tim, "dt": traj.dt, "n_steps": traj.n_steps, "stable": bool(stable),
+        "growth_rate": None, "stencils": disc.stencil_quality(), "_disc": disc, "_solution": traj,
+    }  # fmt: skip
