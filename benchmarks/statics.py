@@ -1,0 +1,379 @@
+"""Static work-precision benchmark: MFPM (Kirsch plate, Lame sphere) vs a scikit-fem baseline.
+
+Kirsch plate (2D, plane stress): ``mf.scenes.kirsch(n=N).run()`` with the scene defaults (radially
+refined O-grid, k = 21, kernel weights), swept over N, against ``benchmarks/fem_kirsch.py``
+(P2 graded, P2 uniform, P1 graded) over a matching range of unknowns.
+Lame sphere (3D): ``mf.scenes.lame_sphere(n=N, layout="graded").run()``.
+
+Every MFPM size is run twice on the same scene object in the same process:
+* cold  = the first run's ``total`` (discretize incl. JIT compile of the weight kernel + first
+  solve incl. its compile);
+* warm  = neighbours + volumes + assemble + operators + solve of the *second* run (the kernels
+  are cached for that shape, so ``operators`` excludes compile; ``solve`` is the warm re-solve:
+  assembly values + LU factorisation + solve).
+
+Outputs (``benchmarks/results/``): ``statics.csv`` (all rows), ``kirsch_work_precision.png``,
+``lame_work_precision.png``; fitted convergence orders and time-to-accuracy ratios on stdout.
+
+    python benchmarks/statics.py            # full sweep
+    python benchmarks/statics.py --quick    # < 1 min smoke run
+    python benchmarks/statics.py --plot-only  # re-plot / re-analyse statics.csv
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+RESULTS = os.path.join(HERE, "results")
+CSV_PATH = os.path.join(RESULTS, "statics.csv")
+
+FIELDS = ["method", "scene", "n", "n_dofs", "sif_error", "displacement_l2", "stress_l2",
+          "t_cold", "t_warm", "t_neighbours", "t_volumes", "t_assemble", "t_operators_cold",
+          "t_operators_warm", "t_solve", "t_compile", "t_fem_assemble", "t_fem_solve"]  # fmt: skip
+
+KIRSCH_N = [1000, 2000, 4000, 8000, 16000, 32000, 64000, 128000, 200000]
+KIRSCH_N_QUICK = [1000, 2000]
+LAME_N = [1000, 3000, 10000, 30000]
+LAME_N_QUICK = [1000]
+FEM_DOFS = [1000, 3000, 10000, 30000, 60000, 100000, 200000]
+FEM_DOFS_QUICK = [1000, 3000]
+FEM_METHODS = [("fem_p2_graded", 2, True), ("fem_p2_uniform", 2, False), ("fem_p1_graded", 1, True)]
+SIZE_CAP_S = 240.0  # stop a sweep once one size takes longer than this
+
+
+# -- csv -----------------------------------------------------------------------------------------
+
+
+def load_rows():
+    if not os.path.exists(CSV_PATH):
+        return []
+    with open(CSV_PATH, newline="") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        for k in FIELDS[2:]:
+            r[k] = float(r[k]) if r.get(k) not in (None, "") else float("nan")
+    return rows
+
+
+def save_rows(rows):
+    os.makedirs(RESULTS, exist_ok=True)
+    with open(CSV_PATH, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=FIELDS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{r[k]:.6g}" if isinstance(r.get(k), float) else r.get(k, ""))
+                        for k in FIELDS})  # fmt: skip
+
+
+def upsert(rows, row):
+    rows[:] = [r for r in rows if not (r["method"] == row["method"] and r["scene"] == row["scene"]
+                                       and int(r["n"]) == int(row["n"]))]  # fmt: skip
+    rows.append(row)
+    save_rows(rows)
+
+
+# -- runs ----------------------------------------------------------------------------------------
+
+
+def _mfpm_row(scene_name, scene, dim):
+    t0 = time.perf_counter()
+    rep = scene.run()
+    rep2 = scene.run()
+    t1, t2 = rep["timings"], rep2["timings"]
+    warm = t2["neighbours"] + t2["volumes"] + t2["assemble"] + t2["operators"] + t2["solve"]
+    e = rep["errors"]
+    n = int(rep["n_particles"])
+    nan = float("nan")
+    row = {
+        "method": "mfpm", "scene": scene_name, "n": float(n), "n_dofs": float(dim * n),
+        "sif_error": float(e.get("sif_error", nan)), "displacement_l2": float(e["displacement_l2"]),
+        "stress_l2": float(e["stress_l2"]), "t_cold": float(t1["total"]), "t_warm": float(warm),
+        "t_neighbours": float(t2["neighbours"]), "t_volumes": float(t2["volumes"]),
+        "t_assemble": float(t2["assemble"]), "t_operators_cold": float(t1["operators"]),
+        "t_operators_warm": float(t2["operators"]), "t_solve": float(t2["solve"]),
+        "t_compile": float(t1["compile"]), "t_fem_assemble": nan, "t_fem_solve": nan,
+    }  # fmt: skip
+    return row, time.perf_counter() - t0  # wall of both runs
+
+
+def _fmt_row(r):
+    return (f"  {r['method']:15s} n={int(r['n']):7d} dofs={int(r['n_dofs']):7d} "
+            f"sif={r['sif_error']:.3e} u_l2={r['displacement_l2']:.3e} "
+            f"s_l2={r['stress_l2']:.3e} cold={r['t_cold']:.2f}s warm={r['t_warm']:.2f}s")  # fmt: skip
+
+
+def sweep_kirsch(rows, sizes, deadline):
+    import mfpm_jax as mf
+
+    print("== Kirsch MFPM (k=21, kernel weights, O-grid)", flush=True)
+    for n in sizes:
+        if time.time() > deadline:
+            print(f"  deadline reached, skipping N >= {n}", flush=True)
+            break
+        row, wall = _mfpm_row("kirsch", mf.scenes.kirsch(n=n), 2)
+        upsert(rows, row)
+        print(_fmt_row(row) + f"  (size wall {wall:.1f}s)", flush=True)
+        if wall > SIZE_CAP_S:
+            print(f"  size took {wall:.0f}s > {SIZE_CAP_S:.0f}s: stopping the sweep", flush=True)
+            break
+
+
+def sweep_fem(rows, dofs, deadline):
+    from fem_kirsch import solve_kirsch_fem
+
+    print("== Kirsch FEM (scikit-fem, spsolve)", flush=True)
+    for name, order, graded in FEM_METHODS:
+        for nd in dofs:
+            if time.time() > deadline:
+                print("  deadline reached", flush=True)
+                return
+            r = solve_kirsch_fem(nd, order=order, graded=graded)
+            tm = r["timings"]
+            nan = float("nan")
+            row = {
+                "method": name, "scene": "kirsch", "n": float(r["n_dofs"]) / 2,
+                "n_dofs": float(r["n_dofs"]), "sif_error": float(r["sif_error"]),
+                "displacement_l2": float(r["displacement_l2"]), "stress_l2": nan,
+                "t_cold": float(tm["total"]), "t_warm": float(tm["total"]),
+                "t_neighbours": nan, "t_volumes": nan, "t_assemble": nan,
+                "t_operators_cold": nan, "t_operators_warm": nan, "t_solve": nan,
+                "t_compile": nan, "t_fem_assemble": float(tm.get("assemble", nan)),
+                "t_fem_solve": float(tm.get("solve", nan)),
+            }  # fmt: skip
+            upsert(rows, row)
+            print(_fmt_row(row), flush=True)
+
+
+def sweep_lame(rows, sizes, deadline):
+    import mfpm_jax as mf
+
+    print("== Lame sphere MFPM (graded layout, scene defaults)", flush=True)
+    for n in sizes:
+        if time.time() > deadline:
+            print(f"  deadline reached, skipping N >= {n}", flush=True)
+            break
+        row, wall = _mfpm_row("lame_sphere", mf.scenes.lame_sphere(n=n, layout="graded"), 3)
+        upsert(rows, row)
+        print(_fmt_row(row) + f"  (size wall {wall:.1f}s)", flush=True)
+        if wall > SIZE_CAP_S:
+            print(f"  size took {wall:.0f}s > {SIZE_CAP_S:.0f}s: stopping the sweep", flush=True)
+            break
+
+
+# -- analysis ------------------------------------------------------------------------------------
+
+
+def curve(rows, method, scene):
+    rs = sorted([r for r in rows if r["method"] == method and r["scene"] == scene],
+                key=lambda r: r["n"])  # fmt: skip
+    return rs
+
+
+def fit_order(n, err, dim):
+    """Slope of log(err) vs log(h), h ~ N^(-1/dim)."""
+    n, err = np.asarray(n, float), np.asarray(err, float)
+    ok = np.isfinite(err) & (err > 0)
+    if ok.sum() < 2:
+        return float("nan")
+    h = n[ok] ** (-1.0 / dim)
+    return float(np.polyfit(np.log(h), np.log(err[ok]), 1)[0])
+
+
+def time_to_error(times, errs, target):
+    """First crossing of ``target`` along the curve (sorted by size), log-log interpolation."""
+    t, e = np.asarray(times, float), np.asarray(errs, float)
+    for i in range(len(e)):
+        if e[i] <= target:
+            if i == 0:
+                return float(t[0]) if e[0] == target else float("nan")  # below at the first point
+            le0, le1 = math.log(e[i - 1]), math.log(e[i])
+            lt0, lt1 = math.log(t[i - 1]), math.log(t[i])
+            s = (math.log(target) - le0) / (le1 - le0)
+            return math.exp(lt0 + s * (lt1 - lt0))
+    return float("nan")  # never reached
+
+
+def analyse(rows):
+    print("\n== Convergence orders (slope of log error vs log h; h ~ N^(-1/2) 2D, N^(-1/3) 3D)")
+    orders = {}
+    for method in ["mfpm"] + [m for m, _, _ in FEM_METHODS]:
+        c = curve(rows, method, "kirsch")
+        if len(c) < 2:
+            continue
+        nn = [r["n_dofs"] / 2 for r in c]  # particles / nodes
+        o = {q: fit_order(nn, [r[q] for r in c], 2) for q in ("sif_error", "displacement_l2")}
+        o_tail = {q: fit_order(nn[-4:], [r[q] for r in c[-4:]], 2)
+                  for q in ("sif_error", "displacement_l2")}  # fmt: skip
+        orders[("kirsch", method)] = (o, o_tail)
+        print(f"  kirsch {method:15s} sif {o['sif_error']:5.2f} (last 4: {o_tail['sif_error']:5.2f})"
+              f"  u_l2 {o['displacement_l2']:5.2f} (last 4: {o_tail['displacement_l2']:5.2f})")
+    c = curve(rows, "mfpm", "lame_sphere")
+    if len(c) >= 2:
+        nn = [r["n"] for r in c]
+        o = {q: fit_order(nn, [r[q] for r in c], 3) for q in ("displacement_l2", "stress_l2")}
+        # points with error > 1 are diverged solutions, not the asymptotic regime
+        cc = [r for r in c if r["displacement_l2"] < 1.0]
+        o_t = {q: fit_order([r["n"] for r in cc], [r[q] for r in cc], 3)
+               for q in ("displacement_l2", "stress_l2")}  # fmt: skip
+        orders[("lame_sphere", "mfpm")] = (o, o_t)
+        print(f"  lame   mfpm            u_l2 {o['displacement_l2']:5.2f} (error<1 only: "
+              f"{o_t['displacement_l2']:5.2f})  stress_l2 {o['stress_l2']:5.2f} (error<1 only: "
+              f"{o_t['stress_l2']:5.2f})")
+
+    print("\n== Time to reach a SIF error (log-log interpolation along each curve)")
+    mf_c = curve(rows, "mfpm", "kirsch")
+    p2g = curve(rows, "fem_p2_graded", "kirsch")
+    ratios = {}
+    for target in (1e-3, 1e-4):
+        tw = time_to_error([r["t_warm"] for r in mf_c], [r["sif_error"] for r in mf_c], target)
+        tc = time_to_error([r["t_cold"] for r in mf_c], [r["sif_error"] for r in mf_c], target)
+        tf = time_to_error([r["t_cold"] for r in p2g], [r["sif_error"] for r in p2g], target)
+        d_m = time_to_error([r["n_dofs"] for r in mf_c], [r["sif_error"] for r in mf_c], target)
+        d_f = time_to_error([r["n_dofs"] for r in p2g], [r["sif_error"] for r in p2g], target)
+        if not math.isfinite(tf) and p2g and p2g[0]["sif_error"] < target:
+            tf_note = f"< {p2g[0]['t_cold']:.3g} (already at the smallest mesh)"
+        else:
+            tf_note = f"{tf:.3g}"
+        ratios[target] = (tw, tc, tf, d_m, d_f, tf_note)
+        print(f"  SIF {target:.0e}: MFPM warm {tw:.3g}s, cold {tc:.3g}s, dofs {d_m:.3g} | "
+              f"FEM P2 graded {tf_note}s, dofs {d_f:.3g} | warm/P2 = {tw / tf:.3g}, "
+              f"cold/P2 = {tc / tf:.3g}")
+
+    if mf_c:
+        r = mf_c[-1]
+        print(f"\n== MFPM stage breakdown at the largest Kirsch N = {int(r['n'])} (warm run)")
+        for k in ("t_neighbours", "t_volumes", "t_assemble", "t_operators_warm", "t_solve"):
+            print(f"  {k[2:]:15s} {r[k]:8.3f}s  ({100 * r[k] / r['t_warm']:5.1f}%)")
+        print(f"  warm total      {r['t_warm']:8.3f}s;  cold total {r['t_cold']:.3f}s "
+              f"(operators cold {r['t_operators_cold']:.3f}s, compile {r['t_compile']:.3f}s)")
+    return orders, ratios
+
+
+# -- plots ---------------------------------------------------------------------------------------
+
+
+def plot_kirsch(rows, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(2, 2, figsize=(11, 9))
+    styles = {"fem_p2_graded": ("C0", "s", "FEM P2 graded"),
+              "fem_p2_uniform": ("C1", "^", "FEM P2 uniform"),
+              "fem_p1_graded": ("C2", "v", "FEM P1 graded")}  # fmt: skip
+    mf_c = curve(rows, "mfpm", "kirsch")
+    for row_i, q in enumerate(("sif_error", "displacement_l2")):
+        a0, a1 = ax[row_i]
+        if mf_c:
+            d = [r["n_dofs"] for r in mf_c]
+            e = [r[q] for r in mf_c]
+            a0.loglog(d, e, "k-o", label="MFPM (k=21, kernel)")
+            a1.loglog([r["t_warm"] for r in mf_c], e, "k-o", label="MFPM warm")
+            a1.loglog([r["t_cold"] for r in mf_c], e, "k--o", mfc="none", label="MFPM cold")
+        for m, (col, mk, lab) in styles.items():
+            c = curve(rows, m, "kirsch")
+            if not c:
+                continue
+            e = [r[q] for r in c]
+            a0.loglog([r["n_dofs"] for r in c], e, "-", color=col, marker=mk, label=lab)
+            a1.loglog([r["t_cold"] for r in c], e, "-", color=col, marker=mk, label=lab)
+        for a in (a0, a1):
+            a.grid(True, which="both", alpha=0.3)
+            a.set_ylabel(q)
+            if q == "sif_error":
+                for tgt in (1e-3, 1e-4):
+                    a.axhline(tgt, color="grey", lw=0.7, ls=":")
+        a0.set_xlabel("number of unknowns (MFPM: 2N)")
+        a1.set_xlabel("wall time [s] (2 shared cores, float64)")
+        a0.legend(fontsize=8)
+        a1.legend(fontsize=8)
+    ax[0][0].set_title("Kirsch plate: SIF error vs unknowns")
+    ax[0][1].set_title("Kirsch plate: SIF error vs wall time")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_lame(rows, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    c = curve(rows, "mfpm", "lame_sphere")
+    if not c:
+        return
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4.5))
+    n = [r["n"] for r in c]
+    for q, mk in (("displacement_l2", "o"), ("stress_l2", "s")):
+        e = [r[q] for r in c]
+        ax[0].loglog(n, e, "-", marker=mk, label=q)
+        ax[1].loglog([r["t_warm"] for r in c], e, "-", marker=mk, label=f"{q} (warm)")
+        ax[1].loglog([r["t_cold"] for r in c], e, "--", marker=mk, mfc="none",
+                     label=f"{q} (cold)")  # fmt: skip
+    ax[0].set_xlabel("N particles")
+    ax[1].set_xlabel("wall time [s] (2 shared cores, float64)")
+    for a in ax:
+        a.set_ylabel("relative L2 error")
+        a.grid(True, which="both", alpha=0.3)
+        a.legend(fontsize=8)
+    ax[0].set_title("Lame sphere (graded layout): error vs N")
+    ax[1].set_title("Lame sphere: error vs wall time")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="smoke run (< 1 min), no csv overwrite")
+    ap.add_argument("--plot-only", action="store_true", help="re-plot/analyse statics.csv")
+    ap.add_argument("--parts", default="kirsch,fem,lame", help="comma list of kirsch,fem,lame")
+    ap.add_argument("--budget-s", type=float, default=1e9,
+                    help="wall budget for the whole sweep (sizes not started after it are skipped)")
+    ap.add_argument("--kirsch-n", default=None, help="comma list overriding the Kirsch MFPM sizes")
+    ap.add_argument("--lame-n", default=None, help="comma list overriding the Lame sizes")
+    args = ap.parse_args(argv)
+    global KIRSCH_N, LAME_N
+    if args.kirsch_n:
+        KIRSCH_N = [int(float(v)) for v in args.kirsch_n.split(",")]
+    if args.lame_n:
+        LAME_N = [int(float(v)) for v in args.lame_n.split(",")]
+    global CSV_PATH
+    deadline = time.time() + args.budget_s
+    rows = [] if args.quick else load_rows()
+    if args.quick:
+        import tempfile
+
+        CSV_PATH = os.path.join(tempfile.gettempdir(), "statics_quick.csv")
+    if not args.plot_only:
+        parts = args.parts.split(",")
+        if "fem" in parts:
+            sweep_fem(rows, FEM_DOFS_QUICK if args.quick else FEM_DOFS, deadline)
+        if "kirsch" in parts:
+            sweep_kirsch(rows, KIRSCH_N_QUICK if args.quick else KIRSCH_N, deadline)
+        if "lame" in parts:
+            sweep_lame(rows, LAME_N_QUICK if args.quick else LAME_N, deadline)
+    analyse(rows)
+    if not args.quick:
+        plot_kirsch(rows, os.path.join(RESULTS, "kirsch_work_precision.png"))
+        plot_lame(rows, os.path.join(RESULTS, "lame_work_precision.png"))
+        print(f"\nwrote {CSV_PATH} and the two plots in {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()
