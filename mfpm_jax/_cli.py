@@ -67,16 +67,19 @@ def main(argv=None) -> int:
         scene = make(**kw)
         opts = {"k": args.k, "weights": args.weights}
         if args.scene in DYNAMIC_SCENES:
-            opts.update(t_end=args.t_end, dt=args.dt)
+            opts.update(t_end=args.t_end, dt=args.dt, progress=not args.json)
         rep = scene.run(**opts)
     except ValueError as err:
         print(f"mfpm-jax: {err}", file=sys.stderr)
         return 2
-    disc, sol = rep.pop("_disc"), rep.pop("_solution")
-    if args.plot and args.scene not in DYNAMIC_SCENES:
-        from .plot import plot_scene
+    disc, sol, series = rep.pop("_disc"), rep.pop("_solution"), rep.pop("_series", None)
+    if args.plot:
+        from .plot import plot_dynamic, plot_scene
 
-        plot_scene(scene, disc, sol, args.plot)
+        if args.scene in DYNAMIC_SCENES:
+            plot_dynamic(scene, series, args.plot)
+        else:
+            plot_scene(scene, disc, sol, args.plot)
     if args.vtk:
         from .io import write_vtu
 

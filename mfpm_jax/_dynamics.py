@@ -14,6 +14,7 @@ import functools
 import math
 import sys
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -30,6 +31,7 @@ __all__ = ["Trajectory", "simulate", "critical_dt", "SAFETY", "GROWTH_BOUND"]
 
 SAFETY = 0.9  # dt = SAFETY * critical step when dt is None
 GROWTH_BOUND = 1e6  # a state larger than this times the problem's displacement scale has blown up
+GROWTH_WARN = 10.0  # warn when a known spectrum predicts more than e^10 amplification
 
 
 @functools.partial(
@@ -214,6 +216,16 @@ def simulate(
         )
     n_steps = max(1, math.ceil(t_end / dt - 1e-9))
     dt = t_end / n_steps
+    key = (float(base.E), float(base.nu), float(base.rho), base.plane)
+    spec = disc._cache.get("spectrum", {}).get(key)
+    if spec is not None and spec.growth_rate * t_end > GROWTH_WARN:
+        warnings.warn(
+            f"simulate: the condensed operator has a mode growing at {spec.growth_rate:.3g} per "
+            f"unit time, so a run to t_end = {t_end:g} amplifies it by about "
+            f"e^{spec.growth_rate * t_end:.1f}; expect blow-up. Use symmetric stencils (complete "
+            f"neighbour shells) or kernel weights, or shorten the run.", RuntimeWarning,
+            stacklevel=2,
+        )
 
     bl = blocks(disc.structure)
     plan, dim = disc.plan, disc.dim

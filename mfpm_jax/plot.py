@@ -56,3 +56,34 @@ def plot_scene(scene, disc, sol, path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plot_dynamic(scene, series: dict, path) -> None:
+    """Bar: sigma_xx(t) at x = L/2 and sigma_xx(x) at chosen times vs exact; annulus: error(t)."""
+    plt = _plt()
+    if scene.name.startswith("impulse_bar"):
+        x, t, num, ex = (np.asarray(series[k]) for k in ("x", "t", "num", "exact"))
+        fig, (a0, a1) = plt.subplots(1, 2, figsize=(12, 4.5))
+        j = int(np.argmin(np.abs(x - 0.5)))
+        a0.plot(t, ex[:, j], "k-", label="exact series")
+        a0.plot(t, num[:, j], "o", ms=2.5, label="MFPM")
+        a0.set_xlabel("t")
+        a0.set_ylabel(f"sigma_xx at x = {x[j]:.3f}")
+        a0.legend()
+        for tc in (0.8, 1.3, 1.8, 2.8):
+            if tc <= t[-1]:
+                i = int(np.argmin(np.abs(t - tc)))
+                (line,) = a1.plot(x, ex[i], "-", label=f"exact t = {t[i]:.2f}")
+                a1.plot(x, num[i], "o", ms=2, color=line.get_color())
+        a1.set_xlabel("x")
+        a1.set_ylabel("sigma_xx along the axis")
+        a1.legend(fontsize=8)
+    else:
+        fig, a0 = plt.subplots(figsize=(6, 4.5))
+        a0.semilogy(series["t"], series["err"], "-o", ms=2)
+        a0.set_xlabel("t")
+        a0.set_ylabel("||u - u_exact|| / max_t ||u_exact||")
+        a0.set_title(f"{scene.name}: displacement error")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

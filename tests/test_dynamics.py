@@ -170,3 +170,40 @@ def test_cli_runs_a_dynamic_scene(capsys):
     rep = json.loads(capsys.readouterr().out)
     assert rep["n_steps"] > 0 and rep["dt"] > 0 and rep["stable"] is True
     assert "critical_dt" in rep["quantities"]
+
+
+def test_bar_3d_agrees_with_2d_at_matching_resolution():
+    # h = 1/30 in both: 31 x 7 x 7 and 31 x 7 particles. With nu = 0 the two bars solve the same
+    # 1D wave; they must agree with each other more closely than either agrees with the exact
+    # series (their error is the shared axial discretisation error).
+    r3 = mf.scenes.impulse_bar_3d(n=1500).run(t_end=1.5)
+    r2 = mf.scenes.impulse_bar(n=217).run(t_end=1.5)
+    s3, s2 = r3["_series"], r2["_series"]
+    np.testing.assert_allclose(s3["x"], s2["x"], atol=1e-12)
+    np.testing.assert_allclose(s3["t"], s2["t"], atol=1e-12)
+    diff = np.max(np.abs(s3["num"] - s2["num"])) / 100.0
+    assert r3["stable"] and r2["stable"]
+    assert diff < min(r3["errors"]["stress_max"], r2["errors"]["stress_max"]), (diff, r3["errors"])
+
+
+def test_spectrum_matches_dense_eigvals_and_arpack_extremes():
+    disc = mf.discretize(mf.scenes.impulse_bar(n=150).problem, k=9)
+    from mfpm_jax._dynamics import dense_condensed
+
+    lam = np.linalg.eigvals(dense_condensed(disc))
+    spec = mf.stability.spectrum(disc)
+    assert spec.dense and len(spec.eigenvalues) == len(lam)
+    np.testing.assert_allclose(np.sort(np.abs(spec.eigenvalues)), np.sort(np.abs(lam)), rtol=1e-8)
+    np.testing.assert_allclose(spec.critical_dt, mf.critical_dt(disc), rtol=1e-6)
+    sparse = mf.stability.spectrum(disc, dense_max=10)
+    assert not sparse.dense
+    np.testing.assert_allclose(sparse.omega_max, spec.omega_max, rtol=1e-6)
+    np.testing.assert_allclose(sparse.growth_rate, spec.growth_rate, rtol=1e-3)
+
+
+def test_simulate_warns_when_the_spectrum_predicts_growth():
+    disc = mf.discretize(mf.scenes.impulse_bar(n=150).problem, k=13)
+    spec = mf.stability.spectrum(disc)
+    assert spec.growth_rate > 1.0  # one-sided ties on the bar: growing modes
+    with pytest.warns(RuntimeWarning, match="growing"):
+        mf.simulate(disc, 12.0 / spec.growth_rate, throw=False, save_every=50)

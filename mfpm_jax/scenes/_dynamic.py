@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._condense import blocks
 from .._discretize import discretize
 from .._dynamics import critical_dt, dense_condensed, simulate
 from .._operators import build_weights
@@ -100,7 +101,8 @@ def _bar_report(scene, disc, opts):
     rows = _axis(disc)
     mat = scene.problem.material
     traj = simulate(disc, opts["t_end"], dt=opts.get("dt"), save_every=opts.get("save_every") or 1,
-                    observe=_sigma_xx_observer(disc, mat, rows), throw=False)  # fmt: skip
+                    observe=_sigma_xx_observer(disc, mat, rows), throw=False,
+                    progress=opts.get("progress", False))  # fmt: skip
     x = np.asarray(disc.points)[rows, 0]
     t = np.asarray(traj.times)
     ex = np.asarray(_exact.bar_stress_xx(x[None, :], t[:, None], BAR["L"], 1.0, BAR["sigma0"],
@@ -141,7 +143,7 @@ def annulus(n=4000, layout=None, jitter=0.0, seed=0) -> Scene:
 def _annulus_report(scene, disc, opts):
     v0 = lambda x: _exact.annulus_velocity(x, 0.0)
     traj = simulate(disc, opts["t_end"], dt=opts.get("dt"), save_every=opts.get("save_every") or 1,
-                    v0=v0, throw=False)  # fmt: skip
+                    v0=v0, throw=False, progress=opts.get("progress", False))  # fmt: skip
     x = np.asarray(disc.points)
     t = np.asarray(traj.times)
     u = np.asarray(traj.displacement)
@@ -171,16 +173,22 @@ def run_dynamic_scene(scene: Scene, opts: dict) -> dict:
     disc = discretize(scene.problem, k=opts.get("k"), weights=opts.get("weights", "voronoi"),
                       variant=opts.get("variant", "mfpm"))  # fmt: skip
     t1 = time.perf_counter()
-    traj, errors, quantities, _ = scene.report(scene, disc, opts)
+    traj, errors, quantities, series = scene.report(scene, disc, opts)
     jax.block_until_ready(traj.result)
     t2 = time.perf_counter()
     tim = dict(disc.timings)
     tim.update({"solve": t2 - t1, "compile": 0.0, "total": t2 - t0})
+    growth = None
+    if len(blocks(disc.structure).I) <= opts.get("spectrum_max", 1200):  # cheap: dense eigvals
+        from ..stability import spectrum
+
+        growth = spectrum(disc).growth_rate
     crit = quantities.get("critical_dt")
     stable = int(traj.result) == 0 and (crit is None or traj.dt <= crit * (1 + 1e-9))
     return {
         "scene": scene.name, "dim": disc.dim, "n_particles": disc.n, "k": disc.k,
         "weights": opts.get("weights", "voronoi"), "errors": errors, "quantities": quantities,
         "timings": tim, "dt": traj.dt, "n_steps": traj.n_steps, "stable": bool(stable),
-        "growth_rate": None, "stencils": disc.stencil_quality(), "_disc": disc, "_solution": traj,
+        "growth_rate": growth, "stencils": disc.stencil_quality(), "_disc": disc, "_solution": traj,
+        "_series": series,
     }  # fmt: skip

@@ -1,0 +1,96 @@
+"""Spectrum of the condensed operator K~/rho: explicit-step limit and growing modes.
+
+The semi-discrete system is ``s'' = A s`` with ``A = K~ / rho``. An eigenvalue lambda gives
+modes ``exp(+-sqrt(lambda) t)``: the physical ones have lambda on the negative real axis
+(``sqrt(lambda) = i omega``). MFPM collocation makes A non-symmetric, so eigenvalues can leave
+that axis, and a mode grows at the rate ``|Re sqrt(lambda)|`` whatever dt is. The
+central-difference scheme needs ``dt <= 2 / omega_max`` with ``omega_max^2 = max |lambda|``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse.linalg as spla
+
+from ._condense import blocks
+from ._dynamics import _condensed_matvec, dense_condensed
+from ._solve import as_discretization, resolve
+
+__all__ = ["Spectrum", "spectrum"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Spectrum:
+    """Eigen-information of ``K~ / rho``.
+
+    Attributes:
+        eigenvalues: ``[m]`` complex: all (dense) or the extreme ones (ARPACK).
+        omega_max: largest angular frequency ``sqrt(max |lambda|)``.
+        critical_dt: ``2 / omega_max``.
+        growth_rate: ``max |Re sqrt(lambda)|`` in 1/time; 0 means no growing mode.
+        growth_per_transit: ``growth_rate * L / c`` (e-folds per wave transit of the cloud).
+        n_off_axis: eigenvalues off the negative real axis (relative tolerance 1e-8).
+        dense: whether every eigenvalue was computed (otherwise the largest-magnitude ones
+            and the squares of the first-order system's right-most eigenvalues).
+    """
+
+    eigenvalues: np.ndarray
+    omega_max: float
+    critical_dt: float
+    growth_rate: float
+    growth_per_transit: float
+    n_off_axis: int
+    dense: bool
+
+
+def spectrum(problem_or_disc, material=None, *, dense_max: int = 4000, n_extreme: int = 30):
+    """Eigenvalues of the condensed operator (host-only).
+
+    Args:
+        problem_or_disc: a problem or discretisation.
+        material: overrides the problem's material (concrete values).
+        dense_max: up to this many interior dofs, ``numpy.linalg.eigvals`` of the dense
+            condensed matrix; beyond, ARPACK on the matrix-free operator for the
+            ``n_extreme`` eigenvalues of largest magnitude, largest real part and largest
+            imaginary part.
+
+    Returns:
+        :class:`Spectrum`.
+    """
+    disc = as_discretization(problem_or_disc)
+    material, _, _ = resolve(disc, material, None, None)
+    nI = len(blocks(disc.structure).I)
+    if nI <= dense_max:
+        lam = np.linalg.eigvals(dense_condensed(disc, material))
+        dense = True
+    else:
+        op = _condensed_matvec(disc, material)
+        A = spla.LinearOperator((nI, nI), matvec=lambda v: np.asarray(op(jnp.asarray(v))))
+        v0 = np.random.default_rng(0).standard_normal(nI)
+        lam = spla.eigs(A, k=min(n_extreme, nI - 2), which="LM", v0=v0, tol=1e-8,
+                        return_eigenvectors=False, maxiter=20000)  # fmt: skip
+        # Growth rates are the real parts of the first-order system's eigenvalues
+        # +-sqrt(lambda): ask ARPACK for the right-most ones of [[0, I], [A, 0]].
+        F = spla.LinearOperator((2 * nI, 2 * nI), matvec=lambda w: np.concatenate(
+            [w[nI:], A.matvec(w[:nI])]))  # fmt: skip
+        mu = spla.eigs(F, k=min(n_extreme, 2 * nI - 2), which="LR", tol=1e-8,
+                       v0=np.concatenate([v0, v0]), return_eigenvectors=False, maxiter=20000)
+        lam = np.concatenate([lam, mu**2])
+        dense = False
+    mag = np.abs(lam)
+    omega_max = float(np.sqrt(mag.max()))
+    root = np.sqrt(lam.astype(complex))
+    growth = float(np.max(np.abs(root.real)))
+    tol = 1e-8 * mag.max()
+    off = int(np.sum((np.abs(lam.imag) > tol) | (lam.real > tol)))
+    x = np.asarray(disc.points)
+    L = float(np.max(np.ptp(x, axis=0)))
+    c = float(material.wave_speed(disc.dim))
+    spec = Spectrum(lam, omega_max, 2.0 / omega_max, growth, growth * L / c, off, dense)
+    # simulate() reads this to warn about runs that the spectrum says will grow
+    key = (float(material.E), float(material.nu), float(material.rho), material.plane)
+    disc._cache.setdefault("spectrum", {})[key] = spec
+    return spec
