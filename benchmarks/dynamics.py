@@ -1,0 +1,327 @@
+"""Dynamics benchmark: per-step cost of ``mf.simulate`` vs a scipy.sparse loop, and work-precision.
+
+1. Per-step time of the condensed leapfrog (``mf.simulate``) on the impulse bar (2D, k = 9; 3D,
+   k = 19) over N, fixed dt = 0.5 * critical_dt (computed once per discretisation; simulate
+   needs it anyway for its stability check), ``save_every = n_steps`` and a scalar observer, so
+   (almost) nothing is stored. Each configuration is called once to compile, then 3 timed warm
+   calls with identical arguments; medians. Two step counts (n1, n2) are run so that the fixed
+   per-call cost (eager operator build, the load's displacement scale, the first accel) cancels:
+   ``marginal = (T(n2) - T(n1)) / (n2 - n1)`` is the reported time/step.
+2. Baseline: the same condensed update as a plain Python loop over scipy CSR blocks K_II, K_IB,
+   K_BI, K_BB (from ``matrix_values`` and ``blocks``), K_BB factored once by ``splu``; the
+   boundary vector g(t) = s(t) g_peak is included (one axpy), as in mfpm.
+3. A "displacement" variant (all bar boundaries ``Displacement(0)``): K_BB is block-local, so no
+   host callback happens; the difference to the traction bar is the callback's share.
+4. Bytes per step (ELL values + indices of K_II, K_IB, K_BI, the gathered vector reads, the state
+   vectors) against the copy bandwidth of a large numpy array measured in the same run.
+5. Work-precision: ``impulse_bar`` (stress_max, stress_l2, t_end = 3) and ``annulus``
+   (displacement_l2, t_end = 1) at n = 500 .. 4000; wall = warm discretize + warm simulate.
+
+    python benchmarks/dynamics.py --skip-wp  # per-step sweep -> results/dynamics.csv
+    python benchmarks/dynamics.py --only-wp  # work-precision -> results/dynamics_wp.csv + png
+    python benchmarks/dynamics.py            # both (-> dynamics.csv)
+    python benchmarks/dynamics.py --quick    # < 1 min smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy.sparse as sp  # noqa: E402
+import scipy.sparse.linalg as spla  # noqa: E402
+
+import mfpm_jax as mf  # noqa: E402
+from mfpm_jax._assembly import matrix_values  # noqa: E402
+from mfpm_jax._condense import blocks  # noqa: E402
+from mfpm_jax._solve import boundary_rhs  # noqa: E402
+from mfpm_jax.scenes import _dynamic as dyn  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+RESULTS = os.path.join(HERE, "results")
+FIELDS = ["kind", "scene", "dim", "bc", "n_req", "n", "nI", "nB", "n_steps", "dt",
+          "t_step_mfpm", "t_step_mfpm_raw", "t_step_scipy", "ratio", "particle_steps_per_s",
+          "bytes_step", "eff_bw", "copy_bw", "t_discretize", "t_critical_dt", "t_compile",
+          "err_stress_max", "err_stress_l2", "err_disp_l2", "wall_warm", "wall_cold"]
+
+
+def med(f, reps=3):
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        f()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def copy_bandwidth():
+    a = np.ones(64 * 2**20 // 8 * 4)  # 256 MiB
+    b = np.empty_like(a)
+    t = med(lambda: np.copyto(b, a), 5)
+    return 2 * a.nbytes / t  # read + write
+
+
+def bar_problem(scene, n, bc):
+    sc = scene(n=n)
+    prob = sc.problem
+    if bc == "displacement":
+        prob = mf.Problem(prob.cloud, prob.material, {t: mf.Displacement(0.0) for t in (1, 2, 3)})
+    return prob
+
+
+def scipy_blocks(disc):
+    mat, dim = disc.problem.material, disc.dim
+    lam, mu = mat.lame(dim)
+    data = np.asarray(matrix_values(disc.structure.pattern, disc.plan, disc.d2, disc.d1,
+                                    lam, mu, dim))  # fmt: skip
+    p = disc.structure.pattern
+    K = sp.csr_matrix((data, p.indices, p.indptr), shape=p.shape)
+    bl = blocks(disc.structure)
+    I, B = bl.I, bl.B
+    KI, KB = K[I], K[B]
+    return (KI[:, I].tocsr(), KI[:, B].tocsr(), KB[:, I].tocsr(), KB[:, B].tocsc(), bl,
+            float(mat.rho))  # fmt: skip
+
+
+def scipy_loop(disc, dt, n_steps):
+    KII, KIB, KBI, KBB, bl, rho = scipy_blocks(disc)
+    lu = spla.splu(KBB, permc_spec="COLAMD")
+    plan, dim = disc.plan, disc.dim
+    locmap = np.empty(disc.n * dim, np.int64)
+    locmap[bl.B] = np.arange(len(bl.B))
+    g_peak = np.zeros(len(bl.B))
+    gT, gV = boundary_rhs(disc, disc.problem.bcs, 0.3)
+    g_peak[locmap[plan.t_particle * dim + plan.t_slot]] = np.asarray(gT)
+    g_peak[locmap[plan.v_particle * dim + plan.v_slot]] = np.asarray(gV)
+    c = dt * dt / rho
+
+    def run():
+        s_prev = np.zeros(len(bl.I))
+        s = np.zeros(len(bl.I))
+        for k in range(n_steps):
+            t = k * dt
+            amp = math.exp(-((t - 0.3) / 0.1) ** 2)  # a cheap scalar load history
+            sB = lu.solve(amp * g_peak - KBI @ s)
+            f = KII @ s + KIB @ sB
+            s_prev, s = s, 2 * s - s_prev + c * f
+        return s
+
+    return run, (KII, KIB, KBI, KBB, lu)
+
+
+def ell_bytes(disc):
+    bl = blocks(disc.structure)
+    tot = 0
+    for k in ("II", "IB", "BI"):
+        pos, col = bl.ell[k]
+        tot += pos.size * (8 + 8 + 8)  # value, column index, gathered x entry
+    nI, nB = len(bl.I), len(bl.B)
+    tot += 8 * (3 * nI + 2 * nB)  # s_prev, s_cur read, s_next written; g, s_B
+    return tot
+
+
+def time_mfpm(disc, dt, n1, n2):
+    """Median warm times of the compiled chunk (the jitted leapfrog loop) for n1 and n2 steps.
+
+    ``simulate`` is called once per step count (compiles and caches the chunk on the
+    discretisation); then the cached chunk is called directly, so the fixed host work of each
+    ``simulate`` call (eager operator build, displacement scale) is excluded; the marginal
+    (T2 - T1) / (n2 - n1) also cancels the chunk's own once-per-call operator build.
+    Also returns the whole warm ``simulate`` call time / n2 ("raw").
+    """
+    obs = lambda t, u: u[0, 0]  # noqa: E731  store (almost) nothing
+    mat = disc.problem.material
+    lam, mu = mat.lame(disc.dim)
+    x = disc.points
+    params = tuple(jnp.asarray(v, x.dtype) for v in (lam, mu, mat.rho, jnp.inf))
+    nI = len(blocks(disc.structure).I)
+    z = jnp.zeros((nI,), x.dtype)
+    carry = (z, z, jnp.int32(0), jnp.int32(-1), jnp.int32(0))
+
+    def chunk_for(n):
+        t0 = time.perf_counter()
+        tr = mf.simulate(disc, n * dt, dt=dt, save_every=n, observe=obs, throw=False)
+        jax.block_until_ready(tr.observed)
+        tc = time.perf_counter() - t0
+        key = [k for k in disc._cache if isinstance(k, tuple) and k[0] == "simulate"
+               and k[5] == n and k[3] == id(obs)]  # fmt: skip
+        f = disc._cache[key[-1]]
+        return (lambda: jax.block_until_ready(f(params, carry, 1))), tc, tr
+
+    f1, c1, _ = chunk_for(n1)
+    f2, c2, _ = chunk_for(n2)
+    f1(), f2()
+    T1, T2 = med(f1), med(f2)
+    raw = med(lambda: jax.block_until_ready(
+        mf.simulate(disc, n2 * dt, dt=dt, save_every=n2, observe=obs, throw=False).observed), 1)
+    return (T2 - T1) / (n2 - n1), raw / n2, c1 + c2
+
+
+def per_step(rows, scene, dim, n, bc, n2, bw, do_scipy=True):
+    n1 = max(1, n2 // 4)
+    t0 = time.perf_counter()
+    prob = bar_problem(scene, n, bc)
+    disc = mf.discretize(prob, k=9 if dim == 2 else 19)
+    t_disc = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    dt = 0.5 * mf.critical_dt(disc)
+    t_crit = time.perf_counter() - t0
+    bl = blocks(disc.structure)
+    step, raw, t_comp = time_mfpm(disc, dt, n1, n2)
+    t_sc = ratio = float("nan")
+    if do_scipy:
+        run, _ = scipy_loop(disc, dt, n2)
+        t_sc = med(run) / n2
+        ratio = t_sc / step
+    nbytes = ell_bytes(disc)
+    r = {"kind": "step", "scene": scene.__name__, "dim": dim, "bc": bc, "n_req": n, "n": disc.n,
+         "nI": len(bl.I), "nB": len(bl.B), "n_steps": n2, "dt": dt, "t_step_mfpm": step,
+         "t_step_mfpm_raw": raw, "t_step_scipy": t_sc, "ratio": ratio,
+         "particle_steps_per_s": disc.n / step, "bytes_step": nbytes, "eff_bw": nbytes / step,
+         "copy_bw": bw, "t_discretize": t_disc, "t_critical_dt": t_crit, "t_compile": t_comp}
+    rows.append(r)
+    print(f"{scene.__name__:15s} {bc:12s} N={disc.n:7d} step mfpm {step * 1e3:8.3f} ms "
+          f"(raw {raw * 1e3:.3f}) scipy {t_sc * 1e3:8.3f} ms ratio {ratio:5.2f} "
+          f"{disc.n / step:.3g} p-steps/s, {nbytes / step / 1e9:.2f} GB/s "
+          f"[disc {t_disc:.1f}s crit {t_crit:.1f}s compile {t_comp:.1f}s]", flush=True)
+    return r
+
+
+_OBS = {}
+
+
+def _memo_observer(disc, material, rows):
+    key = id(disc)
+    if key not in _OBS:
+        _OBS[key] = (disc, _orig_obs(disc, material, rows))
+    return _OBS[key][1]
+
+
+_orig_obs = dyn._sigma_xx_observer
+dyn._sigma_xx_observer = _memo_observer  # same observer object -> the compiled chunk is reused
+
+
+def work_precision(rows, name, n):
+    scene = getattr(mf.scenes, name)(n=n)
+    opts = dict(scene.defaults)
+    t0 = time.perf_counter()
+    mf.discretize(scene.problem, k=opts["k"], weights=opts["weights"])
+    t1 = time.perf_counter()
+    disc = mf.discretize(scene.problem, k=opts["k"], weights=opts["weights"])  # warm kernels
+    t2 = time.perf_counter()
+    traj, errors, _, _ = scene.report(scene, disc, opts)  # cold: ARPACK + compile
+    jax.block_until_ready(traj.result)
+    t3 = time.perf_counter()
+    traj, errors, _, _ = scene.report(scene, disc, opts)  # warm
+    jax.block_until_ready(traj.result)
+    t4 = time.perf_counter()
+    r = {"kind": "wp", "scene": name, "dim": 2, "bc": "scene", "n_req": n, "n": disc.n,
+         "n_steps": traj.n_steps, "dt": traj.dt, "t_discretize": t2 - t1,
+         "err_stress_max": errors.get("stress_max"), "err_stress_l2": errors.get("stress_l2"),
+         "err_disp_l2": errors.get("displacement_l2"), "wall_warm": (t2 - t1) + (t4 - t3),
+         "wall_cold": (t1 - t0) + (t3 - t2)}
+    rows.append(r)
+    print(f"wp {name:12s} N={disc.n:6d} steps={traj.n_steps:5d} {errors} warm {r['wall_warm']:.2f}s"
+          f" cold {r['wall_cold']:.2f}s", flush=True)
+
+
+def fit(x, y):
+    return float(np.polyfit(np.log(x), np.log(y), 1)[0])
+
+
+def plot(rows, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    for name, keys, a in (("impulse_bar", ("err_stress_max", "err_stress_l2"), ax[0]),
+                          ("annulus", ("err_disp_l2",), ax[1])):  # fmt: skip
+        rr = [r for r in rows if r["kind"] == "wp" and r["scene"] == name]
+        for k in keys:
+            a.loglog([r["wall_warm"] for r in rr], [r[k] for r in rr], "o-", label=f"{k} (warm)")
+            a.loglog([r["wall_cold"] for r in rr], [r[k] for r in rr], "x--", alpha=0.5,
+                     label=f"{k} (cold)")  # fmt: skip
+        a.set_xlabel("wall time [s]")
+        a.set_ylabel("relative error")
+        a.set_title(name)
+        a.legend(fontsize=8)
+        a.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--skip-wp", action="store_true")
+    ap.add_argument("--only-wp", action="store_true")
+    ap.add_argument("--wp-bar", type=int, nargs="*", help="bar resolutions (default 500..4000)")
+    ap.add_argument("--wp-annulus", type=int, nargs="*", help="annulus resolutions")
+    args = ap.parse_args()
+    os.makedirs(RESULTS, exist_ok=True)
+    rows = []
+    bw = copy_bandwidth()
+    print(f"copy bandwidth {bw / 1e9:.2f} GB/s (read+write)", flush=True)
+    if args.quick:
+        cfg2, cfg3, wp_bar, wp_ann = [(1000, 400)], [], [500], []
+    else:
+        cfg2, cfg3 = [(1000, 2000), (10000, 600), (100000, 120)], [(1000, 1000), (10000, 200)]
+        wp_bar, wp_ann = [500, 1000, 2000, 4000], [500, 1000, 2000, 4000]
+    if not args.only_wp:
+        for n, ns in cfg2:
+            per_step(rows, mf.scenes.impulse_bar, 2, n, "traction", ns, bw)
+            per_step(rows, mf.scenes.impulse_bar, 2, n, "displacement", ns, bw)
+        for n, ns in cfg3:
+            per_step(rows, mf.scenes.impulse_bar_3d, 3, n, "traction", ns, bw)
+            per_step(rows, mf.scenes.impulse_bar_3d, 3, n, "displacement", ns, bw)
+        for dim in (2, 3):
+            rr = [r for r in rows if r["kind"] == "step" and r["dim"] == dim
+                  and r["bc"] == "traction"]  # fmt: skip
+            if len(rr) > 1 and min(r["t_step_mfpm"] for r in rr) > 0:
+                print(f"{dim}D cost exponent (time/step ~ N^p): mfpm p = "
+                      f"{fit([r['n'] for r in rr], [r['t_step_mfpm'] for r in rr]):.2f}, scipy p = "
+                      f"{fit([r['n'] for r in rr], [r['t_step_scipy'] for r in rr]):.2f}")
+    if args.wp_bar is not None:
+        wp_bar = args.wp_bar
+    if args.wp_annulus is not None:
+        wp_ann = args.wp_annulus
+    if not args.skip_wp:
+        for n in wp_bar:
+            work_precision(rows, "impulse_bar", n)
+            print("ROW", {k: rows[-1].get(k) for k in FIELDS if k in rows[-1]}, flush=True)
+        for n in wp_ann:
+            work_precision(rows, "annulus", n)
+            print("ROW", {k: rows[-1].get(k) for k in FIELDS if k in rows[-1]}, flush=True)
+        for name, keys in (("impulse_bar", ("err_stress_max", "err_stress_l2")),
+                           ("annulus", ("err_disp_l2",))):  # fmt: skip
+            rr = [r for r in rows if r["kind"] == "wp" and r["scene"] == name]
+            h = np.asarray([r["n"] for r in rr], float) ** -0.5
+            for k in keys:
+                if len(rr) < 2:
+                    continue
+                print(f"{name} {k}: order (vs h) {fit(h, [r[k] for r in rr]):.2f}, "
+                      f"error ~ wall^{fit([r['wall_warm'] for r in rr], [r[k] for r in rr]):.2f}")
+        if not args.quick:
+            plot(rows, os.path.join(RESULTS, "dynamics_work_precision.png"))
+    suffix = "_quick" if args.quick else ("_wp" if args.only_wp else "")
+    with open(os.path.join(RESULTS, f"dynamics{suffix}.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, FIELDS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k, "") for k in FIELDS})
+
+
+if __name__ == "__main__":
+    main()
