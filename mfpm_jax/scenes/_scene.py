@@ -133,8 +133,12 @@ def lame_sphere(n=20000, layout=None, jitter=0.0, seed=0) -> Scene:
     """Octant of a thick sphere under internal pressure p = 1 (E = 1, nu = 0.3).
 
     Tags: 1 inner r=1 (pressure), 2 outer r=2 (free), 3/4/5 the planes x/y/z = 0 (symmetry).
+    The default layout is ``"graded"`` (geometric shells, the same cell shape at every radius):
+    ``"shells"`` keeps one angular pattern on uniform radii, so its outer cells are stretched
+    2:1 and their stencils turned singular from about 12k particles.
     """
     E, nu, pr = 1.0, 0.3, 1.0
+    layout = "graded" if layout is None else layout
     p, tags, nrm = _layouts.lame_sphere_layout(n, layout, jitter, seed)
     inner = lambda x, t: pr * x / jnp.linalg.norm(x, axis=1, keepdims=True)  # -p n, n = -x/r
     bcs = {1: Traction(inner), 2: Traction(0.0), 3: Symmetry(), 4: Symmetry(), 5: Symmetry()}
