@@ -67,7 +67,8 @@ def main(argv=None) -> int:
         scene = make(**kw)
         opts = {"k": args.k, "weights": args.weights}
         if args.scene in DYNAMIC_SCENES:
-            opts.update(t_end=args.t_end, dt=args.dt, progress=not args.json)
+            # growth_rate from a dense spectrum when it is cheap (up to 1500 interior dofs)
+            opts.update(t_end=args.t_end, dt=args.dt, progress=not args.json, spectrum_max=1500)
         rep = scene.run(**opts)
     except ValueError as err:
         print(f"mfpm-jax: {err}", file=sys.stderr)

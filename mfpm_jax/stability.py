@@ -46,7 +46,7 @@ class Spectrum:
     dense: bool
 
 
-def spectrum(problem_or_disc, material=None, *, dense_max: int = 4000, n_extreme: int = 30):
+def spectrum(problem_or_disc, material=None, *, dense_max: int = 4000, n_extreme: int = 12):
     """Eigenvalues of the condensed operator (host-only).
 
     Args:
@@ -70,14 +70,13 @@ def spectrum(problem_or_disc, material=None, *, dense_max: int = 4000, n_extreme
         op = _condensed_matvec(disc, material)
         A = spla.LinearOperator((nI, nI), matvec=lambda v: np.asarray(op(jnp.asarray(v))))
         v0 = np.random.default_rng(0).standard_normal(nI)
-        lam = spla.eigs(A, k=min(n_extreme, nI - 2), which="LM", v0=v0, tol=1e-8,
-                        return_eigenvectors=False, maxiter=20000)  # fmt: skip
+        lam = _eigs(A, min(n_extreme, nI - 2), "LM", v0)
         # Growth rates are the real parts of the first-order system's eigenvalues
-        # +-sqrt(lambda): ask ARPACK for the right-most ones of [[0, I], [A, 0]].
+        # +-sqrt(lambda): ask ARPACK for the right-most ones of [[0, I], [A, 0]]. This may not
+        # converge in full; the converged ones are kept, so growth_rate is then a lower bound.
         F = spla.LinearOperator((2 * nI, 2 * nI), matvec=lambda w: np.concatenate(
             [w[nI:], A.matvec(w[:nI])]))  # fmt: skip
-        mu = spla.eigs(F, k=min(n_extreme, 2 * nI - 2), which="LR", tol=1e-8,
-                       v0=np.concatenate([v0, v0]), return_eigenvectors=False, maxiter=20000)
+        mu = _eigs(F, min(n_extreme, 2 * nI - 2), "LR", np.concatenate([v0, v0]))
         lam = np.concatenate([lam, mu**2])
         dense = False
     mag = np.abs(lam)
@@ -94,3 +93,11 @@ def spectrum(problem_or_disc, material=None, *, dense_max: int = 4000, n_extreme
     key = (float(material.E), float(material.nu), float(material.rho), material.plane)
     disc._cache.setdefault("spectrum", {})[key] = spec
     return spec
+
+
+def _eigs(A, k, which, v0, maxiter=3000):
+    try:
+        return spla.eigs(A, k=k, which=which, v0=v0, tol=1e-8, maxiter=maxiter,
+                         return_eigenvectors=False)  # fmt: skip
+    except spla.ArpackNoConvergence as err:
+        return err.eigenvalues

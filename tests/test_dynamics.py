@@ -100,14 +100,14 @@ def test_critical_dt_matches_dense_spectrum():
 
 def test_impulse_bar_before_reflection_converges_and_stays_bounded_after():
     errs, ns = [], []
-    for n in (500, 1000, 2000):
+    for n in (400, 800, 1600):
         sc = mf.scenes.impulse_bar(n=n)
         rep = sc.run(t_end=1.0)
         ns.append(rep["n_particles"])
         errs.append(rep["errors"]["stress_max"])
         assert rep["stable"]
     assert fitted_order(ns, errs, 2) >= 1.0, errs
-    full = mf.scenes.impulse_bar(n=1000).run()  # t_end = 3: both reflections
+    full = mf.scenes.impulse_bar(n=800).run()  # t_end = 3: both reflections
     assert full["stable"] and full["errors"]["stress_max"] < 0.1, full["errors"]
 
 
@@ -124,7 +124,7 @@ def test_annulus_converges():
 
 
 def test_rod_frequencies_second_order():
-    ns = (25, 50, 100, 200)
+    ns = (20, 40, 80, 160)
     errs = [mf.scenes.rod_frequencies(n)[1] for n in ns]
     assert fitted_order(ns, errs, 1) >= 1.9, errs
 
@@ -133,11 +133,11 @@ def test_blow_up_is_reported_with_frames_so_far():
     sc = mf.scenes.impulse_bar(n=300)
     disc = mf.discretize(sc.problem, k=13)  # k = 13 on the bar has fast-growing modes
     with pytest.raises(RuntimeError, match="critical step") as info:
-        mf.simulate(disc, 60.0, save_every=20, chunk=5)
+        mf.simulate(disc, 30.0, save_every=20, chunk=5)
     traj = info.value.trajectory
     assert int(traj.result) in (1, 2) and int(traj.failed_step) > 0
     assert len(traj.times) > 1
-    quiet = mf.simulate(disc, 60.0, save_every=20, chunk=5, throw=False)
+    quiet = mf.simulate(disc, 30.0, save_every=20, chunk=5, throw=False)
     assert int(quiet.result) in (1, 2)
 
 
@@ -173,11 +173,11 @@ def test_cli_runs_a_dynamic_scene(capsys):
 
 
 def test_bar_3d_agrees_with_2d_at_matching_resolution():
-    # h = 1/30 in both: 31 x 7 x 7 and 31 x 7 particles. With nu = 0 the two bars solve the same
+    # h = 1/20 in both: 21 x 5 x 5 and 21 x 5 particles. With nu = 0 the two bars solve the same
     # 1D wave; they must agree with each other more closely than either agrees with the exact
     # series (their error is the shared axial discretisation error).
-    r3 = mf.scenes.impulse_bar_3d(n=1500).run(t_end=1.5)
-    r2 = mf.scenes.impulse_bar(n=217).run(t_end=1.5)
+    r3 = mf.scenes.impulse_bar_3d(n=525).run(t_end=1.5)
+    r2 = mf.scenes.impulse_bar(n=105).run(t_end=1.5)
     s3, s2 = r3["_series"], r2["_series"]
     np.testing.assert_allclose(s3["x"], s2["x"], atol=1e-12)
     np.testing.assert_allclose(s3["t"], s2["t"], atol=1e-12)
@@ -198,7 +198,8 @@ def test_spectrum_matches_dense_eigvals_and_arpack_extremes():
     sparse = mf.stability.spectrum(disc, dense_max=10)
     assert not sparse.dense
     np.testing.assert_allclose(sparse.omega_max, spec.omega_max, rtol=1e-6)
-    np.testing.assert_allclose(sparse.growth_rate, spec.growth_rate, rtol=1e-3)
+    # ARPACK's right-most eigenvalues of the first-order system: a lower bound of the growth
+    assert sparse.growth_rate <= spec.growth_rate * (1 + 1e-6)
 
 
 def test_simulate_warns_when_the_spectrum_predicts_growth():

@@ -179,7 +179,7 @@ def run_dynamic_scene(scene: Scene, opts: dict) -> dict:
     tim = dict(disc.timings)
     tim.update({"solve": t2 - t1, "compile": 0.0, "total": t2 - t0})
     growth = None
-    if len(blocks(disc.structure).I) <= opts.get("spectrum_max", 1200):  # cheap: dense eigvals
+    if len(blocks(disc.structure).I) <= opts.get("spectrum_max", 0):  # opt-in: dense eigvals
         from ..stability import spectrum
 
         growth = spectrum(disc).growth_rate
