@@ -130,6 +130,17 @@ def _monomials(d, alphas):
     return out
 
 
+# Rows per block of the row loop: about 48k neighbour entries, so that a block's [rows, K]
+# temporaries stay in cache (4096 rows at K = 12, 2048 at K = 30). Up to _DIRECT_ENTRIES
+# neighbour entries in all, one block without the loop is faster.
+_BLOCK_ENTRIES = 49152
+_DIRECT_ENTRIES = 1 << 18
+
+
+def _block_rows(k: int) -> int:
+    return 1 << max(8, round(math.log2(_BLOCK_ENTRIES / k)))
+
+
 @functools.partial(jax.jit, static_argnames=("names", "variant", "kernel"))
 def build_weights(centres, nbr_points, w, *, names, variant="mfpm", kernel=False):
     """Operator weights for a batch of particles (the jitted, differentiable kernel).
@@ -146,7 +157,38 @@ def build_weights(centres, nbr_points, w, *, names, variant="mfpm", kernel=False
         ``(weights, h, pivot)``: dict name -> ``[R, K]``, ``[R]`` local lengths and ``[R]``
         smallest pivot ratios.
     """
+    rows, k = centres.shape[0], nbr_points.shape[1]
+    block = functools.partial(_build_block, names=names, variant=variant, kernel=kernel)
+    c = _block_rows(k)
+    if rows <= c or rows * k <= _DIRECT_ENTRIES:
+        return block(centres, nbr_points, w)
+    # Row blocks in a loop, written in place into the outputs: every temporary is [c, K]
+    # and stays in cache, and only the outputs are touched in main memory. The last block
+    # is aligned to the end (rows it shares with the one before are recomputed, identically).
+    leaves, tree = jax.tree.flatten(jax.eval_shape(block, centres[:c], nbr_points[:c], w[:c]))
+    # Distinct fill values: XLA would merge equal ones into one buffer plus copies.
+    init = [jnp.full((rows,) + x.shape[1:], float(i), x.dtype) for i, x in enumerate(leaves)]
+
+    def body(b, acc):
+        s = jnp.minimum(b * c, rows - c)
+        cut = lambda a: jax.lax.dynamic_slice_in_dim(a, s, c)
+        res = jax.tree.leaves(block(cut(centres), cut(nbr_points), cut(w)))
+        return [jax.lax.dynamic_update_slice_in_dim(a, r, s, 0) for a, r in zip(acc, res)]
+
+    out = jax.lax.fori_loop(0, -(-rows // c), body, init)
+    return jax.tree.unflatten(tree, out)
+
+
+def _build_block(centres, nbr_points, w, *, names, variant, kernel):
+    """:func:`build_weights` on one block of rows.
+
+    Written for XLA on CPU, which fuses cheap elementwise producers into every consumer (an
+    ``[R]`` value used by an ``[R, K]`` expression is recomputed K times) and duplicates them
+    across consumers: the divides below are deliberate, since a divide counts as expensive
+    and is computed once (replacing them by reciprocal multiplies measured slower).
+    """
     dim = centres.shape[-1]
+    k = nbr_points.shape[1]
     unknowns = derivative_names(dim, variant)
     d = nbr_points - centres[:, None, :]
     valid = w > 0
@@ -155,48 +197,50 @@ def build_weights(centres, nbr_points, w, *, names, variant="mfpm", kernel=False
     r = jnp.where(valid & (r2 > 0), jnp.sqrt(jnp.where(r2 > 0, r2, 1.0)), 0.0)
     n_nbr = jnp.maximum(jnp.sum(valid & (r2 > 0), axis=1), 1)
     h = jnp.sum(r, axis=1) / n_nbr
-    ds = d / h[:, None, None]
     w = w / jnp.max(w, axis=1, keepdims=True)
     if kernel:
         w = w * jnp.exp(-((r / h[:, None]) ** 2))
 
-    # Unknowns that are not requested go first, so back substitution can stop early.
+    # Unknowns that are not requested go first (their rows of M^{-1} are not needed).
     order = [u for u in unknowns if u not in names] + [u for u in unknowns if u in names]
     m = len(order)
-    W = _monomials(ds, [_alpha(u, dim) for u in order])  # m x [R, K]
+    W = _monomials(d / h[:, None, None], [_alpha(u, dim) for u in order])  # m x [R, K]
     B = [w * Wa for Wa in W]
     M = {(a, b): jnp.sum(B[a] * W[b], axis=1) for a in range(m) for b in range(a + 1)}
+    S = [jnp.sum(Ba, axis=1) for Ba in B]  # row sums of B, for the row-sum correction
 
     # Unrolled Cholesky M = L L^T on [R] arrays (M is SPD when A_i is non-singular).
     L, pivots = {}, []
     for j in range(m):
-        s = M[j, j] - sum((L[j, k] ** 2 for k in range(j)), start=0.0)
-        ratio = s / M[j, j]
-        pivots.append(ratio)
+        s = M[j, j] - sum((L[j, i] ** 2 for i in range(j)), start=0.0)
+        pivots.append(s / M[j, j])
         L[j, j] = jnp.sqrt(jnp.maximum(s, 1e-30 * M[j, j] + 1e-300))
         for i in range(j + 1, m):
-            t = M[i, j] - sum((L[i, k] * L[j, k] for k in range(j)), start=0.0)
+            t = M[i, j] - sum((L[i, q] * L[j, q] for q in range(j)), start=0.0)
             L[i, j] = t / L[j, j]
-    z = []
-    for i in range(m):
-        acc = B[i] - sum((L[i, k][:, None] * z[k] for k in range(i)), start=0.0)
-        z.append(acc / L[i, i][:, None])
-    y = [None] * m
-    first = m - len(names)
-    for i in reversed(range(first, m)):
-        acc = z[i] - sum((L[k, i][:, None] * y[k] for k in range(i + 1, m)), start=0.0)
-        y[i] = acc / L[i, i][:, None]
+    # X = L^{-1} (lower triangular), so M^{-1} = X^T X: rows of M^{-1} are [R] scalars per
+    # particle, and each output is one pass G_r = sum_b (M^{-1})_rb B_b over [R, K].
+    X = {}
+    for j in range(m):
+        X[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, m):
+            X[i, j] = -sum(L[i, q] * X[q, j] for q in range(j, i)) / L[i, i]
 
+    col0 = jnp.arange(k) == 0
     out = {}
-    for i in range(first, m):
+    for i in range(m - len(names), m):
         alpha = _alpha(order[i], dim)
         fact = float(np.prod([math.factorial(a) for a in alpha])) if alpha else 1.0
-        g = y[i] * (fact / h[:, None] ** sum(alpha))
+        minv = [sum(X[q, i] * X[q, b] for q in range(max(i, b), m)) for b in range(m)]
+        hp = h ** sum(alpha) / fact  # weights scale back by fact / h^|alpha|
+        g = sum((minv[b] / hp)[:, None] * B[b] for b in range(m))
         if variant == "mfpm":
-            # The delta_ij term: u_i is not an unknown, so each row sums to zero.
-            g = g.at[:, 0].add(-jnp.sum(g, axis=1))
+            # The delta_ij term: u_i is not an unknown, so each row sums to zero. The row sum
+            # sum_b (M^{-1})_rb S_b is known per particle, so no reduction over g is needed.
+            total = sum(minv[b] * S[b] for b in range(m)) / hp
+            g = g - jnp.where(col0, total[:, None], 0.0)
         out[order[i]] = g
-    pivot = jnp.min(jnp.stack(pivots), axis=0)
+    pivot = functools.reduce(jnp.minimum, pivots)
     return {u: out[u] for u in unknowns if u in names}, h, pivot
 
 
