@@ -12,8 +12,6 @@ K_IB and K_II. The K_BB solve is
 * skipped when every boundary row is a value row on the particle's own dofs (pure
   displacement / symmetry-normal boundaries): K_BB is block diagonal and its dim x dim blocks are
   inverted once, in JAX, so the per-step cost is a batched tiny matvec;
-* the same block inverse when traction stencils do not reach other boundary particles
-  (``discretize(..., boundary_stencils="interior")``);
 * otherwise a sparse LU of K_BB on the host, reused every step (``pure_callback``; exact to
   round-off and transposable for gradients). K_BB has O(N^(1/2)) rows in 2D and O(N^(2/3)) in
   3D, so its solve stays a small part of a step.
@@ -125,7 +123,7 @@ def condensed_operator(structure: Structure, d2, d1, lam, mu):
     """
     bl = blocks(structure)
     data = matrix_values(structure.pattern, structure.plan, d2, d1, lam, mu, structure.dim)
-    nI, nB = len(bl.I), len(bl.B)
+    nB = len(bl.B)
     dII, dIB, dBI, dBB = (data[bl.pos[k]] for k in ("II", "IB", "BI", "BB"))
     # Equilibrate boundary rows (value rows ~1, traction rows ~E/h): exact, better conditioned.
     scale = jax.lax.stop_gradient(jax.ops.segment_max(

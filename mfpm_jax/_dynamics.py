@@ -203,7 +203,7 @@ def simulate(
         raise ValueError(f"simulate: `save_every` = {save_every!r}; use an int >= 1.")
     save_every = int(save_every)
     base = disc.problem.material  # the check uses the problem's concrete material (API.md)
-    dt_crit = critical_dt(disc, dataclasses.replace(base, plane=base.plane))
+    dt_crit = critical_dt(disc, base)
     if dt is None:
         dt = SAFETY * dt_crit
     dt = float(dt)

@@ -14,7 +14,7 @@ from .._dynamics import critical_dt, dense_condensed, simulate
 from .._operators import build_weights
 from .._problem import Displacement, Material, Problem, Symmetry, Traction
 from . import _exact, _layouts
-from ._scene import Scene, _cloud, rel_l2
+from ._scene import Scene, _cloud
 
 __all__ = ["impulse_bar", "impulse_bar_3d", "annulus", "rod_frequencies"]
 
