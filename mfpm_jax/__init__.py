@@ -29,6 +29,7 @@ from ._dynamics import Trajectory as Trajectory
 from ._dynamics import critical_dt as critical_dt
 from ._dynamics import simulate as simulate
 from . import scenes as scenes
+from . import inverse as inverse
 from . import stability as stability
 
 __version__ = "0.1.0"

@@ -130,14 +130,21 @@ def critical_dt(problem_or_disc, material=None) -> float:
     key = (float(material.E), float(material.nu), float(material.rho), material.plane)
     cache = disc._cache.setdefault("critical_dt", {})
     if key not in cache:
-        op = _condensed_matvec(disc, material)
-        nI = len(blocks(disc.structure).I)
-        A = spla.LinearOperator((nI, nI), matvec=lambda v: np.asarray(op(jnp.asarray(v))))
-        v0 = np.random.default_rng(0).standard_normal(nI)
-        lam = spla.eigs(A, k=1, which="LM", v0=v0, tol=1e-6, return_eigenvectors=False,
-                        ncv=min(nI, 40), maxiter=5000)  # fmt: skip
-        cache[key] = 2.0 / math.sqrt(abs(complex(lam[0])))
+        # under an outer jit (e.g. jax.jit(jax.grad(loss)) around simulate) the concrete
+        # set-up must run eagerly, not be staged into the caller's trace
+        with jax.ensure_compile_time_eval():
+            cache[key] = _critical_dt(disc, material)
     return cache[key]
+
+
+def _critical_dt(disc, material):
+    op = _condensed_matvec(disc, material)
+    nI = len(blocks(disc.structure).I)
+    A = spla.LinearOperator((nI, nI), matvec=lambda v: np.asarray(op(jnp.asarray(v))))
+    v0 = np.random.default_rng(0).standard_normal(nI)
+    lam = spla.eigs(A, k=1, which="LM", v0=v0, tol=1e-6, return_eigenvectors=False,
+                    ncv=min(nI, 40), maxiter=5000)  # fmt: skip
+    return 2.0 / math.sqrt(abs(complex(lam[0])))
 
 
 def _condensed_matvec(disc, material):
@@ -188,8 +195,9 @@ def simulate(
             attached as ``err.trajectory``).
         chunk: saved frames per jitted chunk (host checks and progress between chunks).
         progress: print a progress bar on stderr.
-        checkpoint: ``jax.checkpoint`` each saved group of steps, so reverse-mode memory grows
-            with the number of saved frames, not of steps.
+        checkpoint: ``jax.checkpoint`` each saved group of steps, and blocks of about
+            sqrt(saves) groups, so that reverse-mode memory grows like the square root of the
+            number of steps (plus the saved outputs) instead of linearly.
 
     Returns:
         :class:`Trajectory`.
@@ -282,7 +290,20 @@ def simulate(
             _, s_B = accel(op, c[1], c[4] * dt)
             return c, record(c[4] * dt, c[1], s_B)
 
-        return jax.lax.scan(saved_group, carry, None, length=m)
+        if not checkpoint or m < 4:
+            return jax.lax.scan(saved_group, carry, None, length=m)
+        # Two-level (sqrt) checkpointing: reverse mode keeps the carry at the start of each of
+        # ~sqrt(m) blocks, then replays one block at a time, so its memory grows like
+        # sqrt(n_steps) carries plus the saved outputs (benchmarks/gradients.py).
+        b = math.isqrt(m)
+        nb, r = divmod(m, b)
+        block = jax.checkpoint(lambda c, _: jax.lax.scan(saved_group, c, None, length=b))
+        carry, out = jax.lax.scan(block, carry, None, length=nb)
+        out = jax.tree_util.tree_map(lambda v: v.reshape((nb * b,) + v.shape[2:]), out)
+        if r:
+            carry, tail = jax.lax.scan(saved_group, carry, None, length=r)
+            out = jax.tree_util.tree_map(lambda a, t: jnp.concatenate([a, t]), out, tail)
+        return carry, out
 
     # start: s^{-1} from a Taylor step so that the scheme is second order with v0
     op0 = operator(params)
@@ -292,8 +313,10 @@ def simulate(
     frames = [jax.tree_util.tree_map(lambda v: v[None], record(jnp.asarray(0.0), U0, sB0))]
     times = [np.zeros(1)]
     n_saves, rest = divmod(n_steps, save_every)
-    chunk = chunk or max(1, min(n_saves, 200))
     traced = is_traced((U0, V0, params, x))
+    # Traced (under grad/jit/vmap) there is no host to report to between chunks, so one chunk
+    # holds every saved frame and the checkpointing above spans the whole run.
+    chunk = chunk or (max(n_saves, 1) if traced else max(1, min(n_saves, 200)))
     if traced:
         run_chunk = chunk_fn
     else:

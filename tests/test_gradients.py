@@ -1,0 +1,157 @@
+"""Gradients: finite-difference checks (statics and dynamics), forward mode and Hessian-vector
+products, vmap against loops, checkpointing, and a small optax identification."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+import mfpm_jax as mf
+from mfpm_jax.scenes import _exact
+from mfpm_jax.scenes._dynamic import BAR
+
+RTOL = 1e-5  # API.md: gradients agree with central differences to 1e-5 relative
+
+
+def central(f, x, eps):
+    return (f(x + eps) - f(x - eps)) / (2 * eps)
+
+
+@pytest.fixture(scope="module")
+def kirsch_disc():
+    return mf.discretize(mf.scenes.kirsch(n=400).problem, k=21, weights="kernel")
+
+
+@pytest.fixture(scope="module")
+def bar_disc():
+    return mf.discretize(mf.scenes.impulse_bar(n=150).problem, k=9)
+
+
+def static_loss(disc, E, nu, amp=1.0, body=0.0):
+    base = disc.problem
+    bcs = dict(base.bcs)
+    for tag in (4, 5):  # the exact-traction edges, scaled by a load amplitude
+        f = base.bcs[tag].value
+        bcs[tag] = mf.Traction(lambda x, t, f=f: amp * f(x, t))
+    force = lambda x, t: jnp.broadcast_to(jnp.asarray([0.0, 1.0], x.dtype) * body, x.shape)
+    mat = dataclasses.replace(base.material, E=E, nu=nu)
+    u = mf.solve_static(disc, material=mat, bcs=bcs, body_force=force).displacement
+    return 1e6 * jnp.sum(u**2)
+
+
+def test_static_gradients_match_central_differences(kirsch_disc):
+    E, nu = 1e5, 0.33
+    f = jax.jit(lambda E, nu, amp, body: static_loss(kirsch_disc, E, nu, amp, body))
+    args = (E, nu, 1.0, 50.0)
+    grads = jax.grad(f, argnums=(0, 1, 2, 3))(*args)
+    steps = (1e-4 * E, 1e-5, 1e-5, 1e-3)
+    for i, (g, eps) in enumerate(zip(grads, steps)):
+        fd = central(lambda v: f(*(args[:i] + (v,) + args[i + 1:])), args[i], eps)
+        assert float(g) == pytest.approx(float(fd), rel=RTOL), f"argument {i}"
+
+
+def test_forward_mode_and_hessian_vector_product(kirsch_disc):
+    f = lambda p: static_loss(kirsch_disc, 1e5 * p[0], 0.33 * p[1])
+    p = jnp.array([1.0, 1.0])
+    g = jax.grad(f)(p)
+    _, jv = jax.jvp(f, (p,), (jnp.array([0.3, -0.7]),))
+    assert float(jv) == pytest.approx(float(g @ jnp.array([0.3, -0.7])), rel=1e-10)
+    v = jnp.array([1.0, -2.0])
+    hvp = jax.jvp(jax.grad(f), (p,), (v,))[1]  # forward over reverse
+    eps = 1e-5
+    fd = (jax.grad(f)(p + eps * v) - jax.grad(f)(p - eps * v)) / (2 * eps)
+    np.testing.assert_allclose(hvp, fd, rtol=RTOL)
+    H = jax.jacfwd(jax.grad(f))(p)  # the full 2x2 Hessian, symmetric
+    np.testing.assert_allclose(H @ v, hvp, rtol=1e-8)
+    assert float(H[0, 1]) == pytest.approx(float(H[1, 0]), rel=1e-8)
+
+
+def test_position_gradient_of_the_hole_stress(kirsch_disc):
+    # the loss the layout example minimises, against central differences of with_points
+    x0 = jnp.asarray(kirsch_disc.points)
+    hole = np.flatnonzero((np.asarray(kirsch_disc.problem.cloud.tags) == 1).any(axis=1))
+    free = np.flatnonzero(~kirsch_disc.problem.cloud.is_boundary)[:3]
+
+    def loss(d):
+        s = mf.solve_static(kirsch_disc.with_points(x0.at[free].add(d))).stress
+        return jnp.mean(s[hole, 0, 0] ** 2) / 1e4
+
+    g = jax.grad(loss)(jnp.zeros((3, 2)))
+    for i, c in [(0, 0), (1, 1), (2, 0)]:
+        e = jnp.zeros((3, 2)).at[i, c].set(1.0)
+        fd = central(lambda s: loss(s * e), 0.0, 1e-6)
+        assert float(g[i, c]) == pytest.approx(float(fd), rel=1e-4, abs=1e-9 * abs(float(fd)))
+
+
+def bar_loss(disc, E=BAR["E"], rho=BAR["rho"], amp=1.0, v_scale=0.0, checkpoint=True):
+    def load(x, t):
+        e0 = jnp.asarray([1.0, 0.0], x.dtype)
+        return jnp.broadcast_to(e0 * amp * _exact.bar_load(t, BAR["sigma0"], BAR["b"], BAR["t0"]),
+                                x.shape)  # fmt: skip
+
+    bcs = {1: mf.Displacement(0.0), 2: mf.Traction(0.0), 3: mf.Traction(load)}
+    mat = mf.Material(E=E, nu=0.0, rho=rho, plane="strain")
+    v0 = lambda x: jnp.stack([v_scale * jnp.sin(jnp.pi * x[:, 0]), 0 * x[:, 1]], -1)
+    tr = mf.simulate(disc, 0.6, dt=0.01, save_every=5, material=mat, bcs=bcs, v0=v0,
+                     checkpoint=checkpoint)  # fmt: skip
+    return 1e6 * jnp.sum(tr.displacement[-5:] ** 2)
+
+
+def test_dynamic_gradients_match_central_differences(bar_disc):
+    args = (BAR["E"], BAR["rho"], 1.0, 0.01)
+    f = jax.jit(lambda *a: bar_loss(bar_disc, *a))
+    grads = jax.grad(f, argnums=(0, 1, 2, 3))(*args)
+    for i, (g, eps) in enumerate(zip(grads, (1e-3, 1e-3, 1e-5, 1e-5))):
+        fd = central(lambda v: f(*(args[:i] + (v,) + args[i + 1:])), args[i], eps)
+        assert float(g) == pytest.approx(float(fd), rel=RTOL), f"argument {i}"
+
+
+def test_checkpointed_gradient_equals_plain_and_uses_less_memory(bar_disc):
+    grads, temp = [], []
+    for ck in (True, False):
+        f = jax.jit(jax.grad(lambda E: bar_loss(bar_disc, E, checkpoint=ck)))
+        compiled = f.lower(BAR["E"]).compile()
+        grads.append(float(compiled(BAR["E"])))
+        temp.append(compiled.memory_analysis().temp_size_in_bytes)
+    assert grads[0] == pytest.approx(grads[1], rel=1e-12)
+    assert temp[0] < 0.5 * temp[1]
+
+
+def test_vmap_over_E_matches_a_loop_for_simulate(bar_disc):
+    Es = jnp.array([80.0, 100.0, 125.0])
+    batched = jax.vmap(lambda E: bar_loss(bar_disc, E))(Es)
+    looped = jnp.stack([bar_loss(bar_disc, E) for E in Es])
+    np.testing.assert_allclose(batched, looped, rtol=1e-10)
+
+
+def test_identify_E_and_nu_of_the_kirsch_plate_from_a_50_percent_off_start(kirsch_disc):
+    scene = mf.scenes.kirsch(n=800)
+    disc = mf.discretize(scene.problem, k=21, weights="kernel")
+    idx = mf.inverse.sensors(disc, 20)
+    data = mf.inverse.noisy(scene.exact_displacement(disc.points[idx]), 0.01, seed=0)
+
+    def loss(theta):
+        mat = mf.Material(E=0.5e5 * jnp.exp(theta[0]), nu=0.165 * jnp.exp(theta[1]),
+                          plane="stress")  # fmt: skip
+        return mf.inverse.misfit(mf.solve_static(disc, material=mat).displacement[idx], data)
+
+    res = mf.inverse.fit(loss, jnp.zeros(2), optax.lbfgs(), n_steps=10)
+    E, nu = 0.5e5 * np.exp(float(res.params[0])), 0.165 * np.exp(float(res.params[1]))
+    assert res.losses[-1] < 1e-3 * res.losses[0]
+    assert abs(E / 1e5 - 1) < 0.02 and abs(nu / 0.33 - 1) < 0.02
+
+
+def test_inverse_helpers_validate_input(kirsch_disc):
+    with pytest.raises(ValueError, match="`n`"):
+        mf.inverse.sensors(kirsch_disc, 0)
+    with pytest.raises(ValueError, match="`level`"):
+        mf.inverse.noisy(np.ones(3), -1.0)
+    with pytest.raises(ValueError, match="`n_steps`"):
+        mf.inverse.fit(lambda p: p**2, 1.0, optax.sgd(0.1), n_steps=0)
+    with pytest.raises(FloatingPointError, match="iteration"):
+        mf.inverse.fit(lambda p: jnp.log(p), -1.0, optax.sgd(0.1), n_steps=3)
+    idx = mf.inverse.sensors(kirsch_disc, 10)
+    assert len(set(idx.tolist())) == 10 and set(idx) <= set(kirsch_disc.plan.interior.tolist())
