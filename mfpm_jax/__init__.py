@@ -30,6 +30,8 @@ from ._dynamics import critical_dt as critical_dt
 from ._dynamics import simulate as simulate
 from . import scenes as scenes
 from . import inverse as inverse
+from . import io as io
+from . import plot as plot
 from . import stability as stability
 
 __version__ = "0.1.0"

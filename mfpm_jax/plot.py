@@ -1,21 +1,25 @@
-"""Plot helpers (optional ``plot`` extra, matplotlib)."""
+"""Plot helpers (optional ``plot`` extra, matplotlib).
+
+The axis helpers (:func:`scatter`, :func:`convergence`, :func:`time_history`) draw on an axis you
+pass, so they work in notebooks with any backend. The file writers (:func:`plot_scene`,
+:func:`plot_dynamic`, used by the CLI's ``--plot``) build a ``matplotlib.figure.Figure``
+directly, without pyplot, so they never change the session's backend.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["scatter", "plot_scene"]
+__all__ = ["scatter", "convergence", "time_history", "plot_scene", "plot_dynamic"]
 
 
-def _plt():
+def _figure(ncols=1, figsize=(6, 4.5)):
     try:
-        import matplotlib
-
-        matplotlib.use("Agg", force=False)
-        import matplotlib.pyplot as plt
+        from matplotlib.figure import Figure
     except ImportError as err:  # pragma: no cover
         raise ImportError("plotting needs matplotlib: pip install 'mfpm_jax[plot]'") from err
-    return plt
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(1, ncols)
 
 
 def scatter(ax, points, values, *, s=4, cmap="viridis", label=None):
@@ -28,13 +32,48 @@ def scatter(ax, points, values, *, s=4, cmap="viridis", label=None):
     return sc
 
 
+def convergence(ax, ns, errors, *, dim: int, label: str = "error", marker="o"):
+    """Log-log error against N with the fitted order in h (``h ∝ N^(-1/dim)``) in the legend.
+
+    Args:
+        ax: a matplotlib axis.
+        ns: ``[m]`` particle counts; errors: ``[m]`` errors (m >= 2).
+        dim: spatial dimension (sets h from N).
+        label: legend label; the fitted order is appended.
+
+    Returns:
+        The fitted order (slope of log error against log h).
+    """
+    ns, errors = np.asarray(ns, float), np.asarray(errors, float)
+    if ns.shape != errors.shape or ns.size < 2:
+        raise ValueError("convergence: `ns` and `errors` need the same length, at least 2.")
+    h = ns ** (-1.0 / dim)
+    order = float(np.polyfit(np.log(h), np.log(errors), 1)[0])
+    ax.loglog(ns, errors, marker=marker, label=f"{label} (order {order:.2f} in h)")
+    ax.set_xlabel("N (particles)")
+    ax.set_ylabel("error")
+    ax.legend()
+    return order
+
+
+def time_history(ax, times, values, *, exact=None, label="MFPM", ylabel=None):
+    """A quantity against time, with the exact curve ``exact`` (``[T]``) if given."""
+    t = np.asarray(times)
+    if exact is not None:
+        ax.plot(t, np.asarray(exact), "k-", lw=1, label="exact")
+    ax.plot(t, np.asarray(values), "o", ms=2.5, label=label)
+    ax.set_xlabel("t")
+    if ylabel:
+        ax.set_ylabel(ylabel)
+    ax.legend()
+
+
 def plot_scene(scene, disc, sol, path) -> None:
     """sigma_xx over the particles; for kirsch also sigma_xx along the hole edge vs exact."""
-    plt = _plt()
     x = np.asarray(disc.points)
     sxx = np.asarray(sol.stress[:, 0, 0])
     if scene.name == "kirsch":
-        fig, (a0, a1) = plt.subplots(1, 2, figsize=(11, 4.5))
+        fig, (a0, a1) = _figure(2, (11, 4.5))
         scatter(a0, x, sxx, label="sigma_xx")
         a0.set_title(f"kirsch: sigma_xx, N = {len(x)}")
         r = np.hypot(x[:, 0], x[:, 1])
@@ -50,20 +89,18 @@ def plot_scene(scene, disc, sol, path) -> None:
         a1.set_ylabel("sigma_xx on the hole")
         a1.legend()
     else:
-        fig, a0 = plt.subplots(figsize=(6, 5))
+        fig, a0 = _figure(1, (6, 5))
         scatter(a0, x, sxx, label="sigma_xx")
         a0.set_title(f"{scene.name}: sigma_xx, N = {len(x)}")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def plot_dynamic(scene, series: dict, path) -> None:
     """Bar: sigma_xx(t) at x = L/2 and sigma_xx(x) at chosen times vs exact; annulus: error(t)."""
-    plt = _plt()
     if scene.name.startswith("impulse_bar"):
         x, t, num, ex = (np.asarray(series[k]) for k in ("x", "t", "num", "exact"))
-        fig, (a0, a1) = plt.subplots(1, 2, figsize=(12, 4.5))
+        fig, (a0, a1) = _figure(2, (12, 4.5))
         j = int(np.argmin(np.abs(x - 0.5)))
         a0.plot(t, ex[:, j], "k-", label="exact series")
         a0.plot(t, num[:, j], "o", ms=2.5, label="MFPM")
@@ -79,11 +116,10 @@ def plot_dynamic(scene, series: dict, path) -> None:
         a1.set_ylabel("sigma_xx along the axis")
         a1.legend(fontsize=8)
     else:
-        fig, a0 = plt.subplots(figsize=(6, 4.5))
+        fig, a0 = _figure(1, (6, 4.5))
         a0.semilogy(series["t"], series["err"], "-o", ms=2)
         a0.set_xlabel("t")
         a0.set_ylabel("||u - u_exact|| / max_t ||u_exact||")
         a0.set_title(f"{scene.name}: displacement error")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
