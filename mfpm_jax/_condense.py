@@ -12,6 +12,10 @@ K_IB and K_II. The K_BB solve is
 * skipped when every boundary row is a value row on the particle's own dofs (pure
   displacement / symmetry-normal boundaries): K_BB is block diagonal and its dim x dim blocks are
   inverted once, in JAX, so the per-step cost is a batched tiny matvec;
+* a dense inverse of K_BB, built in JAX once per chunk, when K_BB is small
+  (``nB <= DENSE_BB_MAX``): a per-step matvec of at most ~5 MB is cheaper than a host round
+  trip (about 0.4 ms a step, measured on the 2D bar at N = 1e3), and it vmaps and
+  differentiates natively;
 * otherwise a sparse LU of K_BB on the host, reused every step (``pure_callback``; exact to
   round-off and transposable for gradients). K_BB has O(N^(1/2)) rows in 2D and O(N^(2/3)) in
   3D, so its solve stays a small part of a step.
@@ -30,7 +34,10 @@ from ._assembly import Pattern, matrix_values
 from ._discretize import Structure
 from ._linsolve import HostSolver, linear_solve
 
-__all__ = ["Blocks", "blocks", "condensed_operator"]
+__all__ = ["Blocks", "blocks", "condensed_operator", "DENSE_BB_MAX"]
+
+# Largest K_BB (rows) inverted densely; above it the host sparse LU is used per step.
+DENSE_BB_MAX = 800
 
 
 def _sub_pattern(rows_local, cols_local, n_rows, n_cols) -> Pattern:
@@ -52,7 +59,7 @@ class Blocks:
         block_local: K_BB couples only dofs of the same particle.
         bb_block: ``(particle_index, c, e)`` of each K_BB entry for the block inverse.
         n_bp: number of boundary particles.
-        bb_solver: host LU for the general K_BB (None when block-local).
+        bb_solver: host LU for a general K_BB above ``DENSE_BB_MAX`` rows (else None).
     """
 
     I: np.ndarray
@@ -87,9 +94,10 @@ def blocks(structure: Structure) -> Blocks:
     block_local = bool(np.all(rb_ // dim == cb_ // dim))
     bpart_loc = np.searchsorted(bparts, rb_ // dim)
     solver = None
-    if not block_local:
+    if not block_local and len(B) > DENSE_BB_MAX:
         sub = _sub_pattern(rows["BB"], cols["BB"], len(B), len(B))
-        solver = HostSolver(sub, "direct", dim)
+        # K_BB is small (boundary rows only); keep enough LUs for a vmapped batch of materials
+        solver = HostSolver(sub, "direct", dim, cache_size=256)
     n_rows = {"II": len(I), "IB": len(I), "BI": len(B), "BB": len(B)}
     ell = {k: _ell(rows[k], cols[k], n_rows[k]) for k in ("II", "IB", "BI")}
     return Blocks(I, B, pos, rows, cols, block_local,
@@ -139,6 +147,12 @@ def condensed_operator(structure: Structure, d2, d1, lam, mu):
 
         def solve_bb(r):
             return jnp.einsum("pce,pe->pc", inv, r.reshape(bl.n_bp, dim)).reshape(-1)
+    elif bl.bb_solver is None:  # small general K_BB: dense inverse, once per operator build
+        K_BB = jnp.zeros((nB, nB), data.dtype).at[bl.rows["BB"], bl.cols["BB"]].add(dBB)
+        inv_bb = jnp.linalg.inv(K_BB)
+
+        def solve_bb(r):
+            return inv_bb @ r
     else:
         def solve_bb(r):
             return linear_solve(bl.bb_solver, dBB, r)

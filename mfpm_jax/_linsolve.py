@@ -40,15 +40,19 @@ class HostSolver:
         method: ``"direct"``, ``"iterative"`` or ``"auto"``.
         dim: spatial dimension (for the automatic choice).
         rtol: GMRES relative tolerance.
+        cache_size: factorisations kept (least recently used dropped). A vmapped batch of
+            distinct matrices needs one entry per member, or every step refactorises.
     """
 
-    def __init__(self, pattern: Pattern, method: str = "auto", dim: int = 2, rtol=1e-12):
+    def __init__(self, pattern: Pattern, method: str = "auto", dim: int = 2, rtol=1e-12,
+                 cache_size: int = 4):  # fmt: skip
         if method not in ("auto", "direct", "iterative"):
             raise ValueError(f"solver: `method` = {method!r}; use 'auto', 'direct' or 'iterative'.")
         if method == "auto":
             limit = DIRECT_MAX_DOFS if dim < 3 else DIRECT_MAX_DOFS // 3
             method = "direct" if pattern.shape[0] <= limit else "iterative"
         self.pattern, self.method, self.rtol = pattern, method, rtol
+        self.cache_size = int(cache_size)
         self._cache: collections.OrderedDict = collections.OrderedDict()
         self._lock = threading.Lock()
         self.n_factorisations = 0
@@ -81,7 +85,7 @@ class HostSolver:
         self.n_factorisations += 1
         with self._lock:
             self._cache[key] = fac
-            while len(self._cache) > 4:
+            while len(self._cache) > self.cache_size:
                 self._cache.popitem(last=False)
         return fac
 
