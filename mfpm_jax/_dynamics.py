@@ -140,10 +140,15 @@ def critical_dt(problem_or_disc, material=None) -> float:
 def _critical_dt(disc, material):
     op = _condensed_matvec(disc, material)
     nI = len(blocks(disc.structure).I)
+    if nI <= 64:  # ARPACK needs ncv < nI; a dense eigensolve is instant here
+        cols = jax.vmap(op, in_axes=1, out_axes=1)(jnp.eye(nI, dtype=disc.points.dtype))
+        return 2.0 / math.sqrt(float(np.max(np.abs(np.linalg.eigvals(np.asarray(cols))))))
     A = spla.LinearOperator((nI, nI), matvec=lambda v: np.asarray(op(jnp.asarray(v))))
     v0 = np.random.default_rng(0).standard_normal(nI)
-    lam = spla.eigs(A, k=1, which="LM", v0=v0, tol=1e-6, return_eigenvectors=False,
-                    ncv=min(nI, 40), maxiter=5000)  # fmt: skip
+    # tol 1e-4 with 20 Arnoldi vectors: on the 2D bar at N = 1e4 |lambda| agreed with tol 1e-6 /
+    # 40 vectors to 2.5e-7 relative, in 1.6 s instead of 22 s (fewer, cheaper restarts).
+    lam = spla.eigs(A, k=1, which="LM", v0=v0, tol=1e-4, return_eigenvectors=False,
+                    ncv=min(nI - 1, 20), maxiter=20000)  # fmt: skip
     return 2.0 / math.sqrt(abs(complex(lam[0])))
 
 
