@@ -112,7 +112,7 @@ def _ell(rows, cols, n_rows):
     start = np.concatenate([[0], np.cumsum(counts)[:-1]])
     slot = np.arange(len(rows)) - start[rows[order]]
     pos = np.full((n_rows, width), len(rows), np.int64)  # sentinel -> an appended zero
-    col = np.zeros((n_rows, width), np.int64)
+    col = np.zeros((n_rows, width), np.int32)  # int32 halves the index bytes a step reads
     pos[rows[order], slot] = order
     col[rows[order], slot] = cols[order]
     return pos, col

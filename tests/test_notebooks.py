@@ -1,0 +1,40 @@
+"""Execute every notebooks/*.ipynb top to bottom at small sizes (MFPM_SMALL=1).
+
+Each notebook is one test case, so a failure names the notebook; any cell that raises fails it.
+Needs the ``test`` extra (nbclient, nbformat, ipykernel, matplotlib).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+NOTEBOOKS_DIR = Path(__file__).resolve().parent.parent / "notebooks"
+NOTEBOOKS = sorted(NOTEBOOKS_DIR.glob("*.ipynb"))
+
+nbformat = pytest.importorskip("nbformat")
+nbclient = pytest.importorskip("nbclient")
+pytest.importorskip("ipykernel")
+pytest.importorskip("matplotlib")
+
+
+def test_notebooks_exist():
+    assert len(NOTEBOOKS) >= 6, f"expected the six notebooks in {NOTEBOOKS_DIR}"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_notebook_runs(path, monkeypatch):
+    # The kernel inherits this process's environment when it starts.
+    monkeypatch.setenv("MFPM_SMALL", "1")
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    nb = nbformat.read(path, as_version=4)
+    # timeout is per cell and generous: the CI machine is small and shared.
+    # kernel "python3": jupyter_client launches a kernelspec whose argv[0] is "python" with
+    # sys.executable, so the kernel runs in this interpreter's environment.
+    client = nbclient.NotebookClient(nb, kernel_name="python3", timeout=1800,
+                                     resources={"metadata": {"path": str(NOTEBOOKS_DIR)}})  # fmt: skip
+    try:
+        client.execute()
+    except nbclient.exceptions.CellExecutionError as err:
+        pytest.fail(f"{path.name}: a cell raised:\n{err}", pytrace=False)
