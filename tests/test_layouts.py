@@ -81,6 +81,8 @@ CASES = [
     ("sphere-shells", _layouts.lame_sphere_layout, {}, 20000, SPHERE_FACES, 3, 3),
     ("sphere-graded", _layouts.lame_sphere_layout, {"layout": "graded"}, 20000,
      SPHERE_FACES, 3, 3),
+    ("sphere-cubesphere", _layouts.lame_sphere_layout, {"layout": "cubesphere"}, 20000,
+     SPHERE_FACES, 3, 3),
     ("bar-2d", _layouts.bar_layout, {"dim": 2}, 2000, BAR2_FACES, 2, 2),
     ("bar-3d", _layouts.bar_layout, {"dim": 3}, 20000, BAR3_FACES, 3, 3),
     ("annulus-polar", _layouts.annulus_layout, {}, 4000, ANNULUS_FACES, 2, 2),

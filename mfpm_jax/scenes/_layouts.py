@@ -480,7 +480,7 @@ def kirsch_layout(
 # lame_sphere
 # --------------------------------------------------------------------------------------------
 
-_SPHERE_LAYOUTS = ("shells", "graded")
+_SPHERE_LAYOUTS = ("shells", "graded", "cubesphere")
 
 
 def _octant_pattern(K: int) -> np.ndarray:
@@ -500,6 +500,27 @@ def _octant_pattern(K: int) -> np.ndarray:
     return np.concatenate(out, axis=0)
 
 
+def _cubesphere_pattern(M: int) -> np.ndarray:
+    """Unit vectors on the octant of the sphere: an equiangular cube-sphere.
+
+    The octant of the cube surface ``max(x, y, z) = 1`` is three ``M x M`` patches
+    (``z = 1``, ``x = 1``, ``y = 1``), each with the tangents ``tan(i (pi/4)/M)``,
+    ``i = 0..M``, of equally spaced angles as its two coordinates; the points are projected
+    onto the unit sphere and the shared seams kept once: ``3 M^2 + 3 M + 1`` points. Points
+    with a zero coordinate lie exactly on the symmetry planes, and every grid line is a
+    smooth curve within a patch, so stencils are locally regular.
+    """
+    t = np.tan(np.linspace(0.0, 0.25 * np.pi, M + 1))
+    t[0], t[-1] = 0.0, 1.0
+    a, b = (g.ravel() for g in np.meshgrid(t, t, indexing="ij"))
+    one = np.ones_like(a)
+    p = np.concatenate([np.stack([a, b, one], 1), np.stack([one, a, b], 1),
+                        np.stack([b, one, a], 1)])  # fmt: skip
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    _, first = np.unique(np.round(p * 1e12).astype(np.int64), axis=0, return_index=True)
+    return p[np.sort(first)]
+
+
 def lame_sphere_layout(
     n: int = 20000,
     layout: str | None = None,
@@ -507,6 +528,7 @@ def lame_sphere_layout(
     seed=0,
     ri: float = 1.0,
     ro: float = 2.0,
+    radial_refinement: float = 1.0,
 ):
     """Particles for the Lame sphere: the octant of the hollow sphere ``ri <= r <= ro``.
 
@@ -527,15 +549,25 @@ def lame_sphere_layout(
         ``"graded"``: the same angular pattern on geometric radii ``r_j = ri q^j``, with
             ``K`` chosen so that ``d(phi) = ln q``: cells are near cubes at every radius and
             spacing grows like ``r`` (denser near the inner, loaded, surface).
+        ``"cubesphere"``: an equiangular cube-sphere pattern (three ``M x M`` patches of the
+            cube octant projected onto the sphere, ``3 M^2 + 3 M + 1`` directions, see
+            ``_cubesphere_pattern``) on geometric radii ``r_j = ri (ro/ri)^(j/(n_r - 1))``
+            with ``ln(r_{j+1}/r_j) ~ (pi/4)/(M * radial_refinement)``: near-cube cells at
+            every radius, and a logically structured, smoothly varying grid within each
+            patch, with boundary particles exactly on the spheres and the symmetry planes.
+            The default of ``mf.scenes.lame_sphere`` (with k = 60 and kernel weights it
+            converges at order > 2 where the ring patterns stall; benchmarks/README.md).
 
     Args:
         n: target particle count; the result is within a few percent of it.
-        layout: ``"shells"`` or ``"graded"``; None means ``"shells"``.
+        layout: ``"shells"``, ``"graded"`` or ``"cubesphere"``; None means ``"shells"``.
         jitter: interior offset amplitude, a fraction in ``[0, 0.45)`` of the local spacing
             (boundary particles do not move).
         seed: seed for ``np.random.default_rng``.
         ri: inner radius.
         ro: outer radius, > ri.
+        radial_refinement: ``"cubesphere"`` only: radial spacing = angular spacing / this
+            factor (ignored by the other layouts).
 
     Returns:
         ``(points [N, 3], tags [N, 3], normals [N, 3, 3])``.
@@ -546,11 +578,29 @@ def lame_sphere_layout(
     """
     func = "lame_sphere_layout"
     n, layout, jitter = _check_args(
-        func, n, layout, _SPHERE_LAYOUTS, jitter, {"shells": 60, "graded": 60}
+        func, n, layout, _SPHERE_LAYOUTS, jitter, {"shells": 60, "graded": 60, "cubesphere": 60}
     )
     _check_positive(func, ri=ri, ro=ro)
     if not ro > ri:
         raise ValueError(f"{func}: ro={ro!r} must exceed ri={ri!r}.")
+    _check_positive(func, radial_refinement=radial_refinement)
+    if layout == "cubesphere":
+        cands = []
+        M = 1
+        while True:
+            lq = 0.25 * np.pi / M / float(radial_refinement)
+            nr = max(3, int(round(math.log(ro / ri) / lq)) + 1)
+            count = nr * (3 * M * M + 3 * M + 1)
+            cands.append((count, (nr, M)))
+            if count > 2 * n:
+                break
+            M += 1
+        nr, M = _closest(cands, n)
+        radii = ri * (ro / ri) ** (np.arange(nr) / (nr - 1))
+        radii[0], radii[-1] = ri, ro
+        u = _cubesphere_pattern(M)
+        pts = (radii[:, None, None] * u[None, :, :]).reshape(-1, 3)
+        return _finish(pts, _domain_sphere(ri, ro), jitter, seed)
     cands = []
     nr = 3
     while True:

@@ -129,17 +129,26 @@ def _kirsch_report(scene, disc, sol, opts):
 # -- lame_sphere ---------------------------------------------------------------------------------
 
 
-def lame_sphere(n=20000, layout=None, jitter=0.0, seed=0) -> Scene:
+def lame_sphere(n=20000, layout=None, jitter=0.0, seed=0, *, radial_refinement=1.0) -> Scene:
     """Octant of a thick sphere under internal pressure p = 1 (E = 1, nu = 0.3).
 
     Tags: 1 inner r=1 (pressure), 2 outer r=2 (free), 3/4/5 the planes x/y/z = 0 (symmetry).
-    The default layout is ``"graded"`` (geometric shells, the same cell shape at every radius):
-    ``"shells"`` keeps one angular pattern on uniform radii, so its outer cells are stretched
-    2:1 and their stencils turned singular from about 12k particles.
+    The default layout is ``"cubesphere"`` (an equiangular cube-sphere pattern on geometric
+    shells, ``_layouts.lame_sphere_layout``), run with k = 60 and kernel weights.
+
+    Defaults by measurement (issue 3): the error is dominated by the traction rows on the
+    inner sphere, whose one-sided first derivatives carry an O(h^2) residual with a large
+    constant (u_r ~ 1/r^2 has a third derivative ~ 18 there), amplified by the solve. On the
+    ring patterns (``"graded"``, ``"shells"``) with k = 27 and Voronoi weights the error stalled
+    near 0.1-0.2 (fitted order ~1.2 over 570-6.6k particles); the cube-sphere with k = 27-33
+    was unstable (errors > 1) and with k = 45 converged slowly; with k = 60 and kernel weights
+    it converges at order > 2 (see benchmarks/README.md). ``radial_refinement`` is passed to
+    the layout (radial spacing = angular spacing / factor); 1.5 measured worse than 1.
     """
     E, nu, pr = 1.0, 0.3, 1.0
-    layout = "graded" if layout is None else layout
-    p, tags, nrm = _layouts.lame_sphere_layout(n, layout, jitter, seed)
+    layout = "cubesphere" if layout is None else layout
+    p, tags, nrm = _layouts.lame_sphere_layout(n, layout, jitter, seed,
+                                               radial_refinement=radial_refinement)
     inner = lambda x, t: pr * x / jnp.linalg.norm(x, axis=1, keepdims=True)  # -p n, n = -x/r
     bcs = {1: Traction(inner), 2: Traction(0.0), 3: Symmetry(), 4: Symmetry(), 5: Symmetry()}
     problem = Problem(_cloud(p, tags, nrm), Material(E=E, nu=nu, rho=1.0), bcs)
@@ -147,7 +156,7 @@ def lame_sphere(n=20000, layout=None, jitter=0.0, seed=0) -> Scene:
         "lame_sphere", problem,
         lambda x, t=0.0: _exact.lame_displacement(jnp.asarray(x), E, nu, pr),
         lambda x, t=0.0: _exact.lame_stress(jnp.asarray(x), pr),
-        {"k": None, "weights": "voronoi"}, _l2_report,
+        {"k": 60, "weights": "kernel"}, _l2_report,
     )  # fmt: skip
 
 
