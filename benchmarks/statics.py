@@ -3,7 +3,7 @@
 Kirsch plate (2D, plane stress): ``mf.scenes.kirsch(n=N).run()`` with the scene defaults (radially
 refined O-grid, k = 21, kernel weights), swept over N, against ``benchmarks/fem_kirsch.py``
 (P2 graded, P2 uniform, P1 graded) over a matching range of unknowns.
-Lame sphere (3D): ``mf.scenes.lame_sphere(n=N, layout="graded").run()``.
+Lame sphere (3D): ``mf.scenes.lame_sphere(n=N).run()`` (scene defaults: cube-sphere, k = 60, kernel).
 
 Every MFPM size is run twice on the same scene object in the same process:
 * cold  = the first run's ``total`` (discretize incl. JIT compile of the weight kernel + first
@@ -46,7 +46,7 @@ FIELDS = ["method", "scene", "n", "n_dofs", "sif_error", "displacement_l2", "str
 
 KIRSCH_N = [1000, 2000, 4000, 8000, 16000, 32000, 64000, 128000, 200000]
 KIRSCH_N_QUICK = [1000, 2000]
-LAME_N = [1000, 3000, 10000, 30000]
+LAME_N = [1700, 3300, 5600, 10000, 20000, 30000, 100000]
 LAME_N_QUICK = [1000]
 FEM_DOFS = [1000, 3000, 10000, 30000, 60000, 100000, 200000]
 FEM_DOFS_QUICK = [1000, 3000]
@@ -160,12 +160,12 @@ def sweep_fem(rows, dofs, deadline):
 def sweep_lame(rows, sizes, deadline):
     import mfpm_jax as mf
 
-    print("== Lame sphere MFPM (graded layout, scene defaults)", flush=True)
+    print("== Lame sphere MFPM (scene defaults: cube-sphere layout, k = 60, kernel)", flush=True)
     for n in sizes:
         if time.time() > deadline:
             print(f"  deadline reached, skipping N >= {n}", flush=True)
             break
-        row, wall = _mfpm_row("lame_sphere", mf.scenes.lame_sphere(n=n, layout="graded"), 3)
+        row, wall = _mfpm_row("lame_sphere", mf.scenes.lame_sphere(n=n), 3)
         upsert(rows, row)
         print(_fmt_row(row) + f"  (size wall {wall:.1f}s)", flush=True)
         if wall > SIZE_CAP_S:
@@ -331,7 +331,7 @@ def plot_lame(rows, path):
         a.set_ylabel("relative L2 error")
         a.grid(True, which="both", alpha=0.3)
         a.legend(fontsize=8)
-    ax[0].set_title("Lame sphere (graded layout): error vs N")
+    ax[0].set_title("Lame sphere (cube-sphere, k=60, kernel): error vs N")
     ax[1].set_title("Lame sphere: error vs wall time")
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -101,12 +101,29 @@ def test_rod_statics_second_order():
     assert fitted_order(ns, errs, 1) >= 1.9, errs
 
 
-def test_lame_sphere_converges():
-    # Measured: 0.41 (570 particles), 0.23 (1.5k), 0.24 (2.9k), 0.10 (12.6k) -- slow; see the
-    # note on issue 3. This guards that the 3D scene keeps converging.
-    e = [mf.scenes.lame_sphere(n=n, layout="graded").run()["errors"] for n in (600, 2900)]
-    assert e[1]["displacement_l2"] < 0.7 * e[0]["displacement_l2"], e
-    assert e[1]["stress_l2"] < 0.9 * e[0]["stress_l2"], e
+def test_lame_sphere_converges_at_order_1_5():
+    # Scene defaults (cube-sphere layout, k = 60, kernel weights). Measured on this machine:
+    # displacement_l2 0.157, 0.092, 0.030, 0.020 and stress_l2 0.159, 0.092, 0.037, 0.026 at
+    # 1183, 1736, 3310, 5628 particles (fitted orders 4.1 and 3.5); the old default (graded
+    # ring layout, k = 27, Voronoi weights) gave 0.41, 0.23, 0.24, 0.15 (order ~1.2).
+    # M = 7..10 cube-sphere patches: 1183, 1736, 2439, 3310 particles.
+    # The scene's report errors, computed without run()'s second (timing) solve.
+    from mfpm_jax.scenes._scene import rel_l2
+
+    ns, disp, strs = [], [], []
+    for n in (1183, 1736, 2439, 3310):
+        scene = mf.scenes.lame_sphere(n=n)
+        disc = mf.discretize(scene.problem, k=scene.defaults["k"],
+                             weights=scene.defaults["weights"])  # fmt: skip
+        sol = mf.solve_static(disc)
+        x = np.asarray(disc.points)
+        ns.append(disc.n)
+        disp.append(rel_l2(sol.displacement, scene.exact_displacement(x)))
+        strs.append(rel_l2(sol.stress, scene.exact_stress(x)))
+    assert ns == [1183, 1736, 2439, 3310], ns
+    assert fitted_order(ns, disp, 3) >= 1.5, disp
+    assert fitted_order(ns, strs, 3) >= 1.5, strs
+    assert disp[-1] <= 0.05 and strs[-1] <= 0.05, (disp, strs)
 
 
 def _rod_problem():
