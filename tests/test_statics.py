@@ -106,7 +106,8 @@ def test_lame_sphere_converges_at_order_1_5():
     # displacement_l2 0.157, 0.092, 0.030, 0.020 and stress_l2 0.159, 0.092, 0.037, 0.026 at
     # 1183, 1736, 3310, 5628 particles (fitted orders 4.1 and 3.5); the old default (graded
     # ring layout, k = 27, Voronoi weights) gave 0.41, 0.23, 0.24, 0.15 (order ~1.2).
-    # M = 7..10 cube-sphere patches: 1183, 1736, 2439, 3310 particles.
+    # M = 7..10 cube-sphere patches: 1183, 1736, 2439, 3310 particles; at 2439: 0.048 / 0.052,
+    # so the fitted orders over these four are 4.9 (displacement) and 4.3 (stress).
     # The scene's report errors, computed without run()'s second (timing) solve.
     from mfpm_jax.scenes._scene import rel_l2
 
