@@ -129,7 +129,7 @@ def _kirsch_report(scene, disc, sol, opts):
 # -- lame_sphere ---------------------------------------------------------------------------------
 
 
-def lame_sphere(n=20000, layout=None, jitter=0.0, seed=0, *, radial_refinement=1.0) -> Scene:
+def lame_sphere(n=4000, layout=None, jitter=0.0, seed=0, *, radial_refinement=1.0) -> Scene:
     """Octant of a thick sphere under internal pressure p = 1 (E = 1, nu = 0.3).
 
     Tags: 1 inner r=1 (pressure), 2 outer r=2 (free), 3/4/5 the planes x/y/z = 0 (symmetry).
@@ -144,6 +144,9 @@ def lame_sphere(n=20000, layout=None, jitter=0.0, seed=0, *, radial_refinement=1
     was unstable (errors > 1) and with k = 45 converged slowly; with k = 60 and kernel weights
     it converges at order > 2 (see benchmarks/README.md). ``radial_refinement`` is passed to
     the layout (radial spacing = angular spacing / factor); 1.5 measured worse than 1.
+
+    Cost: k = 60 in 3D makes the sparse solve the bottleneck (SuperLU, about N^2.1): 5 s at
+    3.3k particles on 2 cores, hence the default n = 4000; n = 20000 works but takes minutes.
     """
     E, nu, pr = 1.0, 0.3, 1.0
     layout = "cubesphere" if layout is None else layout
