@@ -146,7 +146,7 @@ def time_mfpm(disc, dt, n1, n2):
     params = tuple(jnp.asarray(v, x.dtype) for v in (lam, mu, mat.rho, jnp.inf))
     nI = len(blocks(disc.structure).I)
     z = jnp.zeros((nI,), x.dtype)
-    carry = (z, z, jnp.int32(0), jnp.int32(-1), jnp.int32(0))
+    carry = (z, z, jnp.int32(0), jnp.int32(-1), jnp.int32(0), jnp.zeros((0,), x.dtype))
 
     def chunk_for(n):
         t0 = time.perf_counter()

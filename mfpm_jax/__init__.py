@@ -28,6 +28,7 @@ from ._volumes import voronoi_volumes as voronoi_volumes
 from ._dynamics import Trajectory as Trajectory
 from ._dynamics import critical_dt as critical_dt
 from ._dynamics import simulate as simulate
+from ._stabilize import Stabilization as Stabilization
 from . import scenes as scenes
 from . import stability as stability
 

@@ -26,6 +26,8 @@ from ._condense import blocks, condensed_operator
 from ._discretize import Discretization
 from ._problem import evaluate
 from ._solve import as_discretization, body_force_at, boundary_rhs, resolve, stress
+from ._stabilize import (as_stabilization, damped_critical_dt, laplacian_damping,
+                         resolve_stabilization)  # fmt: skip
 
 __all__ = ["Trajectory", "simulate", "critical_dt", "SAFETY", "GROWTH_BOUND"]
 
@@ -117,11 +119,15 @@ def _displacement_scale(disc, material, bcs, body_force, t_end, u0, v0):
         return None
 
 
-def critical_dt(problem_or_disc, material=None) -> float:
+def critical_dt(problem_or_disc, material=None, stabilization=None) -> float:
     """``2 / omega_max`` of the condensed operator ``K~ / rho`` (ARPACK, host-only).
 
     ``omega_max^2`` is the largest eigenvalue magnitude of ``K~ / rho``, found by
     ``scipy.sparse.linalg.eigs`` on a matrix-free operator (no dense eigensolve, no K~).
+    With a stabilisation (velocity damping of largest rate ``c_d``, lagged half a step) the
+    limit is the root of ``omega_max^2 dt^2 + 2 c_d dt = 4``: for Rayleigh damping
+    ``c_d = beta omega_max^2`` (exact per mode); for hyperviscosity ``c_d`` is the largest
+    eigenvalue magnitude of the damping operator (ARPACK), a conservative combination.
     """
     disc = as_discretization(problem_or_disc)
     material, _, _ = resolve(disc, material, None, None)
@@ -129,15 +135,53 @@ def critical_dt(problem_or_disc, material=None) -> float:
         raise ValueError("critical_dt is host-only: pass concrete material values.")
     key = (float(material.E), float(material.nu), float(material.rho), material.plane)
     cache = disc._cache.setdefault("critical_dt", {})
+    nI = len(blocks(disc.structure).I)
+    v0 = np.random.default_rng(0).standard_normal(nI)
     if key not in cache:
         op = _condensed_matvec(disc, material)
-        nI = len(blocks(disc.structure).I)
         A = spla.LinearOperator((nI, nI), matvec=lambda v: np.asarray(op(jnp.asarray(v))))
-        v0 = np.random.default_rng(0).standard_normal(nI)
         lam = spla.eigs(A, k=1, which="LM", v0=v0, tol=1e-6, return_eigenvectors=False,
                         ncv=min(nI, 40), maxiter=5000)  # fmt: skip
         cache[key] = 2.0 / math.sqrt(abs(complex(lam[0])))
-    return cache[key]
+    res = resolve_stabilization(disc, material, stabilization)
+    if res.kind == "none":
+        return cache[key]
+    skey = key + res.key
+    if skey not in cache:
+        omega = 2.0 / cache[key]
+        if res.kind == "rayleigh":
+            c_d = res.beta * omega * omega
+        else:
+            C = damping_matvec(disc, material, res)
+            Cop = spla.LinearOperator((nI, nI), matvec=lambda v: np.asarray(C(jnp.asarray(v))))
+            c_d = abs(complex(spla.eigs(Cop, k=1, which="LM", v0=v0, tol=1e-4, ncv=min(nI, 40),
+                                        maxiter=5000, return_eigenvectors=False)[0]))  # fmt: skip
+        cache[skey] = damped_critical_dt(omega, c_d)
+    return cache[skey]
+
+
+def damping_matvec(disc, material, res):
+    """``v_I -> C v_I``: the homogeneous damping operator on interior velocities (JAX).
+
+    Boundary velocities follow from the boundary rows with g = 0, as in the stepping.
+    """
+    lam, mu = material.lame(disc.dim)
+    boundary, force = condensed_operator(disc.structure, disc.d2, disc.d1, lam, mu)
+    bl = blocks(disc.structure)
+    nB = len(bl.B)
+    rho = jnp.asarray(material.rho)
+    damp = laplacian_damping(disc, res) if res.kind == "hyperviscosity" else None
+
+    @jax.jit
+    def C(v_I):
+        v_B = boundary(v_I, jnp.zeros((nB,), v_I.dtype))
+        if res.kind == "rayleigh":
+            return -res.beta * force(v_I, v_B) / rho
+        if res.kind == "hyperviscosity":
+            return -damp(_full(disc, bl, v_I, v_B)).reshape(-1)[bl.I]
+        return jnp.zeros_like(v_I)
+
+    return C
 
 
 def _condensed_matvec(disc, material):
@@ -166,6 +210,7 @@ def simulate(
     v0=None,
     observe=None,
     throw: bool = True,
+    stabilization=None,
     *,
     chunk: int | None = None,
     progress: bool = False,
@@ -186,6 +231,16 @@ def simulate(
         observe: optional ``f(t, u) -> pytree`` stored instead of the frames.
         throw: outside jit, raise ``RuntimeError`` on blow-up (the frames computed so far are
             attached as ``err.trajectory``).
+        stabilization: None (the default: the plain scheme), ``"rayleigh"``,
+            ``"hyperviscosity"`` or an :class:`mfpm_jax.Stabilization`: a velocity damping
+            ``s'' = A s - C v`` with the half-step velocity ``v = (s^n - s^{n-1}) / dt``
+            (``mfpm_jax/_stabilize.py``). Measured (benchmarks/README.md, "Stability"):
+            ``"rayleigh"`` (beta = 0.3 h/c) removes every growing mode of the bar and annulus
+            at k >= 13 (structured and 0.2-jittered) at no per-step cost and a ~1 % shorter
+            critical step, but its O(h) damping lowers the annulus order to about 1 and raises
+            its error 2-5x; ``"hyperviscosity"`` (p = 2) costs two Laplacian gathers per step
+            and shortens dt by ~2.5x. Neither can remove the positive real eigenvalues of k = 9
+            on jittered layouts. The dt check and ``dt=None`` use the damped critical step.
         chunk: saved frames per jitted chunk (host checks and progress between chunks).
         progress: print a progress bar on stderr.
         checkpoint: ``jax.checkpoint`` each saved group of steps, so reverse-mode memory grows
@@ -203,7 +258,9 @@ def simulate(
         raise ValueError(f"simulate: `save_every` = {save_every!r}; use an int >= 1.")
     save_every = int(save_every)
     base = disc.problem.material  # the check uses the problem's concrete material (API.md)
-    dt_crit = critical_dt(disc, base)
+    stab = as_stabilization(stabilization)
+    res = resolve_stabilization(disc, base, stab)
+    dt_crit = critical_dt(disc, base, stab)
     if dt is None:
         dt = SAFETY * dt_crit
     dt = float(dt)
@@ -216,14 +273,15 @@ def simulate(
         )
     n_steps = max(1, math.ceil(t_end / dt - 1e-9))
     dt = t_end / n_steps
-    key = (float(base.E), float(base.nu), float(base.rho), base.plane)
+    key = (float(base.E), float(base.nu), float(base.rho), base.plane) + res.key
     spec = disc._cache.get("spectrum", {}).get(key)
     if spec is not None and spec.growth_rate * t_end > GROWTH_WARN:
         warnings.warn(
             f"simulate: the condensed operator has a mode growing at {spec.growth_rate:.3g} per "
             f"unit time, so a run to t_end = {t_end:g} amplifies it by about "
             f"e^{spec.growth_rate * t_end:.1f}; expect blow-up. Use symmetric stencils (complete "
-            f"neighbour shells) or kernel weights, or shorten the run.", RuntimeWarning,
+            f"neighbour shells), kernel weights, k >= 13 with stabilization='rayleigh', or "
+            f"shorten the run.", RuntimeWarning,
             stacklevel=2,
         )
 
@@ -252,14 +310,33 @@ def simulate(
         s_B = boundary(s_I, _g_boundary(disc, bl, bcs, t, loc))
         return (force(s_I, s_B) + _interior_force(disc, body_force, t)) / rho_, s_B
 
+    damp = laplacian_damping(disc, res) if res.kind == "hyperviscosity" else None
+    beta = res.beta
+
+    def accel_damped(op, s_cur, s_prev, sB_prev, t):
+        # The damping acts on the half-step velocity v^{n-1/2} (boundary values included), so
+        # the step stays explicit. Rayleigh: K~ s + beta K~ v = K~ (s + beta v), one force.
+        (boundary, force), rho_, _ = op
+        s_B = boundary(s_cur, _g_boundary(disc, bl, bcs, t, loc))
+        v_I, v_B = (s_cur - s_prev) / dt, (s_B - sB_prev) / dt
+        f = _interior_force(disc, body_force, t)
+        if res.kind == "rayleigh":
+            return (force(s_cur + beta * v_I, s_B + beta * v_B) + f) / rho_, s_B
+        a = (force(s_cur, s_B) + f) / rho_
+        return a + damp(_full(disc, bl, v_I, v_B)).reshape(-1)[bl.I], s_B
+
     def record(t, s_I, s_B):
         u = _full(disc, bl, s_I, s_B)
         return observe(t, u) if observe is not None else u
 
     def one_step(op, carry):
-        # carry: s_prev [nI], s_cur [nI], status [] int32, failed [] int32, step [] int32
-        s_prev, s_cur, status, failed, step = carry
-        a, _ = accel(op, s_cur, step * dt)
+        # carry: s_prev [nI], s_cur [nI], status [] int32, failed [] int32, step [] int32,
+        #        sB_prev [nB] (boundary values of s_prev; [0] without damping)
+        s_prev, s_cur, status, failed, step, sB_prev = carry
+        if res.kind == "none":
+            a, sB_cur = accel(op, s_cur, step * dt)
+        else:
+            a, sB_cur = accel_damped(op, s_cur, s_prev, sB_prev, step * dt)
         s_next = 2 * s_cur - s_prev + dt * dt * a
         finite = jnp.all(jnp.isfinite(s_next))
         big = jnp.max(jnp.abs(s_next)) > op[2]
@@ -268,7 +345,8 @@ def simulate(
         status = jnp.where(status == 0, new, status).astype(jnp.int32)
         failed = jnp.where(fail_now, step + 1, failed).astype(jnp.int32)
         s_next = jnp.where(status > 0, jnp.nan, s_next)
-        return (s_cur, s_next, status, failed, step + 1)
+        sB_cur = sB_cur if res.kind != "none" else sB_prev
+        return (s_cur, s_next, status, failed, step + 1, sB_cur)
 
     def group(op, carry, n):
         return jax.lax.fori_loop(0, n, lambda _, c: one_step(op, c), carry)
@@ -288,7 +366,15 @@ def simulate(
     op0 = operator(params)
     a0, sB0 = accel(op0, U0, 0.0)
     s_prev = U0 - dt * V0 + 0.5 * dt * dt * a0
-    carry = (s_prev, U0, jnp.int32(0), jnp.int32(-1), jnp.int32(0))
+    sB_prev = jnp.zeros((0,), U0.dtype)
+    if res.kind != "none":
+        # redo the Taylor start with the damped acceleration (v^{-1/2} ~ V0 - dt a0 / 2)
+        bnd = op0[0][0]
+        sB_prev = bnd(s_prev, _g_boundary(disc, bl, bcs, -dt, loc))
+        a0, _ = accel_damped(op0, U0, s_prev, sB_prev, 0.0)
+        s_prev = U0 - dt * V0 + 0.5 * dt * dt * a0
+        sB_prev = bnd(s_prev, _g_boundary(disc, bl, bcs, -dt, loc))
+    carry = (s_prev, U0, jnp.int32(0), jnp.int32(-1), jnp.int32(0), sB_prev)
     frames = [jax.tree_util.tree_map(lambda v: v[None], record(jnp.asarray(0.0), U0, sB0))]
     times = [np.zeros(1)]
     n_saves, rest = divmod(n_steps, save_every)
@@ -299,7 +385,8 @@ def simulate(
     else:
         # One compiled chunk per (discretisation, loads, observer, dt, save_every): repeated
         # calls with new material values reuse it.
-        key = ("simulate", id(bcs), id(body_force), id(observe), dt, save_every, checkpoint)
+        key = ("simulate", id(bcs), id(body_force), id(observe), dt, save_every, checkpoint,
+               res.key)
         run_chunk = disc._cache.get(key)
         if run_chunk is None:
             run_chunk = disc._cache[key] = jax.jit(chunk_fn, static_argnums=2)

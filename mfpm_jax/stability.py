@@ -5,19 +5,27 @@ modes ``exp(+-sqrt(lambda) t)``: the physical ones have lambda on the negative r
 (``sqrt(lambda) = i omega``). MFPM collocation makes A non-symmetric, so eigenvalues can leave
 that axis, and a mode grows at the rate ``|Re sqrt(lambda)|`` whatever dt is. The
 central-difference scheme needs ``dt <= 2 / omega_max`` with ``omega_max^2 = max |lambda|``.
+
+With a stabilisation (velocity damping ``s'' = A s - C s'``, ``_stabilize.py``) the growth rate
+is the largest real part of the eigenvalues mu of the first-order system
+``[[0, I], [A, -C]]``: for Rayleigh damping (``C = -beta A``) exactly
+``mu = (beta lambda +- sqrt(beta^2 lambda^2 + 4 lambda)) / 2`` per eigenvalue of A; for
+hyperviscosity a dense eigensolve of the ``2 nI`` system (ARPACK's right-most ones beyond).
 """
 
 from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.sparse.linalg as spla
 
 from ._condense import blocks
-from ._dynamics import _condensed_matvec, dense_condensed
+from ._dynamics import _condensed_matvec, critical_dt, damping_matvec, dense_condensed
 from ._solve import as_discretization, resolve
+from ._stabilize import as_stabilization, damped_critical_dt, resolve_stabilization
 
 __all__ = ["Spectrum", "spectrum"]
 
@@ -35,6 +43,11 @@ class Spectrum:
         n_off_axis: eigenvalues off the negative real axis (relative tolerance 1e-8).
         dense: whether every eigenvalue was computed (otherwise the largest-magnitude ones
             and the squares of the first-order system's right-most eigenvalues).
+        stabilization: the damping kind (``"none"``, ``"rayleigh"``, ``"hyperviscosity"``).
+        first_order: ``[m']`` eigenvalues mu of the (damped) first-order system; without
+            damping ``+-sqrt(lambda)``. ``growth_rate = max(0, max Re mu)``.
+        decay_rate: ``-max Re mu`` when it is positive (the slowest decay of a damped
+            system; 0 without damping).
     """
 
     eigenvalues: np.ndarray
@@ -44,14 +57,21 @@ class Spectrum:
     growth_per_transit: float
     n_off_axis: int
     dense: bool
+    stabilization: str = "none"
+    first_order: np.ndarray | None = None
+    decay_rate: float = 0.0
 
 
-def spectrum(problem_or_disc, material=None, *, dense_max: int = 4000, n_extreme: int = 12):
-    """Eigenvalues of the condensed operator (host-only).
+def spectrum(problem_or_disc, material=None, *, dense_max: int = 4000, n_extreme: int = 12,
+             stabilization=None):
+    """Eigenvalues of the condensed operator (host-only), with or without damping.
 
     Args:
         problem_or_disc: a problem or discretisation.
         material: overrides the problem's material (concrete values).
+        stabilization: None or the ``stabilization`` given to :func:`mfpm_jax.simulate`;
+            growth_rate and critical_dt are then those of the damped scheme (a hyperviscous
+            first-order system of ``2 nI <= dense_max`` unknowns is solved densely).
         dense_max: up to this many interior dofs, ``numpy.linalg.eigvals`` of the dense
             condensed matrix; beyond, ARPACK on the matrix-free operator for the
             ``n_extreme`` eigenvalues of largest magnitude, largest real part and largest
@@ -88,11 +108,46 @@ def spectrum(problem_or_disc, material=None, *, dense_max: int = 4000, n_extreme
     x = np.asarray(disc.points)
     L = float(np.max(np.ptp(x, axis=0)))
     c = float(material.wave_speed(disc.dim))
-    spec = Spectrum(lam, omega_max, 2.0 / omega_max, growth, growth * L / c, off, dense)
+    res = resolve_stabilization(disc, material, as_stabilization(stabilization))
+    crit = 2.0 / omega_max
+    first, decay = np.concatenate([root, -root]), 0.0
+    if res.kind != "none":
+        first = _damped_first_order(disc, material, res, lam, dense_max, n_extreme)
+        top = float(np.max(first.real))
+        growth, decay = max(top, 0.0), max(-top, 0.0)
+        # the damped explicit limit (exact per mode for Rayleigh; see critical_dt)
+        if res.kind == "rayleigh":
+            crit = damped_critical_dt(omega_max, res.beta * omega_max**2)
+        else:
+            crit = critical_dt(disc, material, stabilization)
+    spec = Spectrum(lam, omega_max, crit, growth, growth * L / c, off, dense, res.kind, first,
+                    decay)  # fmt: skip
     # simulate() reads this to warn about runs that the spectrum says will grow
-    key = (float(material.E), float(material.nu), float(material.rho), material.plane)
+    key = (float(material.E), float(material.nu), float(material.rho), material.plane) + res.key
     disc._cache.setdefault("spectrum", {})[key] = spec
     return spec
+
+
+def _damped_first_order(disc, material, res, lam, dense_max, n_extreme):
+    """Eigenvalues mu of ``[[0, I], [A, -C]]`` for the resolved damping."""
+    if res.kind == "rayleigh":
+        # C = -beta A commutes with A: mu^2 - beta lambda mu - lambda = 0 for each lambda
+        lam = lam.astype(complex)
+        b = res.beta * lam
+        s = np.sqrt(b * b + 4 * lam)
+        return np.concatenate([(b + s) / 2, (b - s) / 2])
+    nI = len(blocks(disc.structure).I)
+    C = damping_matvec(disc, material, res)
+    op = _condensed_matvec(disc, material)
+    if 2 * nI <= dense_max:
+        A = dense_condensed(disc, material)
+        Cd = np.asarray(jax.vmap(C, in_axes=1, out_axes=1)(jnp.eye(nI, dtype=disc.points.dtype)))
+        M = np.block([[np.zeros((nI, nI)), np.eye(nI)], [A, -Cd]])
+        return np.linalg.eigvals(M)
+    F = spla.LinearOperator((2 * nI, 2 * nI), matvec=lambda w: np.concatenate(
+        [w[nI:], np.asarray(op(jnp.asarray(w[:nI]))) - np.asarray(C(jnp.asarray(w[nI:])))]))
+    v0 = np.random.default_rng(0).standard_normal(2 * nI)
+    return _eigs(F, min(n_extreme, 2 * nI - 2), "LR", v0)
 
 
 def _eigs(A, k, which, v0, maxiter=3000):

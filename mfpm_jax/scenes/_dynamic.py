@@ -102,7 +102,8 @@ def _bar_report(scene, disc, opts):
     mat = scene.problem.material
     traj = simulate(disc, opts["t_end"], dt=opts.get("dt"), save_every=opts.get("save_every") or 1,
                     observe=_sigma_xx_observer(disc, mat, rows), throw=False,
-                    progress=opts.get("progress", False))  # fmt: skip
+                    progress=opts.get("progress", False),
+                    stabilization=opts.get("stabilization"))  # fmt: skip
     x = np.asarray(disc.points)[rows, 0]
     t = np.asarray(traj.times)
     ex = np.asarray(_exact.bar_stress_xx(x[None, :], t[:, None], BAR["L"], 1.0, BAR["sigma0"],
@@ -111,7 +112,8 @@ def _bar_report(scene, disc, opts):
     s0 = abs(BAR["sigma0"])
     errors = {"stress_l2": float(np.sqrt(np.mean((num - ex) ** 2)) / s0),
               "stress_max": float(np.max(np.abs(num - ex)) / s0)}  # fmt: skip
-    return traj, errors, {"critical_dt": critical_dt(disc)}, {"x": x, "t": t, "num": num,
+    crit = critical_dt(disc, stabilization=opts.get("stabilization"))
+    return traj, errors, {"critical_dt": crit}, {"x": x, "t": t, "num": num,
                                                                "exact": ex}  # fmt: skip
 
 
@@ -143,7 +145,8 @@ def annulus(n=4000, layout=None, jitter=0.0, seed=0) -> Scene:
 def _annulus_report(scene, disc, opts):
     v0 = lambda x: _exact.annulus_velocity(x, 0.0)
     traj = simulate(disc, opts["t_end"], dt=opts.get("dt"), save_every=opts.get("save_every") or 1,
-                    v0=v0, throw=False, progress=opts.get("progress", False))  # fmt: skip
+                    v0=v0, throw=False, progress=opts.get("progress", False),
+                    stabilization=opts.get("stabilization"))  # fmt: skip
     x = np.asarray(disc.points)
     t = np.asarray(traj.times)
     u = np.asarray(traj.displacement)
@@ -153,7 +156,7 @@ def _annulus_report(scene, disc, opts):
     ref = max(np.linalg.norm(e) for e in ex)
     errs = [float(np.linalg.norm(u[i] - ex[i]) / ref) for i in range(1, len(t))]
     return traj, {"displacement_l2": errs[-1], "displacement_l2_max": max(errs)}, {
-        "critical_dt": critical_dt(disc)}, {"t": t[1:], "err": np.array(errs)}
+        "critical_dt": critical_dt(disc, stabilization=opts.get("stabilization"))}, {"t": t[1:], "err": np.array(errs)}
 
 
 def rod_frequencies(n=200, layout=None, jitter=0.0, seed=0, k=None, n_modes=5):
@@ -182,7 +185,7 @@ def run_dynamic_scene(scene: Scene, opts: dict) -> dict:
     if len(blocks(disc.structure).I) <= opts.get("spectrum_max", 0):  # opt-in: dense eigvals
         from ..stability import spectrum
 
-        growth = spectrum(disc).growth_rate
+        growth = spectrum(disc, stabilization=opts.get("stabilization")).growth_rate
     crit = quantities.get("critical_dt")
     stable = int(traj.result) == 0 and (crit is None or traj.dt <= crit * (1 + 1e-9))
     return {
