@@ -236,11 +236,13 @@ def simulate(
             ``s'' = A s - C v`` with the half-step velocity ``v = (s^n - s^{n-1}) / dt``
             (``mfpm_jax/_stabilize.py``). Measured (benchmarks/README.md, "Stability"):
             ``"rayleigh"`` (beta = 0.3 h/c) removes every growing mode of the bar and annulus
-            at k >= 13 (structured and 0.2-jittered) at no per-step cost and a ~1 % shorter
-            critical step, but its O(h) damping lowers the annulus order to about 1 and raises
-            its error 2-5x; ``"hyperviscosity"`` (p = 2) costs two Laplacian gathers per step
-            and shortens dt by ~2.5x. Neither can remove the positive real eigenvalues of k = 9
-            on jittered layouts. The dt check and ``dt=None`` use the damped critical step.
+            at k >= 13 (structured and 0.2-jittered) with no extra operator application per
+            step, but shortens the critical step by ~30 % and its O(h) damping costs accuracy
+            (annulus order and errors in the README); ``"hyperviscosity"`` (p = 2,
+            gamma = 0.1 c/h) costs two Laplacian gathers per step, shortens dt by 35-55 % and
+            leaves a small growth (3e-3) on the k = 9 bar. Neither can remove the positive real
+            eigenvalues of k = 9 on jittered layouts, so the default stays None. The dt check
+            and ``dt=None`` use the damped critical step.
         chunk: saved frames per jitted chunk (host checks and progress between chunks).
         progress: print a progress bar on stderr.
         checkpoint: ``jax.checkpoint`` each saved group of steps, so reverse-mode memory grows

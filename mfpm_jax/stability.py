@@ -83,8 +83,15 @@ def spectrum(problem_or_disc, material=None, *, dense_max: int = 4000, n_extreme
     disc = as_discretization(problem_or_disc)
     material, _, _ = resolve(disc, material, None, None)
     nI = len(blocks(disc.structure).I)
-    if nI <= dense_max:
-        lam = np.linalg.eigvals(dense_condensed(disc, material))
+    mkey = (float(material.E), float(material.nu), float(material.rho), material.plane)
+    # The plain eigenvalues are cached per material, so that asking for the same spectrum with
+    # another stabilisation costs only the damped part.
+    ecache = disc._cache.setdefault("eigenvalues", {})
+    ekey = mkey + (nI <= dense_max, n_extreme)
+    if ekey in ecache:
+        lam, dense = ecache[ekey]
+    elif nI <= dense_max:
+        lam = np.linalg.eigvals(_dense(disc, material))
         dense = True
     else:
         op = _condensed_matvec(disc, material)
@@ -99,6 +106,7 @@ def spectrum(problem_or_disc, material=None, *, dense_max: int = 4000, n_extreme
         mu = _eigs(F, min(n_extreme, 2 * nI - 2), "LR", np.concatenate([v0, v0]))
         lam = np.concatenate([lam, mu**2])
         dense = False
+    ecache[ekey] = (lam, dense)
     mag = np.abs(lam)
     omega_max = float(np.sqrt(mag.max()))
     root = np.sqrt(lam.astype(complex))
@@ -140,7 +148,7 @@ def _damped_first_order(disc, material, res, lam, dense_max, n_extreme):
     C = damping_matvec(disc, material, res)
     op = _condensed_matvec(disc, material)
     if 2 * nI <= dense_max:
-        A = dense_condensed(disc, material)
+        A = _dense(disc, material)
         Cd = np.asarray(jax.vmap(C, in_axes=1, out_axes=1)(jnp.eye(nI, dtype=disc.points.dtype)))
         M = np.block([[np.zeros((nI, nI)), np.eye(nI)], [A, -Cd]])
         return np.linalg.eigvals(M)
@@ -148,6 +156,14 @@ def _damped_first_order(disc, material, res, lam, dense_max, n_extreme):
         [w[nI:], np.asarray(op(jnp.asarray(w[:nI]))) - np.asarray(C(jnp.asarray(w[nI:])))]))
     v0 = np.random.default_rng(0).standard_normal(2 * nI)
     return _eigs(F, min(n_extreme, 2 * nI - 2), "LR", v0)
+
+
+def _dense(disc, material):
+    key = (float(material.E), float(material.nu), float(material.rho), material.plane)
+    cache = disc._cache.setdefault("dense_condensed", {})
+    if key not in cache:
+        cache[key] = dense_condensed(disc, material)
+    return cache[key]
 
 
 def _eigs(A, k, which, v0, maxiter=3000):
