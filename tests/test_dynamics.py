@@ -118,8 +118,9 @@ def test_annulus_converges():
         assert rep["stable"]
         ns.append(rep["n_particles"])
         errs.append(rep["errors"]["displacement_l2"])
-    # Measured 4.4e-2, 2.6e-2, 1.4e-2, 7.9e-3: order 1.7 (issue 4 asks >= 1.8; see its note).
-    assert fitted_order(ns, errs, 2) >= 1.6, errs
+    # Scene defaults k = 13, kernel weights: measured 6.4e-2, 3.4e-2, 1.6e-2, 7.6e-3, order 2.17
+    # (k = 9 / voronoi gave 1.74).
+    assert fitted_order(ns, errs, 2) >= 1.8, errs
     assert all(b < a for a, b in zip(errs, errs[1:])), errs
 
 

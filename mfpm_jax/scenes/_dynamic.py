@@ -137,7 +137,11 @@ def annulus(n=4000, layout=None, jitter=0.0, seed=0) -> Scene:
         "annulus", problem,
         lambda x, t=0.0: _exact.annulus_displacement(jnp.asarray(x), t),
         lambda x, t=0.0: _exact.annulus_stress(jnp.asarray(x), t, E, nu, "strain"),
-        {"k": 9, "weights": "voronoi", "t_end": 1.0, "dt": None, "save_every": None},
+        # k = 13 with kernel weights: displacement_l2 order 2.17 at fixed CFL 0.9 (6.4e-2,
+        # 3.4e-2, 1.6e-2, 7.6e-3 at 270-1943 particles), against 1.74 for k = 9 / voronoi.
+        # Its spectrum has growth ~0.45 per unit time: harmless at t_end = 1, not for many
+        # periods (then add stabilization="rayleigh"; benchmarks/README.md, Stability).
+        {"k": 13, "weights": "kernel", "t_end": 1.0, "dt": None, "save_every": None},
         _annulus_report, dynamic=True,
     )  # fmt: skip
 
