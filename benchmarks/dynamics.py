@@ -153,9 +153,9 @@ def time_mfpm(disc, dt, n1, n2):
         tr = mf.simulate(disc, n * dt, dt=dt, save_every=n, observe=obs, throw=False)
         jax.block_until_ready(tr.observed)
         tc = time.perf_counter() - t0
-        key = [k for k in disc._cache if isinstance(k, tuple) and k[0] == "simulate"
-               and k[5] == n and k[3] == id(obs)]  # fmt: skip
-        f = disc._cache[key[-1]]
+        lru = disc._cache["simulate"]  # key: (bcs, body_force, observe, dt, save_every, ...)
+        key = [k for k in lru if k[4] == n and k[2] == id(obs)]
+        f = lru[key[-1]][0]  # (chunk, start, tail)
         return (lambda: jax.block_until_ready(f(params, carry, 1))), tc, tr
 
     f1, c1, _ = chunk_for(n1)

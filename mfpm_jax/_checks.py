@@ -6,7 +6,10 @@ the argument, what was wrong, and the fix.
 
 from __future__ import annotations
 
+import contextlib
+
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -71,3 +74,15 @@ def _head(idx, n: int = 8) -> str:
 
 
 head = _head
+
+
+def eager():
+    """``jax.ensure_compile_time_eval()`` under an outer trace, else a no-op context.
+
+    Host set-up on concrete values (operator weights, critical_dt) called from inside a user's
+    jit/grad must run eagerly rather than be staged into the caller's trace. Outside a trace
+    the context would only make jitted kernels run op by op, one compile per primitive.
+    """
+    if isinstance(jnp.zeros(()) + 0, jax.core.Tracer):
+        return jax.ensure_compile_time_eval()
+    return contextlib.nullcontext()

@@ -122,6 +122,41 @@ def _ell_matvec(vals, cols, x):
     return jnp.sum(vals * x[cols], axis=1)
 
 
+@functools.lru_cache(maxsize=8)
+def _builder(structure: Structure):
+    """One jitted build of the condensed blocks per structure: called eagerly (critical_dt,
+    spectra) it compiles once, instead of once per primitive; under a trace it inlines."""
+    bl = blocks(structure)
+    nB, dim = len(bl.B), structure.dim
+
+    def ell_vals(d, name):
+        return jnp.concatenate([d, jnp.zeros((1,), d.dtype)])[bl.ell[name][0]]
+
+    @jax.jit
+    def build(d2, d1, lam, mu):
+        data = matrix_values(structure.pattern, structure.plan, d2, d1, lam, mu, dim)
+        dII, dIB, dBI, dBB = (data[bl.pos[k]] for k in ("II", "IB", "BI", "BB"))
+        # Equilibrate boundary rows (value rows ~1, traction rows ~E/h): exact, better
+        # conditioned.
+        scale = jax.lax.stop_gradient(jax.ops.segment_max(
+            jnp.abs(jnp.concatenate([dBB, dBI])),
+            np.concatenate([bl.rows["BB"], bl.rows["BI"]]), num_segments=nB))  # fmt: skip
+        dBB = dBB / scale[bl.rows["BB"]]
+        dBI = dBI / scale[bl.rows["BI"]]
+        if bl.block_local:
+            pb, cc, ee = bl.bb_block
+            bb = jnp.linalg.inv(jnp.zeros((bl.n_bp, dim, dim), data.dtype).at[pb, cc, ee].add(dBB))
+        elif bl.bb_solver is None:  # small general K_BB: dense inverse, once per operator build
+            K_BB = jnp.zeros((nB, nB), data.dtype).at[bl.rows["BB"], bl.cols["BB"]].add(dBB)
+            bb = jnp.linalg.inv(K_BB)
+        else:
+            bb = dBB  # the host LU is built (and cached) from the values
+        return {"II": ell_vals(dII, "II"), "IB": ell_vals(dIB, "IB"),
+                "BI": ell_vals(dBI, "BI"), "scale": scale, "bb": bb}  # fmt: skip
+
+    return build
+
+
 def condensed_operator(structure: Structure, d2, d1, lam, mu):
     """Closures for the condensed dynamics (JAX, traceable in the material).
 
@@ -130,45 +165,27 @@ def condensed_operator(structure: Structure, d2, d1, lam, mu):
         ``accel_I(s_I, s_B) -> K_II s_I + K_IB s_B`` is the elastic force on interior dofs.
     """
     bl = blocks(structure)
-    data = matrix_values(structure.pattern, structure.plan, d2, d1, lam, mu, structure.dim)
-    nB = len(bl.B)
-    dII, dIB, dBI, dBB = (data[bl.pos[k]] for k in ("II", "IB", "BI", "BB"))
-    # Equilibrate boundary rows (value rows ~1, traction rows ~E/h): exact, better conditioned.
-    scale = jax.lax.stop_gradient(jax.ops.segment_max(
-        jnp.abs(jnp.concatenate([dBB, dBI])),
-        np.concatenate([bl.rows["BB"], bl.rows["BI"]]), num_segments=nB))  # fmt: skip
-    dBB = dBB / scale[bl.rows["BB"]]
-    dBI = dBI / scale[bl.rows["BI"]]
-    dim = structure.dim
+    arr = _builder(structure)(d2, d1, lam, mu)
+    dim, bb = structure.dim, arr["bb"]
     if bl.block_local:
-        pb, cc, ee = bl.bb_block
-        blk = jnp.zeros((bl.n_bp, dim, dim), data.dtype).at[pb, cc, ee].add(dBB)
-        inv = jnp.linalg.inv(blk)
 
         def solve_bb(r):
-            return jnp.einsum("pce,pe->pc", inv, r.reshape(bl.n_bp, dim)).reshape(-1)
-    elif bl.bb_solver is None:  # small general K_BB: dense inverse, once per operator build
-        K_BB = jnp.zeros((nB, nB), data.dtype).at[bl.rows["BB"], bl.cols["BB"]].add(dBB)
-        inv_bb = jnp.linalg.inv(K_BB)
+            return jnp.einsum("pce,pe->pc", bb, r.reshape(bl.n_bp, dim)).reshape(-1)
+    elif bl.bb_solver is None:
 
         def solve_bb(r):
-            return inv_bb @ r
+            return bb @ r
     else:
+
         def solve_bb(r):
-            return linear_solve(bl.bb_solver, dBB, r)
+            return linear_solve(bl.bb_solver, bb, r)
 
-    def ell_vals(d, name):
-        pos, col = bl.ell[name]
-        return jnp.concatenate([d, jnp.zeros((1,), d.dtype)])[pos], col
-
-    vII, cII = ell_vals(dII, "II")
-    vIB, cIB = ell_vals(dIB, "IB")
-    vBI, cBI = ell_vals(dBI, "BI")
+    cII, cIB, cBI = (bl.ell[k][1] for k in ("II", "IB", "BI"))
 
     def boundary(s_I, g):
-        return solve_bb(g / scale - _ell_matvec(vBI, cBI, s_I))
+        return solve_bb(g / arr["scale"] - _ell_matvec(arr["BI"], cBI, s_I))
 
     def force_I(s_I, s_B):
-        return _ell_matvec(vII, cII, s_I) + _ell_matvec(vIB, cIB, s_B)
+        return _ell_matvec(arr["II"], cII, s_I) + _ell_matvec(arr["IB"], cIB, s_B)
 
     return boundary, force_I

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._assembly import Pattern, build_pattern, first_names, second_names
-from ._checks import is_traced
+from ._checks import eager, is_traced
 from ._linsolve import HostSolver
 from ._neighbours import DEFAULT_K, neighbours
 from ._operators import Operators, build_weights, check_stencils, operators
@@ -95,7 +95,7 @@ class Discretization:
             return self._cache[name]
         if is_traced(self.points):
             return build()
-        with jax.ensure_compile_time_eval():
+        with eager():
             val = build()
         self._cache[name] = val
         return val

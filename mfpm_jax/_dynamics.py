@@ -9,6 +9,7 @@ the host checks for blow-up, so a long run keeps every frame computed before a f
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import math
@@ -21,19 +22,24 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse.linalg as spla
 
-from ._checks import is_traced
+from ._checks import eager, is_traced
 from ._condense import blocks, condensed_operator
 from ._discretize import Discretization
 from ._problem import evaluate
 from ._solve import as_discretization, body_force_at, boundary_rhs, resolve, stress
-from ._stabilize import (as_stabilization, damped_critical_dt, laplacian_damping,
-                         resolve_stabilization)  # fmt: skip
+from ._stabilize import (
+    as_stabilization,
+    damped_critical_dt,
+    laplacian_damping,
+    resolve_stabilization,  # fmt: skip
+)
 
 __all__ = ["Trajectory", "simulate", "critical_dt", "SAFETY", "GROWTH_BOUND"]
 
 SAFETY = 0.9  # dt = SAFETY * critical step when dt is None
 GROWTH_BOUND = 1e6  # a state larger than this times the problem's displacement scale has blown up
 GROWTH_WARN = 10.0  # warn when a known spectrum predicts more than e^10 amplification
+SIMULATE_CACHE = 16  # compiled chunks kept per discretisation (least recently used dropped)
 
 
 @functools.partial(
@@ -50,8 +56,10 @@ class Trajectory:
         displacement: ``[T, N, dim]`` frames, boundary values included (None with ``observe``).
         observed: what ``observe(t, u)`` returned, stacked over saved times, or None.
         result: 0 ok, 1 non-finite state, 2 growth past the bound.
-        failed_step: first failing step, -1 if none. Frames after it are NaN.
-        dt: the step used; n_steps: the number of steps.
+        failed_step: first failing step, -1 if none. Inside jit the frames after it are NaN;
+            outside jit (``err.trajectory``, or ``throw=False``) the trajectory stops at the last
+            frame saved before it.
+        dt: the step used; n_steps: the number of steps planned.
     """
 
     times: jax.Array
@@ -98,21 +106,40 @@ def _initial(value, x, dim):
 
 
 def _displacement_scale(disc, material, bcs, body_force, t_end, u0, v0):
-    """A characteristic displacement, for the growth bound (host; None if traced)."""
+    """A characteristic displacement, for the growth bound (host; None if traced).
+
+    The loads are sampled at 1025 times (a jitted ``vmap`` over time, compiled once per load
+    set), so a short pulse in a long run is not missed; loads that cannot be vmapped over t
+    fall back to 33 samples.
+    """
     try:
-        ts = np.linspace(0.0, float(t_end), 33)
         x = disc.points
         L = float(np.max(np.ptp(np.asarray(x), axis=0)))
         E = float(material.E)
         c = float(material.wave_speed(disc.dim))
-        scale = 0.0
-        for t in ts:
-            gT, gV = boundary_rhs(disc, bcs, float(t))
-            scale = max(scale, float(jnp.max(jnp.abs(gV), initial=0.0)),
-                        float(jnp.max(jnp.abs(gT), initial=0.0)) * L / E)  # fmt: skip
+        nB = max(len(disc.plan.t_particle) + len(disc.plan.v_particle), 1)
+        # a fixed count (not tied to n_steps) so the eager ops are compiled once per size
+        n_t = int(min(1025, max(33, 20_000_000 // (nB + len(disc.plan.interior)))))
+
+        def peaks(t):
+            gT, gV = boundary_rhs(disc, bcs, t)
+            out = [jnp.max(jnp.abs(gV), initial=0.0), jnp.max(jnp.abs(gT), initial=0.0) * L / E]
             if body_force is not None:
-                scale = max(scale, float(jnp.max(jnp.abs(body_force_at(disc, body_force, t))))
-                            * L * L / E)  # fmt: skip
+                out.append(jnp.max(jnp.abs(body_force_at(disc, body_force, t))) * L * L / E)
+            return jnp.max(jnp.stack(out))
+
+        ts = np.linspace(0.0, float(t_end), max(n_t, 2))
+        cache = disc._cache.setdefault("scale", collections.OrderedDict())
+        key = (id(bcs), id(body_force), L / E)
+        try:
+            if key not in cache:  # compiled once per load set (the closure keeps bcs alive)
+                cache[key] = jax.jit(lambda t: jnp.max(jax.vmap(peaks)(t)))
+                while len(cache) > SIMULATE_CACHE:
+                    cache.popitem(last=False)
+            scale = float(cache[key](jnp.asarray(ts, x.dtype)))
+        except (jax.errors.ConcretizationTypeError, TypeError, ValueError):
+            cache.pop(key, None)
+            scale = max(float(peaks(float(t))) for t in np.linspace(0.0, float(t_end), 33))
         scale = max(scale, float(jnp.max(jnp.abs(u0))), float(jnp.max(jnp.abs(v0))) * L / c)
         return scale if scale > 0 else 1.0
     except (jax.errors.ConcretizationTypeError, TypeError):
@@ -140,7 +167,7 @@ def critical_dt(problem_or_disc, material=None, stabilization=None) -> float:
     if key not in cache:
         # under an outer jit (e.g. jax.jit(jax.grad(loss)) around simulate) the concrete
         # set-up must run eagerly, not be staged into the caller's trace
-        with jax.ensure_compile_time_eval():
+        with eager():
             cache[key] = _critical_dt(disc, material)
     res = resolve_stabilization(disc, material, stabilization)
     if res.kind == "none":
@@ -151,7 +178,7 @@ def critical_dt(problem_or_disc, material=None, stabilization=None) -> float:
         if res.kind == "rayleigh":
             c_d = res.beta * omega * omega
         else:
-            with jax.ensure_compile_time_eval():
+            with eager():
                 C = damping_matvec(disc, material, res)
                 Cop = spla.LinearOperator((nI, nI),
                                           matvec=lambda v: np.asarray(C(jnp.asarray(v))))
@@ -395,20 +422,31 @@ def simulate(
             out = jax.tree_util.tree_map(lambda a, t: jnp.concatenate([a, t]), out, tail)
         return carry, out
 
-    # start: s^{-1} from a Taylor step so that the scheme is second order with v0
-    op0 = operator(params)
-    a0, sB0 = accel(op0, U0, 0.0)
-    s_prev = U0 - dt * V0 + 0.5 * dt * dt * a0
-    sB_prev = jnp.zeros((0,), U0.dtype)
-    if res.kind != "none":
-        # redo the Taylor start with the damped acceleration (v^{-1/2} ~ V0 - dt a0 / 2)
-        bnd = op0[0][0]
-        sB_prev = bnd(s_prev, _g_boundary(disc, bl, bcs, -dt, loc))
-        a0, _ = accel_damped(op0, U0, s_prev, sB_prev, 0.0)
+    def start_fn(p, U0, V0):
+        # s^{-1} from a Taylor step so that the scheme is second order with v0
+        op0 = operator(p)
+        a0, sB0 = accel(op0, U0, 0.0)
         s_prev = U0 - dt * V0 + 0.5 * dt * dt * a0
-        sB_prev = bnd(s_prev, _g_boundary(disc, bl, bcs, -dt, loc))
-    carry = (s_prev, U0, jnp.int32(0), jnp.int32(-1), jnp.int32(0), sB_prev)
-    frames = [jax.tree_util.tree_map(lambda v: v[None], record(jnp.asarray(0.0), U0, sB0))]
+        sB_prev = jnp.zeros((0,), U0.dtype)
+        if res.kind != "none":
+            # redo the Taylor start with the damped acceleration (v^{-1/2} ~ V0 - dt a0 / 2)
+            bnd = op0[0][0]
+            sB_prev = bnd(s_prev, _g_boundary(disc, bl, bcs, -dt, loc))
+            a0, _ = accel_damped(op0, U0, s_prev, sB_prev, 0.0)
+            s_prev = U0 - dt * V0 + 0.5 * dt * dt * a0
+            sB_prev = bnd(s_prev, _g_boundary(disc, bl, bcs, -dt, loc))
+        carry = (s_prev, U0, jnp.int32(0), jnp.int32(-1), jnp.int32(0), sB_prev)
+        frame = jax.tree_util.tree_map(lambda v: v[None], record(jnp.asarray(0.0), U0, sB0))
+        return carry, frame
+
+    def tail_fn(p, carry, n):
+        # the steps after the last full saved group, and the final frame
+        op = operator(p)
+        carry = group(op, carry, n)
+        _, s_B = accel(op, carry[1], carry[4] * dt)
+        return carry, jax.tree_util.tree_map(lambda v: v[None],
+                                             record(carry[4] * dt, carry[1], s_B))  # fmt: skip
+
     times = [np.zeros(1)]
     n_saves, rest = divmod(n_steps, save_every)
     traced = is_traced((U0, V0, params, x))
@@ -416,15 +454,23 @@ def simulate(
     # holds every saved frame and the checkpointing above spans the whole run.
     chunk = chunk or (max(n_saves, 1) if traced else max(1, min(n_saves, 200)))
     if traced:
-        run_chunk = chunk_fn
+        run_chunk, run_start, run_tail = chunk_fn, start_fn, tail_fn
     else:
         # One compiled chunk per (discretisation, loads, observer, dt, save_every): repeated
-        # calls with new material values reuse it.
-        key = ("simulate", id(bcs), id(body_force), id(observe), dt, save_every, checkpoint,
-               res.key)
-        run_chunk = disc._cache.get(key)
-        if run_chunk is None:
-            run_chunk = disc._cache[key] = jax.jit(chunk_fn, static_argnums=2)
+        # calls with new material values reuse it. The entry's closure keeps bcs, body_force
+        # and observe alive, so their ids cannot be reused while it is cached; the LRU bound
+        # stops a loop that passes fresh load closures from holding every compiled chunk.
+        key = (id(bcs), id(body_force), id(observe), dt, save_every, checkpoint, res.key)
+        lru = disc._cache.setdefault("simulate", collections.OrderedDict())
+        if key not in lru:
+            lru[key] = (jax.jit(chunk_fn, static_argnums=2), jax.jit(start_fn),
+                        jax.jit(tail_fn, static_argnums=2))  # fmt: skip
+            while len(lru) > SIMULATE_CACHE:
+                lru.popitem(last=False)
+        lru.move_to_end(key)
+        run_chunk, run_start, run_tail = lru[key]
+    carry, frame0 = run_start(params, U0, V0)
+    frames = [frame0]
 
     done, t0 = 0, time.perf_counter()
     fail_msg = None
@@ -440,16 +486,19 @@ def simulate(
             fail_msg = int(carry[2])
             break
     if rest and fail_msg is None:
-        carry = group(op0, carry, rest)
-        _, s_B = accel(op0, carry[1], carry[4] * dt)
-        frames.append(jax.tree_util.tree_map(lambda v: v[None], record(n_steps * dt, carry[1],
-                                                                       s_B)))  # fmt: skip
+        carry, frame = run_tail(params, carry, rest)
+        frames.append(frame)
         times.append(np.array([n_steps * dt]))
     if progress and not traced:
         sys.stderr.write("\n")
     stacked = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *frames)
+    times = np.concatenate(times)
+    if fail_msg is not None:  # keep the frames saved before the failing step (all finite)
+        keep = max(int(np.searchsorted(times, (int(carry[3]) - 0.5) * dt)), 1)
+        times = times[:keep]
+        stacked = jax.tree_util.tree_map(lambda v: v[:keep], stacked)
     traj = Trajectory(
-        jnp.asarray(np.concatenate(times)), None if observe is not None else stacked,
+        jnp.asarray(times), None if observe is not None else stacked,
         stacked if observe is not None else None, carry[2], carry[3], disc, material, dt, n_steps,
     )  # fmt: skip
     if fail_msg is not None and throw:

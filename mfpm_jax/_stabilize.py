@@ -35,6 +35,8 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import eager
+
 __all__ = ["Stabilization", "STABILIZATIONS", "as_stabilization", "damped_critical_dt"]
 
 STABILIZATIONS = ("none", "rayleigh", "hyperviscosity")
@@ -111,7 +113,8 @@ def resolve_stabilization(disc, material, stab) -> Resolved:
     stab = as_stabilization(stab)
     h = local_lengths(disc)
     hm = float(np.mean(h))
-    c = float(material.wave_speed(disc.dim))
+    with eager():  # concrete host numbers even when simulate runs under the caller's jit
+        c = float(material.wave_speed(disc.dim))
     alpha = DEFAULT_ALPHA[stab.kind] if stab.alpha is None else float(stab.alpha)
     beta = gamma = 0.0
     if stab.kind == "rayleigh":

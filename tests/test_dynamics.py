@@ -137,7 +137,9 @@ def test_blow_up_is_reported_with_frames_so_far():
         mf.simulate(disc, 30.0, save_every=20, chunk=5)
     traj = info.value.trajectory
     assert int(traj.result) in (1, 2) and int(traj.failed_step) > 0
-    assert len(traj.times) > 1
+    assert len(traj.times) > 1 and float(traj.times[-1]) < int(traj.failed_step) * traj.dt
+    assert np.all(np.isfinite(np.asarray(traj.displacement)))  # frames so far, all usable
+    assert len(traj.displacement) == len(traj.times)
     quiet = mf.simulate(disc, 30.0, save_every=20, chunk=5, throw=False)
     assert int(quiet.result) in (1, 2)
 
