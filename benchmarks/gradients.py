@@ -155,13 +155,17 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--parts", default="statics,dynamics,sweeps",
                     help="comma-separated subset of statics,dynamics,sweeps")  # fmt: skip
+    ap.add_argument("--statics-n", type=int, nargs="*", default=None,
+                    help="particle counts for the statics part (default 1e4 1e5)")  # fmt: skip
     a = ap.parse_args()
     parts = a.parts.split(",")
     rows = []
     if "statics" in parts:
-        for n in (2000,) if a.quick else (10_000, 100_000):
-            rows += statics(n, positions=n <= 10_000)
-            print(rows[-1], flush=True)
+        for n in a.statics_n or ((2000,) if a.quick else (10_000, 100_000)):
+            new = statics(n, positions=n <= 10_000)
+            rows += new
+            for r in new:
+                print(r, flush=True)
     if "dynamics" in parts:
         rows += dynamics(400, (300, 1000) if a.quick else (1000, 10_000))
     if "sweeps" in parts:
