@@ -30,6 +30,7 @@ __all__ = ["HostSolver", "linear_solve", "DIRECT_MAX_DOFS"]
 # Above this many unknowns the automatic choice is ILU-preconditioned GMRES (2D), and above a
 # third of it in 3D, where LU fill grows much faster. See benchmarks/README.md.
 DIRECT_MAX_DOFS = 600_000
+CACHE_BYTES = 2 * 1024**3  # factors kept beyond the newest, by their L + U size
 
 
 class HostSolver:
@@ -85,9 +86,19 @@ class HostSolver:
         self.n_factorisations += 1
         with self._lock:
             self._cache[key] = fac
-            while len(self._cache) > self.cache_size:
+            # Bound by count and by bytes: at 2e5 dofs one SuperLU factor of a k = 21 Kirsch
+            # matrix is several GB, and four of them were killed for memory on 24 GB.
+            while len(self._cache) > 1 and (len(self._cache) > self.cache_size
+                                            or self._bytes() > CACHE_BYTES):  # fmt: skip
                 self._cache.popitem(last=False)
         return fac
+
+    def _bytes(self) -> int:
+        total = 0
+        for _, f, _ in self._cache.values():
+            if hasattr(f, "L") and hasattr(f, "U"):
+                total += 12 * (f.L.nnz + f.U.nnz)  # float64 value + int32 index
+        return total
 
     def solve(self, data, b, trans: bool = False) -> np.ndarray:
         """Solve ``K x = b`` (or ``K^T x = b``) on the host; ``b`` is ``[ndof]`` or ``[ndof, r]``."""
