@@ -217,8 +217,8 @@ def _critical_dt(disc, material):
     op = _condensed_matvec(disc, material)
     nI = len(blocks(disc.structure).I)
     if nI <= 64:  # ARPACK needs ncv < nI; a dense eigensolve is instant here
-        cols = jax.vmap(op, in_axes=1, out_axes=1)(jnp.eye(nI, dtype=disc.points.dtype))
-        return 2.0 / math.sqrt(float(np.max(np.abs(np.linalg.eigvals(np.asarray(cols))))))
+        lam = np.linalg.eigvals(dense_condensed(disc, material))
+        return 2.0 / math.sqrt(float(np.max(np.abs(lam))))
     A = spla.LinearOperator((nI, nI), matvec=lambda v: np.asarray(op(jnp.asarray(v))))
     v0 = np.random.default_rng(0).standard_normal(nI)
     # tol 1e-4 with 20 Arnoldi vectors: on the 2D bar at N = 1e4 |lambda| agreed with tol 1e-6 /

@@ -4,10 +4,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import scipy.sparse as sp
+from helpers import dense_blocks
 
 import mfpm_jax as mf
-from mfpm_jax._assembly import matrix_values
 from mfpm_jax._condense import blocks
 from mfpm_jax._solve import boundary_rhs
 
@@ -20,14 +19,9 @@ def fitted_order(ns, errs, dim):
 def reference_trajectory(disc, dt, n_steps):
     """Leapfrog on the full collocated system, boundary rows solved densely every step."""
     mat, dim = disc.problem.material, disc.dim
-    lam, mu = mat.lame(dim)
-    data = np.asarray(matrix_values(disc.structure.pattern, disc.plan, disc.d2, disc.d1,
-                                    lam, mu, dim))  # fmt: skip
-    p = disc.structure.pattern
-    K = sp.csr_matrix((data, p.indices, p.indptr), shape=p.shape).toarray()
     bl = blocks(disc.structure)
     I, B = bl.I, bl.B
-    KII, KIB, KBI, KBB = K[np.ix_(I, I)], K[np.ix_(I, B)], K[np.ix_(B, I)], K[np.ix_(B, B)]
+    KII, KIB, KBI, KBB = dense_blocks(disc)
     plan = disc.plan
     rows_t, rows_v = plan.t_particle * dim + plan.t_slot, plan.v_particle * dim + plan.v_slot
     loc = {int(d): i for i, d in enumerate(B)}
@@ -211,3 +205,15 @@ def test_simulate_warns_when_the_spectrum_predicts_growth():
     assert spec.growth_rate > 1.0  # one-sided ties on the bar: growing modes
     with pytest.warns(RuntimeWarning, match="growing"):
         mf.simulate(disc, 12.0 / spec.growth_rate, throw=False, save_every=50)
+
+
+def test_growth_bound_sees_a_short_pulse_in_a_long_run():
+    # the bar's load is a pulse of width ~0.1 at t0 = 0.3; sampled at 33 times over t_end = 60
+    # it was missed and the displacement scale came out 1e4 x too small (scale ~ sigma0 L / E = 1)
+    from mfpm_jax._dynamics import _displacement_scale
+
+    sc = mf.scenes.impulse_bar(n=150)
+    disc = mf.discretize(sc.problem, k=9)
+    z = jnp.zeros(2 * len(disc.plan.interior))
+    scale = _displacement_scale(disc, sc.problem.material, sc.problem.bcs, None, 60.0, z, z)
+    assert 0.9 < scale <= 1.0 + 1e-9, scale

@@ -10,26 +10,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import scipy.sparse as sp
+from helpers import dense_blocks
 
 import mfpm_jax as mf
-from mfpm_jax._assembly import matrix_values
-from mfpm_jax._condense import blocks
 from mfpm_jax._dynamics import damping_matvec
 from mfpm_jax._stabilize import resolve_stabilization
 
 
 def explicit_condensed(disc):
     """K~ / rho = (K_II - K_IB K_BB^-1 K_BI) / rho from the assembled sparse K (dense numpy)."""
-    mat, dim = disc.problem.material, disc.dim
-    lam, mu = mat.lame(dim)
-    data = np.asarray(matrix_values(disc.structure.pattern, disc.plan, disc.d2, disc.d1,
-                                    lam, mu, dim))  # fmt: skip
-    p = disc.structure.pattern
-    K = sp.csr_matrix((data, p.indices, p.indptr), shape=p.shape).toarray()
-    I, B = blocks(disc.structure).I, blocks(disc.structure).B
-    KII, KIB, KBI, KBB = K[np.ix_(I, I)], K[np.ix_(I, B)], K[np.ix_(B, I)], K[np.ix_(B, B)]
-    return (KII - KIB @ np.linalg.solve(KBB, KBI)) / float(mat.rho)
+    KII, KIB, KBI, KBB = dense_blocks(disc)
+    return (KII - KIB @ np.linalg.solve(KBB, KBI)) / float(disc.problem.material.rho)
 
 
 @pytest.fixture(scope="module")
@@ -125,8 +116,8 @@ def test_long_free_vibration_keeps_energy():
     # (t ~ 925); the issue's 1 % is NOT met (the hyperviscous damping of the fundamental,
     # ~ gamma (h k)^4, costs ~5 % here), so this asserts what is achieved. The plain scheme
     # blows up (growth 1.2 per unit time) and Rayleigh damping drains the energy to ~0.
-    import sys
     import pathlib
+    import sys
 
     sys.path.insert(0, str(pathlib.Path(__file__).parents[1] / "benchmarks"))
     from stability import strain_energy_observer

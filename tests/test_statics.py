@@ -245,3 +245,22 @@ def test_iterative_solver_matches_direct_and_gradients_agree():
     g_d = jax.grad(lambda E: loss(direct, E))(1e5)
     g_i = jax.grad(lambda E: loss(iterative, E))(1e5)
     np.testing.assert_allclose(g_i, g_d, rtol=1e-6)
+
+
+def test_factor_cache_is_bounded_by_bytes(monkeypatch):
+    from mfpm_jax import _linsolve
+    from mfpm_jax._assembly import matrix_values
+
+    disc = mf.discretize(mf.scenes.kirsch(n=300).problem, k=13)
+    host = _linsolve.HostSolver(disc.structure.pattern, "direct", 2)
+    lam, mu = disc.problem.material.lame(2)
+    data = np.asarray(matrix_values(disc.structure.pattern, disc.plan, disc.d2, disc.d1,
+                                    lam, mu, 2))  # fmt: skip
+    monkeypatch.setattr(_linsolve, "CACHE_BYTES", 0)  # keep only the newest factor
+    for s in (1.0, 1.1, 1.2):
+        host.factor(data * s)
+    assert len(host._cache) == 1 and host.n_factorisations == 3
+    monkeypatch.setattr(_linsolve, "CACHE_BYTES", 1 << 40)
+    for s in (1.3, 1.4, 1.5, 1.6, 1.7):
+        host.factor(data * s)
+    assert len(host._cache) == 4  # then the count bound (cache_size = 4) applies
