@@ -155,3 +155,20 @@ def test_inverse_helpers_validate_input(kirsch_disc):
         mf.inverse.fit(lambda p: jnp.log(p), -1.0, optax.sgd(0.1), n_steps=3)
     idx = mf.inverse.sensors(kirsch_disc, 10)
     assert len(set(idx.tolist())) == 10 and set(idx) <= set(kirsch_disc.plan.interior.tolist())
+
+
+def test_checkpointed_gradient_memory_grows_like_the_square_root_of_the_steps(bar_disc):
+    # save_every = 1 and a scalar record: per-step checkpointing alone would keep one carry a
+    # step (linear); the two-level scan keeps ~2 sqrt(n) carries
+    s = int(mf.inverse.nearest(bar_disc, [[0.5, 0.1]])[0])
+    temp = []
+    for n_steps in (100, 1600):
+        def loss(E, n_steps=n_steps):
+            mat = mf.Material(E=E, nu=0.0, rho=BAR["rho"], plane="strain")
+            tr = mf.simulate(bar_disc, 0.001 * n_steps, dt=0.001, material=mat,
+                             observe=lambda t, u: u[s, 0])  # fmt: skip
+            return jnp.sum(tr.observed**2)
+
+        compiled = jax.jit(jax.grad(loss)).lower(BAR["E"]).compile()
+        temp.append(compiled.memory_analysis().temp_size_in_bytes)
+    assert temp[1] < 6 * temp[0], temp  # sqrt(16) = 4; linear growth would be 16

@@ -1,0 +1,83 @@
+"""Small measurements quoted in README.md and the issue notes, one subcommand each.
+
+    python benchmarks/probes.py annulus_order   # annulus displacement_l2 over 4 sizes, order
+    python benchmarks/probes.py float32         # bar stress_l2 in float64 and float32
+    python benchmarks/probes.py arpack          # critical_dt ARPACK settings: |lambda|, matvecs, s
+    python benchmarks/probes.py first_call      # annulus N=1e3: discretize, critical_dt, simulate
+"""
+
+import sys
+import time
+
+import jax
+import numpy as np
+
+import mfpm_jax as mf
+
+
+def annulus_order():
+    jax.config.update("jax_enable_x64", True)
+    for k, w in ((13, "kernel"), (9, "voronoi")):
+        ns, es = [], []
+        for n in (250, 500, 1000, 2000):
+            r = mf.scenes.annulus(n=n).run(k=k, weights=w)
+            ns.append(r["n_particles"])
+            es.append(r["errors"]["displacement_l2"])
+        order = np.polyfit(np.log(np.asarray(ns, float) ** -0.5), np.log(es), 1)[0]
+        print(f"k = {k} {w}: N {ns} displacement_l2 {[f'{e:.2e}' for e in es]} order {order:.2f}")
+
+
+def float32():
+    sc = mf.scenes.impulse_bar(n=300)
+    for x64 in (True, False):
+        jax.config.update("jax_enable_x64", x64)
+        r = sc.run(t_end=1.5)
+        print(f"x64={x64}: N {r['n_particles']} stress_l2 {r['errors']['stress_l2']:.6e} "
+              f"stable {r['stable']}")  # fmt: skip
+
+
+def arpack():
+    import jax.numpy as jnp
+    import scipy.sparse.linalg as spla
+
+    from mfpm_jax._condense import blocks
+    from mfpm_jax._dynamics import _condensed_matvec
+
+    jax.config.update("jax_enable_x64", True)
+    sc = mf.scenes.impulse_bar(n=10_000)
+    disc = mf.discretize(sc.problem, k=9)
+    op = _condensed_matvec(disc, sc.problem.material)
+    nI = len(blocks(disc.structure).I)
+    v0 = np.random.default_rng(0).standard_normal(nI)
+    op(jnp.asarray(v0))
+    for tol, ncv in ((1e-6, 40), (1e-4, 20)):
+        count = [0]
+
+        def mv(v):
+            count[0] += 1
+            return np.asarray(op(jnp.asarray(v)))
+
+        t = time.perf_counter()
+        lam = spla.eigs(spla.LinearOperator((nI, nI), matvec=mv), k=1, which="LM", v0=v0,
+                        tol=tol, ncv=ncv, maxiter=20000, return_eigenvectors=False)  # fmt: skip
+        print(f"tol {tol:g} ncv {ncv}: |lambda| {abs(lam[0]):.10g} matvecs {count[0]} "
+              f"{time.perf_counter() - t:.2f} s")  # fmt: skip
+
+
+def first_call():
+    jax.config.update("jax_enable_x64", True)
+    sc = mf.scenes.annulus(n=1000)
+    t = time.perf_counter()
+    disc = mf.discretize(sc.problem, k=13, weights="kernel")
+    print(f"discretize {time.perf_counter() - t:.2f} s")
+    t = time.perf_counter()
+    mf.critical_dt(disc)
+    print(f"critical_dt {time.perf_counter() - t:.2f} s")
+    t = time.perf_counter()
+    jax.block_until_ready(mf.simulate(disc, 1.0).displacement)
+    print(f"first simulate {time.perf_counter() - t:.2f} s")
+
+
+if __name__ == "__main__":
+    {"annulus_order": annulus_order, "float32": float32, "arpack": arpack,
+     "first_call": first_call}[sys.argv[1] if len(sys.argv) > 1 else "float32"]()  # fmt: skip
