@@ -222,7 +222,8 @@ def _critical_dt(disc, material):
     A = spla.LinearOperator((nI, nI), matvec=lambda v: np.asarray(op(jnp.asarray(v))))
     v0 = np.random.default_rng(0).standard_normal(nI)
     # tol 1e-4 with 20 Arnoldi vectors: on the 2D bar at N = 1e4 |lambda| agreed with tol 1e-6 /
-    # 40 vectors to 2.5e-7 relative, in 1.6 s instead of 22 s (fewer, cheaper restarts).
+    # 40 vectors to 2.5e-7 relative, with 252 matvecs instead of 322: 0.81 s against 1.24 s on a
+    # quiet machine (`python benchmarks/probes.py arpack`).
     lam = spla.eigs(A, k=1, which="LM", v0=v0, tol=1e-4, return_eigenvectors=False,
                     ncv=min(nI - 1, 20), maxiter=20000)  # fmt: skip
     return 2.0 / math.sqrt(abs(complex(lam[0])))
