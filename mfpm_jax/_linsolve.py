@@ -72,6 +72,13 @@ class HostSolver:
         A = self.matrix(data)
         if not np.all(np.isfinite(data)):
             raise FloatingPointError("the stiffness matrix has NaN or inf entries")
+        with self._lock:
+            # Make room *before* factorising: the peak is the cached factors plus the new one.
+            # At 2e5 dofs (Kirsch, k = 21) one SuperLU factor is ~10 GB, and evicting only
+            # after the new factor existed still held two of them and was killed on 24 GB.
+            while self._cache and (len(self._cache) >= self.cache_size
+                                   or self._bytes() > CACHE_BYTES):  # fmt: skip
+                self._cache.popitem(last=False)
         if self.method == "direct":
             try:
                 fac = ("lu", spla.splu(A.tocsc(), permc_spec="COLAMD"), A)
@@ -86,8 +93,7 @@ class HostSolver:
         self.n_factorisations += 1
         with self._lock:
             self._cache[key] = fac
-            # Bound by count and by bytes: at 2e5 dofs one SuperLU factor of a k = 21 Kirsch
-            # matrix is several GB, and four of them were killed for memory on 24 GB.
+            # Bound by count and by bytes again (another thread may have added meanwhile).
             while len(self._cache) > 1 and (len(self._cache) > self.cache_size
                                             or self._bytes() > CACHE_BYTES):  # fmt: skip
                 self._cache.popitem(last=False)

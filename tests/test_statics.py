@@ -257,9 +257,14 @@ def test_factor_cache_is_bounded_by_bytes(monkeypatch):
     data = np.asarray(matrix_values(disc.structure.pattern, disc.plan, disc.d2, disc.d1,
                                     lam, mu, 2))  # fmt: skip
     monkeypatch.setattr(_linsolve, "CACHE_BYTES", 0)  # keep only the newest factor
+    held = []  # factors alive while each new one is computed: the peak memory
+    splu = _linsolve.spla.splu
+    monkeypatch.setattr(_linsolve.spla, "splu",
+                        lambda *a, **k: held.append(len(host._cache)) or splu(*a, **k))  # fmt: skip
     for s in (1.0, 1.1, 1.2):
         host.factor(data * s)
     assert len(host._cache) == 1 and host.n_factorisations == 3
+    assert held == [0, 0, 0]  # the old factor is dropped before the next one is made
     monkeypatch.setattr(_linsolve, "CACHE_BYTES", 1 << 40)
     for s in (1.3, 1.4, 1.5, 1.6, 1.7):
         host.factor(data * s)
