@@ -14,6 +14,7 @@ GMRES preconditioned by an incomplete LU beyond; both transpose cleanly.
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import hashlib
 import threading
 
@@ -31,6 +32,7 @@ __all__ = ["HostSolver", "linear_solve", "DIRECT_MAX_DOFS"]
 # third of it in 3D, where LU fill grows much faster. See benchmarks/README.md.
 DIRECT_MAX_DOFS = 600_000
 CACHE_BYTES = 2 * 1024**3  # factors kept beyond the newest, by their L + U size
+_LU_THREAD = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="mfpm-lu")
 
 
 class HostSolver:
@@ -68,43 +70,46 @@ class HostSolver:
         with self._lock:
             if key in self._cache:
                 self._cache.move_to_end(key)
-                return self._cache[key]
-        A = self.matrix(data)
+                return self._cache[key][:3]
         if not np.all(np.isfinite(data)):
             raise FloatingPointError("the stiffness matrix has NaN or inf entries")
+        # Factorise and evict on one long-lived thread. scipy's SuperLU tracks its
+        # allocations per thread and leaks a factor freed on another thread than the one that
+        # made it (scipy issue 15921): under jit the solves run on XLA's threads, and the
+        # N = 1e5 Kirsch gradient benchmark grew by one ~3 GB factor per call until it was
+        # killed at 24 GB. tests/test_statics.py::test_factors_are_freed_across_threads.
+        return _LU_THREAD.submit(self._factor, data, key).result()
+
+    def _factor(self, data, key):
         with self._lock:
             # Make room *before* factorising: the peak is the cached factors plus the new one.
-            # At 2e5 dofs (Kirsch, k = 21) one SuperLU factor is ~10 GB, and evicting only
-            # after the new factor existed still held two of them and was killed on 24 GB.
             while self._cache and (len(self._cache) >= self.cache_size
                                    or self._bytes() > CACHE_BYTES):  # fmt: skip
                 self._cache.popitem(last=False)
+        A = self.matrix(data)
         if self.method == "direct":
             try:
-                fac = ("lu", spla.splu(A.tocsc(), permc_spec="COLAMD"), A)
+                fac = spla.splu(A.tocsc(), permc_spec="COLAMD")
             except RuntimeError as err:  # "Factor is exactly singular"
                 raise np.linalg.LinAlgError(
                     f"the collocation matrix is singular ({err}); check that every boundary "
                     f"set has a condition that pins rigid motions (a Displacement or Symmetry)."
                 ) from err
+            entry = ("lu", fac, A, 12 * (fac.L.nnz + fac.U.nnz))  # float64 value + int32 index
         else:
-            ilu = spla.spilu(A.tocsc(), drop_tol=1e-5, fill_factor=20)
-            fac = ("ilu", ilu, A)
+            fac = spla.spilu(A.tocsc(), drop_tol=1e-5, fill_factor=20)
+            entry = ("ilu", fac, A, 12 * (fac.L.nnz + fac.U.nnz))
         self.n_factorisations += 1
         with self._lock:
-            self._cache[key] = fac
+            self._cache[key] = entry
             # Bound by count and by bytes again (another thread may have added meanwhile).
             while len(self._cache) > 1 and (len(self._cache) > self.cache_size
                                             or self._bytes() > CACHE_BYTES):  # fmt: skip
                 self._cache.popitem(last=False)
-        return fac
+        return entry[:3]
 
     def _bytes(self) -> int:
-        total = 0
-        for _, f, _ in self._cache.values():
-            if hasattr(f, "L") and hasattr(f, "U"):
-                total += 12 * (f.L.nnz + f.U.nnz)  # float64 value + int32 index
-        return total
+        return sum(e[3] for e in self._cache.values())
 
     def solve(self, data, b, trans: bool = False) -> np.ndarray:
         """Solve ``K x = b`` (or ``K^T x = b``) on the host; ``b`` is ``[ndof]`` or ``[ndof, r]``."""

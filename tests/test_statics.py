@@ -1,6 +1,7 @@
 """Elastostatics: patch tests, convergence rates on the scenes, gradients, bad input, CLI."""
 
 import json
+import os
 
 import jax
 import jax.numpy as jnp
@@ -269,3 +270,41 @@ def test_factor_cache_is_bounded_by_bytes(monkeypatch):
     for s in (1.3, 1.4, 1.5, 1.6, 1.7):
         host.factor(data * s)
     assert len(host._cache) == 4  # then the count bound (cache_size = 4) applies
+
+
+def _rss_bytes():
+    with open("/proc/self/status") as fh:
+        return int(fh.read().split("VmRSS:")[1].split()[0]) * 1024
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="needs Linux /proc")
+def test_factors_are_freed_across_threads(monkeypatch):
+    # scipy's SuperLU leaks a factor freed on another thread than the one that made it (scipy
+    # issue 15921); under jit the solves run on XLA's threads. HostSolver factorises and evicts
+    # on one thread of its own, so six factorisations called from six fresh threads, with only
+    # the newest kept, must not hold six factors' memory. Without that thread: +5 factors.
+    import threading
+
+    from mfpm_jax import _linsolve
+    from mfpm_jax._assembly import matrix_values
+
+    disc = mf.discretize(mf.scenes.kirsch(n=4000).problem, k=21, weights="kernel")
+    host = _linsolve.HostSolver(disc.structure.pattern, "direct", 2)
+    lam, mu = disc.problem.material.lame(2)
+    data = np.asarray(matrix_values(disc.structure.pattern, disc.plan, disc.d2, disc.d1,
+                                    lam, mu, 2))  # fmt: skip
+    monkeypatch.setattr(_linsolve, "CACHE_BYTES", 0)  # keep only the newest factor
+
+    def call(s):
+        t = threading.Thread(target=lambda: host.solve(data * s, np.ones(data.size and
+                                                                          host.pattern.shape[0])))
+        t.start()
+        t.join()
+
+    call(1.0)
+    size = host._bytes()
+    before = _rss_bytes()
+    for s in (1.1, 1.2, 1.3, 1.4, 1.5):
+        call(s)
+    assert host.n_factorisations == 6 and len(host._cache) == 1
+    assert _rss_bytes() - before < 2 * size, (_rss_bytes() - before, size)
