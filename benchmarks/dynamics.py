@@ -150,7 +150,8 @@ def time_mfpm(disc, dt, n1, n2):
 
     def chunk_for(n):
         t0 = time.perf_counter()
-        tr = mf.simulate(disc, n * dt, dt=dt, save_every=n, observe=obs, throw=False)
+        tr = mf.simulate(disc, n * dt, dt=dt, save_every=n, observe=obs, throw=False,
+                         stabilization=None)
         jax.block_until_ready(tr.observed)
         tc = time.perf_counter() - t0
         lru = disc._cache["simulate"]  # key: (bcs, body_force, observe, dt, save_every, ...)
@@ -163,7 +164,8 @@ def time_mfpm(disc, dt, n1, n2):
     f1(), f2()
     T1, T2 = med(f1), med(f2)
     raw = med(lambda: jax.block_until_ready(
-        mf.simulate(disc, n2 * dt, dt=dt, save_every=n2, observe=obs, throw=False).observed), 1)
+        mf.simulate(disc, n2 * dt, dt=dt, save_every=n2, observe=obs, throw=False,
+                    stabilization=None).observed), 1)
     return (T2 - T1) / (n2 - n1), raw / n2, c1 + c2
 
 
@@ -174,7 +176,7 @@ def per_step(rows, scene, dim, n, bc, n2, bw, do_scipy=True):
     disc = mf.discretize(prob, k=9 if dim == 2 else 19)
     t_disc = time.perf_counter() - t0
     t0 = time.perf_counter()
-    dt = 0.5 * mf.critical_dt(disc)
+    dt = 0.5 * mf.critical_dt(disc, stabilization=None)
     t_crit = time.perf_counter() - t0
     bl = blocks(disc.structure)
     step, raw, t_comp = time_mfpm(disc, dt, n1, n2)
@@ -269,6 +271,9 @@ def main():
     ap.add_argument("--only-wp", action="store_true")
     ap.add_argument("--wp-bar", type=int, nargs="*", help="bar resolutions (default 500..4000)")
     ap.add_argument("--wp-annulus", type=int, nargs="*", help="annulus resolutions")
+    ap.add_argument("--rows", nargs="*", default=None, metavar="DIM:N:STEPS",
+                    help="per-step rows instead of the default sweep, e.g. 2:1000000:40 "
+                         "3:200000:40 (the large rows of the issue)")  # fmt: skip
     args = ap.parse_args()
     os.makedirs(RESULTS, exist_ok=True)
     rows = []
@@ -279,6 +284,10 @@ def main():
     else:
         cfg2, cfg3 = [(1000, 2000), (10000, 600), (100000, 120)], [(1000, 1000), (10000, 200)]
         wp_bar, wp_ann = [500, 1000, 2000, 4000], [500, 1000, 2000, 4000]
+    if args.rows is not None:
+        spec = [tuple(int(v) for v in r.split(":")) for r in args.rows]
+        cfg2 = [(n, st) for d, n, st in spec if d == 2]
+        cfg3 = [(n, st) for d, n, st in spec if d == 3]
     if not args.only_wp:
         for n, ns in cfg2:
             per_step(rows, mf.scenes.impulse_bar, 2, n, "traction", ns, bw)
@@ -316,6 +325,7 @@ def main():
         if not args.quick:
             plot(rows, os.path.join(RESULTS, "dynamics_work_precision.png"))
     suffix = "_quick" if args.quick else ("_wp" if args.only_wp else "")
+    suffix = "_rows" if args.rows is not None else suffix
     with open(os.path.join(RESULTS, f"dynamics{suffix}.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, FIELDS)
         w.writeheader()

@@ -86,7 +86,7 @@ def bar_setup(n):
     scene = mf.scenes.impulse_bar(n=n)
     disc = mf.discretize(scene.problem, k=9)
     sensor = int(mf.inverse.nearest(disc, [[0.5, 0.1]])[0])
-    return disc, scene.problem.material, sensor, float(mf.critical_dt(disc))
+    return disc, scene.problem.material, sensor, float(mf.critical_dt(disc, stabilization=None))
 
 
 def dynamics(n, steps_list):
@@ -99,7 +99,8 @@ def dynamics(n, steps_list):
 
             def loss(E, ck=ck):
                 tr = mf.simulate(disc, t_end, dt=dt, material=dataclasses.replace(m0, E=E),
-                                 observe=lambda t, u: u[sensor, 0], checkpoint=ck)  # fmt: skip
+                                 observe=lambda t, u: u[sensor, 0], checkpoint=ck,
+                                 stabilization=None)  # fmt: skip
                 return jnp.sum(tr.observed**2)
 
             g = jax.jit(jax.grad(loss)).lower(m0.E).compile()
@@ -134,7 +135,7 @@ def sweeps(n_static, n_bar, n_steps, n_values=64):
 
     def run(E):
         tr = mf.simulate(disc, dt * n_steps, dt=dt, material=dataclasses.replace(m0, E=E),
-                         observe=lambda t, u: u[sensor, 0])  # fmt: skip
+                         observe=lambda t, u: u[sensor, 0], stabilization=None)  # fmt: skip
         return jnp.sum(tr.observed**2)
 
     g = jax.jit(run)

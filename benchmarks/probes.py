@@ -4,6 +4,7 @@
     python benchmarks/probes.py float32         # bar stress_l2 in float64 and float32
     python benchmarks/probes.py arpack          # critical_dt ARPACK settings: |lambda|, matvecs, s
     python benchmarks/probes.py first_call      # annulus N=1e3: discretize, critical_dt, simulate
+    python benchmarks/probes.py caughey_cost    # default damping vs plain: ms/step, total time
 """
 
 import sys
@@ -17,14 +18,14 @@ import mfpm_jax as mf
 
 def annulus_order():
     jax.config.update("jax_enable_x64", True)
-    for k, w in ((13, "kernel"), (9, "voronoi")):
+    for k, w, st in ((13, "kernel", "caughey"), (13, "kernel", "none"), (9, "voronoi", "none")):
         ns, es = [], []
         for n in (250, 500, 1000, 2000):
-            r = mf.scenes.annulus(n=n).run(k=k, weights=w)
+            r = mf.scenes.annulus(n=n).run(k=k, weights=w, stabilization=st)
             ns.append(r["n_particles"])
             es.append(r["errors"]["displacement_l2"])
         order = np.polyfit(np.log(np.asarray(ns, float) ** -0.5), np.log(es), 1)[0]
-        print(f"k = {k} {w}: N {ns} displacement_l2 {[f'{e:.2e}' for e in es]} order {order:.2f}")
+        print(f"k = {k} {w} {st}: N {ns} displacement_l2 {[f'{e:.2e}' for e in es]} order {order:.2f}")
 
 
 def float32():
@@ -78,6 +79,34 @@ def first_call():
     print(f"first simulate {time.perf_counter() - t:.2f} s")
 
 
+def caughey_cost():
+    """Warm time per step of the default Caughey damping against the plain scheme (bar, k = 9
+    kernel), same dt, same process, medians of 3; and the time to t = 3 with each scheme's
+    own dt=None (step-count ratio included)."""
+    jax.config.update("jax_enable_x64", True)
+    obs = lambda t, u: u[0, 0]
+    for n, steps in ((4000, 2000), (20000, 500), (100000, 100)):
+        disc = mf.discretize(mf.scenes.impulse_bar(n=n).problem, k=9, weights="kernel")
+        dt = 0.5 * mf.critical_dt(disc)  # valid for both schemes
+        per = {}
+        for st in ("none", "caughey"):
+            run = lambda: jax.block_until_ready(mf.simulate(
+                disc, steps * dt, dt=dt, save_every=steps, observe=obs, stabilization=st).observed)
+            run()
+            ts = []
+            for _ in range(3):
+                t0 = time.perf_counter()
+                run()
+                ts.append(time.perf_counter() - t0)
+            per[st] = float(np.median(ts)) / steps
+        crit = {st: mf.critical_dt(disc, stabilization=st) for st in ("none", "caughey")}
+        total = {st: per[st] * np.ceil(3.0 / (0.9 * crit[st])) for st in per}
+        print(f"N {disc.n}: ms/step plain {1e3 * per['none']:.3f} caughey {1e3 * per['caughey']:.3f}"
+              f" (x{per['caughey'] / per['none']:.2f}); critical dt ratio "
+              f"{crit['caughey'] / crit['none']:.3f}; time to t = 3 x{total['caughey'] / total['none']:.2f}",
+              flush=True)
+
+
 if __name__ == "__main__":
     {"annulus_order": annulus_order, "float32": float32, "arpack": arpack,
-     "first_call": first_call}[sys.argv[1] if len(sys.argv) > 1 else "float32"]()  # fmt: skip
+     "first_call": first_call, "caughey_cost": caughey_cost}[sys.argv[1] if len(sys.argv) > 1 else "float32"]()  # fmt: skip

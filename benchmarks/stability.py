@@ -2,18 +2,24 @@
 
 1. Spectra (``results/stability.csv``): dynamic scenes x layouts (structured, jitter 0.1 / 0.2 /
    0.3, random interior) x k x weights, dense eigenvalues of ``K~ / rho``; growth rate and
-   critical dt without damping, with Rayleigh damping (exact per mode, from the same
-   eigenvalues) and, on a subset, with hyperviscosity (dense first-order eigensolve).
+   critical dt without damping, with Rayleigh damping and with Caughey damping (the default;
+   both exact per mode, from the same eigenvalues) and, on a subset, with hyperviscosity
+   (dense first-order eigensolve).
 2. Plot (``results/stability_spectra.png``): the first-order eigenvalues mu in the complex
    plane, plain vs stabilised, on two cases.
 3. Accuracy and cost (``results/stability_accuracy.csv``): annulus ``displacement_l2`` at four
-   resolutions (fitted order), impulse-bar ``stress_l2`` / ``stress_max``, and warm time per step
-   (ratio to the plain scheme on the same discretisation).
-4. Long run (``results/stability_longrun.csv``): the bar (n ~ 200) for >= 1e5 steps; windowed
-   energy ``2 <W>`` (twice the mean strain energy over 4 periods, = total energy for a
-   conservative linear system by the virial theorem) and the time to blow-up.
+   resolutions (fitted order), impulse-bar ``stress_l2`` / ``stress_max`` (fitted order), and
+   warm time per step (ratio to the plain scheme on the same discretisation).
+4. Long runs (``results/stability_longrun.csv``): the bar for >= 1e5 steps, windowed energy
+   ``2 <W>`` (twice the mean strain energy over 4 periods, = total energy for a conservative
+   linear system by the virial theorem), and the annulus for >= 1e5 steps, energy against the
+   exact history; the time to blow-up when there is one.
 
-Usage: ``python benchmarks/stability.py [--quick]`` (quick: a subset, < 3 min).
+5. Boundary mixes (``results/stability_mixes.csv``): bar and annulus with all-displacement,
+   symmetry or all-traction variants of their boundaries, float64 and float32 operators.
+
+Usage: ``python benchmarks/stability.py [--quick] [--parts spectra,mixes,accuracy,long]``
+(quick: a subset, < 3 min).
 """
 
 from __future__ import annotations
@@ -105,6 +111,12 @@ def spectra(cases, rows, keep, path=None):
                     rows.append({**base, "stabilization": "rayleigh", "growth_rate": max(top, 0.0),
                                  "decay_rate": max(-top, 0.0), "critical_dt": damped_critical_dt(
                                      sp.omega_max, res.beta * sp.omega_max**2)})  # fmt: skip
+                    res = resolve_stabilization(disc, mat, "caughey")
+                    mu2 = _damped_first_order(disc, mat, res, lam, 0, 0)
+                    top = float(mu2.real.max())
+                    rows.append({**base, "stabilization": "caughey", "growth_rate": max(top, 0.0),
+                                 "decay_rate": max(-top, 0.0), "critical_dt": damped_critical_dt(
+                                     sp.omega_max, res.beta * sp.omega_max**4)})  # fmt: skip
                     if (k, w) in hyper and layout in ("structured", "jitter_0.2"):
                         sh = mf.stability.spectrum(disc, stabilization="hyperviscosity")
                         rows.append({**base, "stabilization": "hyperviscosity",
@@ -113,12 +125,13 @@ def spectra(cases, rows, keep, path=None):
                         if (scene_name, layout, k, w) in keep:
                             keep[(scene_name, layout, k, w)] = {
                                 "none": np.concatenate([np.sqrt(lam + 0j), -np.sqrt(lam + 0j)]),
-                                "rayleigh": mu, "hyperviscosity": sh.first_order}
+                                "rayleigh": mu, "caughey": mu2,
+                                "hyperviscosity": sh.first_order}
                     g = [r["growth_rate"] for r in rows[start:]]
                     if path is not None:  # written as it goes: a cut-short run keeps its rows
                         write(path, rows)
                     print(f"  {scene_name:14s} n={row['n']:5d} {layout:10s} k={k:2d} {w:8s} "
-                          f"growth none/ray(/hyp) = {' / '.join(f'{x:.3g}' for x in g)} "
+                          f"growth none/ray/caughey(/hyp) = {' / '.join(f'{x:.3g}' for x in g)} "
                           f"pos_real={n_pos} ({time.perf_counter() - t0:.1f} s)", flush=True)
 
 
@@ -132,7 +145,7 @@ def plot_spectra(keep, path):
     fig, axes = plt.subplots(1, len(cases), figsize=(6 * len(cases), 4.5), squeeze=False)
     for ax, (key, v) in zip(axes[0], cases):
         for name, mk, col in (("none", "o", "k"), ("rayleigh", "x", "C0"),
-                              ("hyperviscosity", "+", "C3")):  # fmt: skip
+                              ("caughey", "s", "C2"), ("hyperviscosity", "+", "C3")):  # fmt: skip
             mu = v[name]
             ax.scatter(mu.real, mu.imag, s=10, marker=mk, c=col, label=name, alpha=0.7)
         ax.axvline(0.0, color="gray", lw=0.8)
@@ -162,29 +175,34 @@ def per_step_time(disc, stab, t_end, repeats=3, **kw):
     return float(np.median(ts)) / tr.n_steps, tr.n_steps
 
 
-def accuracy(configs, ann_ns, bar_ns, rows):
-    for k, w, stab in configs:
+def accuracy(ann_cfg, bar_cfg, ann_ns, bar_ns, rows):
+    """(k, weights, stabilization) configs; stabilization "none" is the plain scheme."""
+    for k, w, stab in ann_cfg:
         ns, errs = [], []
         for n in ann_ns:
             rep = mf.scenes.annulus(n=n).run(k=k, weights=w, stabilization=stab)
             ns.append(rep["n_particles"])
             errs.append(rep["errors"]["displacement_l2"])
             rows.append({"scene": "annulus", "n": rep["n_particles"], "k": k, "weights": w,
-                         "stabilization": stab or "none", "stable": rep["stable"],
+                         "stabilization": stab, "stable": rep["stable"],
                          "n_steps": rep["n_steps"], "dt": rep["dt"],
                          "displacement_l2": errs[-1]})  # fmt: skip
         order = fitted_order(ns, errs)
         rows.append({"scene": "annulus", "n": "order", "k": k, "weights": w,
-                     "stabilization": stab or "none", "displacement_l2": order})  # fmt: skip
+                     "stabilization": stab, "displacement_l2": order})  # fmt: skip
         print(f"  annulus k={k} {w} {stab}: errs {['%.2e' % e for e in errs]} order {order:.2f}",
               flush=True)
+    for k, w, stab in bar_cfg:
+        ns, errs = [], []
         for n in bar_ns:
             rep = mf.scenes.impulse_bar(n=n).run(k=k, weights=w, stabilization=stab)
             disc = rep["_disc"]
             sec, steps = per_step_time(disc, stab, 0.5)
-            sec0, _ = per_step_time(disc, None, 0.5)
+            sec0, _ = per_step_time(disc, "none", 0.5)
+            ns.append(rep["n_particles"])
+            errs.append(rep["errors"]["stress_max"])
             rows.append({"scene": "impulse_bar", "n": rep["n_particles"], "k": k, "weights": w,
-                         "stabilization": stab or "none", "stable": rep["stable"],
+                         "stabilization": stab, "stable": rep["stable"],
                          "n_steps": rep["n_steps"], "dt": rep["dt"],
                          "stress_l2": rep["errors"]["stress_l2"],
                          "stress_max": rep["errors"]["stress_max"], "ms_per_step": 1e3 * sec,
@@ -193,6 +211,11 @@ def accuracy(configs, ann_ns, bar_ns, rows):
                   f"stress_l2 {rep['errors']['stress_l2']:.3g} max {rep['errors']['stress_max']:.3g}"
                   f" dt {rep['dt']:.4g} {1e3 * sec:.3f} ms/step ({sec / sec0:.2f}x plain)",
                   flush=True)
+        if len(ns) > 1:
+            order = fitted_order(ns, errs)
+            rows.append({"scene": "impulse_bar", "n": "order", "k": k, "weights": w,
+                         "stabilization": stab, "stress_max": order})  # fmt: skip
+            print(f"  bar k={k} {w} {stab}: stress_max order {order:.2f}", flush=True)
 
 
 def strain_energy_observer(disc):
@@ -215,6 +238,8 @@ def strain_energy_observer(disc):
 
 
 def long_run(configs, n, n_steps, rows):
+    """The impulse bar for n_steps at 0.9 of each scheme's critical step: energy 2 <W> over
+    windows of 4 periods after the pulse (t >= 1), and the time to blow-up if any."""
     period = 4.0  # 4 L / c
     for k, w, stab in configs:
         sc = mf.scenes.impulse_bar(n=n)
@@ -234,8 +259,8 @@ def long_run(configs, n, n_steps, rows):
         Wk = W[ok]
         tail = 2 * np.mean(Wk[-win:]) if len(Wk) > win else float("nan")
         blow = int(tr.failed_step)
-        rows.append({"k": k, "weights": w, "stabilization": stab or "none", "n": disc.n,
-                     "dt": tr.dt, "n_steps": tr.n_steps, "t_end": t_end,
+        rows.append({"scene": "impulse_bar", "k": k, "weights": w, "stabilization": stab,
+                     "n": disc.n, "dt": tr.dt, "n_steps": tr.n_steps, "t_end": t_end,
                      "result": int(tr.result), "blowup_time": blow * tr.dt if blow >= 0 else "",
                      "energy_first": first, "energy_last": tail, "last_finite_t": last_t,
                      "energy_ratio": tail / first, "wall_s": wall})  # fmt: skip
@@ -243,6 +268,103 @@ def long_run(configs, n, n_steps, rows):
               f"result={int(tr.result)} blow-up t={blow * tr.dt if blow >= 0 else None} "
               f"energy first {first:.4g} last {tail:.4g} (ratio {tail / first:.3g}) "
               f"{wall:.0f} s", flush=True)
+
+
+def annulus_energy(disc):
+    """``(observe, energy_of_frames, exact_energy)`` for the annulus: strain energy (as above)
+    plus kinetic energy from central differences of saved frames; the exact history is the
+    same discrete energy of the exact field."""
+    from mfpm_jax.scenes import _exact
+
+    W_of = strain_energy_observer(disc)
+    vol = jnp.asarray(mf.voronoi_volumes(np.asarray(disc.points), np.asarray(disc.normals))
+                      if disc.volumes is None else disc.volumes)  # fmt: skip
+    rho = float(disc.problem.material.rho)
+    x = disc.points
+
+    def energy(W, U, dt):
+        V = (U[2:] - U[:-2]) / (2 * dt)
+        return W[1:-1] + 0.5 * rho * np.einsum("n,tnc->t", np.asarray(vol), V**2)
+
+    def exact(t):
+        u, v = _exact.annulus_displacement(x, t), _exact.annulus_velocity(x, t)
+        return float(W_of(t, u)) + 0.5 * rho * float(jnp.sum(vol[:, None] * v**2))
+
+    return (lambda t, u: (W_of(t, u), u)), energy, exact
+
+
+def long_run_annulus(configs, n, n_steps, rows):
+    """The forced annulus for n_steps: energy against the exact history over the first and
+    the last period, and the time to blow-up if any."""
+    from mfpm_jax.scenes import _exact
+
+    for k, w, stab in configs:
+        sc = mf.scenes.annulus(n=n)
+        disc = mf.discretize(sc.problem, k=k, weights=w)
+        observe, energy, exact = annulus_energy(disc)
+        dt = 0.9 * mf.critical_dt(disc, stabilization=stab)
+        t0 = time.perf_counter()
+        tr = mf.simulate(disc, n_steps * dt, dt=dt, stabilization=stab, throw=False,
+                         save_every=1, v0=lambda x: _exact.annulus_velocity(x, 0.0),
+                         observe=observe, chunk=2000)  # fmt: skip
+        wall = time.perf_counter() - t0
+        W, U = (np.asarray(a) for a in tr.observed)
+        E = energy(W, U, tr.dt)
+        ts = np.asarray(tr.times)[1:-1]
+        per = int(round(1.0 / tr.dt))
+        devs = []
+        for sl in (slice(0, per), slice(len(E) - per, len(E))):
+            E_ex = np.array([exact(float(t)) for t in ts[sl]])
+            devs.append(float(np.max(np.abs(E[sl] - E_ex)) / E_ex.max()))
+        blow = int(tr.failed_step)
+        rows.append({"scene": "annulus", "k": k, "weights": w, "stabilization": stab,
+                     "n": disc.n, "dt": tr.dt, "n_steps": tr.n_steps, "t_end": n_steps * dt,
+                     "result": int(tr.result), "blowup_time": blow * tr.dt if blow >= 0 else "",
+                     "energy_dev_first": devs[0], "energy_dev_last": devs[1],
+                     "wall_s": wall})  # fmt: skip
+        print(f"  long annulus n={disc.n} k={k} {w} {stab}: {tr.n_steps} steps dt={tr.dt:.4g} "
+              f"result={int(tr.result)} blow-up t={blow * tr.dt if blow >= 0 else None} "
+              f"energy deviation first {devs[0]:.3g} last {devs[1]:.3g} {wall:.0f} s",
+              flush=True)
+
+
+def mixes(rows, path):
+    """Boundary mixes x float64/float32 on the bar (n = 156) and the annulus (n = 270), at the
+    default k / kernel weights, structured and jitter 0.2: growth plain and with Caughey."""
+    variants = {
+        "impulse_bar": {"scene (clamp + traction)": None,
+                        "all displacement": {1: mf.Displacement(0.0), 2: mf.Displacement(0.0),
+                                             3: mf.Displacement(0.0)},
+                        "symmetry sides": {1: mf.Displacement(0.0), 2: mf.Symmetry(),
+                                           3: mf.Traction(0.0)}},
+        "annulus": {"scene (displacement, traction, symmetry)": None,
+                    "all displacement": {t: mf.Displacement(0.0) for t in (1, 2, 3, 4)},
+                    "traction both arcs": {1: mf.Traction(0.0), 2: mf.Traction(0.0),
+                                           3: mf.Symmetry(), 4: mf.Symmetry()}},
+    }  # fmt: skip
+    sizes = {"impulse_bar": 156, "annulus": 270}
+    for x64 in (True, False):
+        jax.config.update("jax_enable_x64", x64)
+        try:
+            for name, vs in variants.items():
+                for jit in (0.0, 0.2):
+                    sc = SCENES[name](n=sizes[name], jitter=jit)
+                    k, w = sc.defaults["k"], sc.defaults["weights"]
+                    for label, bcs in vs.items():
+                        p = sc.problem
+                        prob = p if bcs is None else mf.Problem(p.cloud, p.material, bcs)
+                        disc = mf.discretize(prob, k=k, weights=w)
+                        g0 = mf.stability.spectrum(disc).growth_rate
+                        g1 = mf.stability.spectrum(disc, stabilization="caughey").growth_rate
+                        rows.append({"scene": name, "n": disc.n, "layout": f"jitter {jit}",
+                                     "k": k, "weights": w, "bcs": label,
+                                     "dtype": "float64" if x64 else "float32",
+                                     "growth_none": g0, "growth_caughey": g1})  # fmt: skip
+                        print(f"  {name} jitter {jit} {label:40s} {'f64' if x64 else 'f32'} "
+                              f"growth plain {g0:.3g} caughey {g1:.3g}", flush=True)
+                        write(path, rows)
+        finally:
+            jax.config.update("jax_enable_x64", True)
 
 
 def write(path, rows):
@@ -258,7 +380,7 @@ def write(path, rows):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--parts", default="spectra,accuracy,long")
+    ap.add_argument("--parts", default="spectra,mixes,accuracy,long")
     args = ap.parse_args()
     RESULTS.mkdir(exist_ok=True)
     parts = args.parts.split(",")
@@ -270,15 +392,16 @@ def main():
     pairs = [(k, w) for k in (9, 13) for w in ("voronoi", "unit", "kernel")]
     pairs_ext = [(k, w) for k in (6, 20) for w in ("voronoi", "kernel")]
     two = ("structured", "jitter_0.2")
-    core = [(9, "voronoi"), (13, "kernel")]
     if args.quick:
-        cases = [("impulse_bar", 150, two, [(9, "voronoi"), (13, "kernel")], {(13, "kernel")}),
+        cases = [("impulse_bar", 150, two, [(9, "kernel"), (13, "kernel")], {(13, "kernel")}),
                  ("annulus", 250, two, [(9, "voronoi"), (13, "kernel")], set())]  # fmt: skip
-        acc = [(13, "kernel", "rayleigh")]
+        ann_cfg, bar_cfg = [(13, "kernel", "caughey")], [(9, "kernel", "caughey")]
         ann_ns, bar_ns = (250, 500), (300,)
-        long_cfg, long_n, long_steps = [(13, "kernel", "rayleigh")], 150, 20000
+        long_cfg, long_n, long_steps = [(9, "kernel", "caughey")], 150, 20000
+        ann_long, ann_long_n = [(13, "kernel", "caughey")], 270
     else:
         # the default-criterion cases first (two resolutions, structured and jitter 0.2)
+        core = [(9, "voronoi"), (9, "kernel"), (13, "kernel")]
         rest = [p for p in pairs if p not in core]
         cases = [("impulse_bar", 150, two, core, hyper), ("annulus", 250, two, core, hyper),
                  ("impulse_bar", 300, two, core, hyper), ("annulus", 500, two, core, hyper),
@@ -292,12 +415,15 @@ def main():
                  ("annulus", 250, two, pairs_ext, set())]  # fmt: skip
         cases = [c if c[2] != lay_all[2:] else (c[0], c[1], ("jitter_0.1", "jitter_0.3", "random"),
                                                c[3], c[4]) for c in cases]  # fmt: skip
-        acc = [(9, "voronoi", None), (9, "voronoi", "rayleigh"), (13, "kernel", None),
-               (13, "kernel", "rayleigh"), (13, "kernel", "hyperviscosity")]
-        ann_ns, bar_ns = (250, 500, 1000, 2000), (400,)
-        long_cfg = [(9, "voronoi", None), (13, "kernel", None), (13, "kernel", "rayleigh"),
-                    (13, "kernel", "hyperviscosity")]
-        long_n, long_steps = 200, 100000
+        ann_cfg = [(9, "voronoi", "none"), (13, "kernel", "none"), (13, "kernel", "rayleigh"),
+                   (13, "kernel", "caughey"), (13, "kernel", "hyperviscosity")]
+        bar_cfg = [(9, "voronoi", "none"), (9, "kernel", "none"), (9, "kernel", "caughey"),
+                   (13, "kernel", "caughey"), (13, "kernel", "rayleigh")]
+        ann_ns, bar_ns = (250, 500, 1000, 2000), (460, 1100, 1900)
+        long_cfg = [(9, "kernel", "none"), (9, "kernel", "caughey"), (13, "kernel", "none"),
+                    (13, "kernel", "caughey"), (13, "kernel", "rayleigh")]
+        long_n, long_steps = 300, 100000
+        ann_long, ann_long_n = [(13, "kernel", "none"), (13, "kernel", "caughey")], 510
     t_all = time.perf_counter()
     if "spectra" in parts:
         print("spectra", flush=True)
@@ -311,12 +437,17 @@ def main():
     if "accuracy" in parts:
         print("accuracy and cost", flush=True)
         rows = []
-        accuracy(acc, ann_ns, bar_ns, rows)
+        accuracy(ann_cfg, bar_cfg, ann_ns, bar_ns, rows)
         write(RESULTS / "stability_accuracy.csv", rows)
+    if "mixes" in parts:
+        print("boundary mixes and float32", flush=True)
+        mixes([], RESULTS / "stability_mixes.csv")
     if "long" in parts:
         print("long run", flush=True)
         rows = []
         long_run(long_cfg, long_n, long_steps, rows)
+        write(RESULTS / "stability_longrun.csv", rows)
+        long_run_annulus(ann_long, ann_long_n, long_steps, rows)
         write(RESULTS / "stability_longrun.csv", rows)
     print(f"total {time.perf_counter() - t_all:.0f} s")
 

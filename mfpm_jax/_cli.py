@@ -24,6 +24,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="projection weights (default: the scene's)")
     ap.add_argument("--t-end", type=float, default=None)
     ap.add_argument("--dt", type=float, default=None)
+    ap.add_argument("--stabilization", default=None,
+                    choices=("caughey", "rayleigh", "hyperviscosity", "none"),
+                    help="dynamic scenes: velocity damping (default caughey; none = plain)")
     ap.add_argument("--json", action="store_true", help="print exactly one JSON object")
     ap.add_argument("--plot", default=None, metavar="FILE.png")
     ap.add_argument("--vtk", default=None, metavar="FILE.vtu")
@@ -68,7 +71,8 @@ def main(argv=None) -> int:
         opts = {"k": args.k, "weights": args.weights}
         if args.scene in DYNAMIC_SCENES:
             # growth_rate from a dense spectrum when it is cheap (up to 1500 interior dofs)
-            opts.update(t_end=args.t_end, dt=args.dt, progress=not args.json, spectrum_max=1500)
+            opts.update(t_end=args.t_end, dt=args.dt, progress=not args.json, spectrum_max=1500,
+                        stabilization=args.stabilization)
         rep = scene.run(**opts)
     except ValueError as err:
         print(f"mfpm-jax: {err}", file=sys.stderr)

@@ -28,6 +28,7 @@ from ._discretize import Discretization
 from ._problem import evaluate
 from ._solve import as_discretization, body_force_at, boundary_rhs, resolve, stress
 from ._stabilize import (
+    DEFAULT_STABILIZATION,
     as_stabilization,
     damped_critical_dt,
     laplacian_damping,
@@ -146,15 +147,18 @@ def _displacement_scale(disc, material, bcs, body_force, t_end, u0, v0):
         return None
 
 
-def critical_dt(problem_or_disc, material=None, stabilization=None) -> float:
-    """``2 / omega_max`` of the condensed operator ``K~ / rho`` (ARPACK, host-only).
+def critical_dt(problem_or_disc, material=None, stabilization=DEFAULT_STABILIZATION) -> float:
+    """The explicit-step limit of :func:`simulate` with the same ``stabilization`` (host-only).
 
-    ``omega_max^2`` is the largest eigenvalue magnitude of ``K~ / rho``, found by
+    Undamped (``stabilization=None``) it is ``2 / omega_max``, where ``omega_max^2`` is the
+    largest eigenvalue magnitude of the condensed operator ``K~ / rho``, found by
     ``scipy.sparse.linalg.eigs`` on a matrix-free operator (no dense eigensolve, no K~).
     With a stabilisation (velocity damping of largest rate ``c_d``, lagged half a step) the
-    limit is the root of ``omega_max^2 dt^2 + 2 c_d dt = 4``: for Rayleigh damping
-    ``c_d = beta omega_max^2`` (exact per mode); for hyperviscosity ``c_d`` is the largest
-    eigenvalue magnitude of the damping operator (ARPACK), a conservative combination.
+    limit is the root of ``omega_max^2 dt^2 + 2 c_d dt = 4``: for Caughey / Rayleigh damping
+    ``c_d = beta omega_max^(2p)`` (exact per mode); for hyperviscosity ``c_d`` is the largest
+    eigenvalue magnitude of the damping operator (ARPACK), a conservative combination. The
+    default is simulate's default (``"caughey"``, about 0.45-0.7 of ``2 / omega_max``), so
+    ``simulate(disc, t, dt=c * critical_dt(disc))`` is accepted for every ``c <= 1``.
     """
     disc = as_discretization(problem_or_disc)
     material, _, _ = resolve(disc, material, None, None)
@@ -175,8 +179,8 @@ def critical_dt(problem_or_disc, material=None, stabilization=None) -> float:
     skey = key + res.key
     if skey not in cache:
         omega = 2.0 / cache[key]
-        if res.kind == "rayleigh":
-            c_d = res.beta * omega * omega
+        if res.kind in ("rayleigh", "caughey"):
+            c_d = res.beta * omega ** (2 * res.p)  # exact per mode: C = beta (-A)^p
         else:
             with eager():
                 C = damping_matvec(disc, material, res)
@@ -203,9 +207,13 @@ def damping_matvec(disc, material, res):
 
     @jax.jit
     def C(v_I):
-        v_B = boundary(v_I, jnp.zeros((nB,), v_I.dtype))
-        if res.kind == "rayleigh":
-            return -res.beta * force(v_I, v_B) / rho
+        zero = jnp.zeros((nB,), v_I.dtype)
+        v_B = boundary(v_I, zero)
+        if res.kind in ("rayleigh", "caughey"):  # C v = beta (-A)^p v
+            w = v_I
+            for _ in range(res.p):
+                w = -force(w, boundary(w, zero)) / rho
+            return res.beta * w
         if res.kind == "hyperviscosity":
             return -damp(_full(disc, bl, v_I, v_B)).reshape(-1)[bl.I]
         return jnp.zeros_like(v_I)
@@ -255,7 +263,7 @@ def simulate(
     v0=None,
     observe=None,
     throw: bool = True,
-    stabilization=None,
+    stabilization=DEFAULT_STABILIZATION,
     *,
     chunk: int | None = None,
     progress: bool = False,
@@ -276,18 +284,17 @@ def simulate(
         observe: optional ``f(t, u) -> pytree`` stored instead of the frames.
         throw: outside jit, raise ``RuntimeError`` on blow-up (the frames computed so far are
             attached as ``err.trajectory``).
-        stabilization: None (the default: the plain scheme), ``"rayleigh"``,
-            ``"hyperviscosity"`` or an :class:`mfpm_jax.Stabilization`: a velocity damping
-            ``s'' = A s - C v`` with the half-step velocity ``v = (s^n - s^{n-1}) / dt``
-            (``mfpm_jax/_stabilize.py``). Measured (benchmarks/README.md, "Stability"):
-            ``"rayleigh"`` (beta = 0.3 h/c) removes every growing mode of the bar and annulus
-            at k >= 13 (structured and 0.2-jittered) with no extra operator application per
-            step, but shortens the critical step by ~30 % and its O(h) damping costs accuracy
-            (annulus order and errors in the README); ``"hyperviscosity"`` (p = 2,
-            gamma = 0.1 c/h) costs two Laplacian gathers per step, shortens dt by 35-55 % and
-            leaves a small growth (3e-3) on the k = 9 bar. Neither can remove the positive real
-            eigenvalues of k = 9 on jittered layouts, so the default stays None. The dt check
-            and ``dt=None`` use the damped critical step.
+        stabilization: ``"caughey"`` (the default), ``"rayleigh"``, ``"hyperviscosity"``, an
+            :class:`mfpm_jax.Stabilization`, or None / ``"none"`` for the plain scheme: a
+            velocity damping ``s'' = A s - C v`` with the half-step velocity
+            ``v = (s^n - s^{n-1}) / dt`` (``mfpm_jax/_stabilize.py``). The default is the
+            Caughey member ``C = beta A^2``, ``beta = 0.06 h^3 / c^3``: it removes every growing
+            mode of the dynamic scenes at their default k (structured and 0.2-jittered), keeps
+            second order (an O(h^3) term), and costs one extra force evaluation per step and a
+            ~35 % shorter critical step. Measured costs of each option are in
+            benchmarks/README.md, "Stability". No damping removes the positive real eigenvalues
+            of k = 9 stencils on jittered layouts. The dt check and ``dt=None`` use the damped
+            critical step, ``critical_dt(disc, stabilization=...)``.
         chunk: saved frames per jitted chunk (host checks and progress between chunks).
         progress: print a progress bar on stderr.
         checkpoint: ``jax.checkpoint`` each saved group of steps, and blocks of about
@@ -317,7 +324,10 @@ def simulate(
     if dt > dt_crit * (1 + 1e-9):
         raise ValueError(
             f"simulate: `dt` = {dt:.4g} exceeds the critical step {dt_crit:.4g} of the "
-            f"condensed operator (2/omega_max); use dt <= {dt_crit:.4g} or dt=None."
+            f"condensed operator with stabilization={res.kind!r} (critical_dt(disc, "
+            f"stabilization={res.kind!r})); use dt <= {dt_crit:.4g} or dt=None"
+            + (", or stabilization=None for the undamped step "
+               f"{critical_dt(disc, base, None):.4g}." if res.kind != "none" else ".")
         )
     n_steps = max(1, math.ceil(t_end / dt - 1e-9))
     dt = t_end / n_steps
@@ -327,9 +337,9 @@ def simulate(
         warnings.warn(
             f"simulate: the condensed operator has a mode growing at {spec.growth_rate:.3g} per "
             f"unit time, so a run to t_end = {t_end:g} amplifies it by about "
-            f"e^{spec.growth_rate * t_end:.1f}; expect blow-up. Use symmetric stencils (complete "
-            f"neighbour shells), kernel weights, k >= 13 with stabilization='rayleigh', or "
-            f"shorten the run.", RuntimeWarning,
+            f"e^{spec.growth_rate * t_end:.1f}; expect blow-up. Use the default "
+            f"stabilization='caughey' (with k >= 13 on jittered layouts), symmetric stencils "
+            f"(complete neighbour shells) and kernel weights, or shorten the run.", RuntimeWarning,
             stacklevel=2,
         )
 
@@ -363,13 +373,19 @@ def simulate(
 
     def accel_damped(op, s_cur, s_prev, sB_prev, t):
         # The damping acts on the half-step velocity v^{n-1/2} (boundary values included), so
-        # the step stays explicit. Rayleigh: K~ s + beta K~ v = K~ (s + beta v), one force.
+        # the step stays explicit. Caughey C = beta (-A)^p (Rayleigh: p = 1): w = (-A)^(p-1) v,
+        # the first A with v's true boundary values, later ones with homogeneous boundary data;
+        # then A s - C v = A (s + beta w) shares the step's force evaluation.
         (boundary, force), rho_, _ = op
         s_B = boundary(s_cur, _g_boundary(disc, bl, bcs, t, loc))
         v_I, v_B = (s_cur - s_prev) / dt, (s_B - sB_prev) / dt
         f = _interior_force(disc, body_force, t)
-        if res.kind == "rayleigh":
-            return (force(s_cur + beta * v_I, s_B + beta * v_B) + f) / rho_, s_B
+        if res.kind in ("rayleigh", "caughey"):
+            w_I, w_B = v_I, v_B
+            for i in range(res.p - 1):
+                w_I = -force(w_I, w_B) / rho_
+                w_B = boundary(w_I, jnp.zeros_like(w_B))
+            return (force(s_cur + beta * w_I, s_B + beta * w_B) + f) / rho_, s_B
         a = (force(s_cur, s_B) + f) / rho_
         return a + damp(_full(disc, bl, v_I, v_B)).reshape(-1)[bl.I], s_B
 

@@ -4,7 +4,7 @@ MFPM collocation makes the condensed operator ``A = K~ / rho`` non-symmetric; ei
 ``lambda = -omega^2 (1 - i eps)`` off the negative real axis give modes that grow at
 ``Re sqrt(lambda) ~ omega eps / 2`` whatever dt is (``stability.py``). A damping term
 ``s'' = A s - C s'`` moves the first-order eigenvalues ``mu`` (of ``[[0, I], [A, -C]]``) left.
-Two choices of C are offered (both use the leapfrog's half-step velocity
+Three choices of C are offered (all use the leapfrog's half-step velocity
 ``v^{n-1/2} = (s^n - s^{n-1}) / dt``, boundary values included, so the scheme stays explicit):
 
 * ``"rayleigh"``: stiffness-proportional damping ``C = -beta A`` with ``beta = alpha h / c``
@@ -14,6 +14,17 @@ Two choices of C are offered (both use the leapfrog's half-step velocity
   Cost per step: none beyond two vector updates, since ``K~ s + beta K~ v = K~ (s + beta v)``
   (one force evaluation on ``s + beta v``, boundary values included). The damping is O(h) in
   the equations, so it costs accuracy at first order in h (see benchmarks/README.md).
+* ``"caughey"`` (the default of :func:`mfpm_jax.simulate`): the Caughey series member
+  ``C = beta (-A)^p`` with ``beta = alpha (h / c)^(2p - 1)``; p = 1 is Rayleigh. It commutes
+  with A, so each mode is damped exactly, at ``c(lambda) = beta (-lambda)^p``: about
+  ``alpha (h omega / c)^(2p) c / h``, i.e. strongly at the grid scale, where MFPM's growing modes
+  sit (omega ~ 0.8 omega_max), and at ``O(h^(2p-1))`` for a resolved mode. With p = 2 the
+  damping is an O(h^3) term, so second order is kept. The stepping applies A to the half-step
+  velocity with its true boundary values (``w = A v``), then once more with homogeneous
+  boundary data for w; the second application errs only in the first interior layer, by
+  ``O(alpha h)`` there, which acts like an O(h^2) surface load. Cost per step: one extra force
+  evaluation and one extra boundary solve for p = 2 (the last application shares the force
+  evaluation with the step: with ``w = -A v``, ``A s - C v = A (s + beta w)``).
 * ``"hyperviscosity"``: ``-C v = (-1)^(p+1) gamma h_i^(2p) (Delta_h^p v)_i`` with the MFPM
   Laplacian weights on the whole cloud and ``gamma = alpha c / h`` (as RBF-FD codes do). Its
   consistency error is O(h^(2p-1)); its largest damping rate (~ 64 gamma for p = 2) shortens the
@@ -39,12 +50,20 @@ from ._checks import eager
 
 __all__ = ["Stabilization", "STABILIZATIONS", "as_stabilization", "damped_critical_dt"]
 
-STABILIZATIONS = ("none", "rayleigh", "hyperviscosity")
+# Caughey p = 2 strength (benchmarks/README.md, "Stability"): the smallest alpha of (0.001,
+# 0.003, 0.01, 0.03, 0.1, 0.3, 1) that removed every growing mode (max Re mu <= 1e-6) was at
+# most 0.03 on the 2D bar (k = 9 kernel structured, k = 13 kernel), the annulus (k = 13 kernel)
+# and the 3D bar (k = 27 kernel), structured and 0.2-jittered, over two or three resolutions
+# each; 0.06 leaves a 2x margin.
+CAUGHEY_ALPHA = 0.06
+DEFAULT_STABILIZATION = "caughey"
+
+STABILIZATIONS = ("none", "rayleigh", "caughey", "hyperviscosity")
 # Defaults by measurement (benchmarks/stability.py, README "Stability"): alpha = 0.3 is the
 # smallest of (0.1, 0.3, 1) that removed every growing mode of the bar and the annulus at
 # k = 13 on structured and 0.2-jittered layouts; hyperviscosity p = 2, alpha = 0.1 was the best
 # of (0.1, 1, 10) on the annulus but left growth ~3e-3 on the bar.
-DEFAULT_ALPHA = {"none": 0.0, "rayleigh": 0.3, "hyperviscosity": 0.1}
+DEFAULT_ALPHA = {"none": 0.0, "rayleigh": 0.3, "caughey": CAUGHEY_ALPHA, "hyperviscosity": 0.1}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,9 +73,11 @@ class Stabilization:
     Attributes:
         kind: ``"none"``, ``"rayleigh"`` or ``"hyperviscosity"``.
         alpha: dimensionless strength (None: ``DEFAULT_ALPHA[kind]``). Rayleigh:
-            ``beta = alpha h / c``; hyperviscosity: ``gamma = alpha c / h``.
-        beta: Rayleigh coefficient in time units; overrides alpha when given.
-        p: hyperviscosity power (1 or 2).
+            ``beta = alpha h / c``; Caughey: ``beta = alpha (h / c)^(2p - 1)``;
+            hyperviscosity: ``gamma = alpha c / h``.
+        beta: Rayleigh / Caughey coefficient (time^(2p - 1)); overrides alpha when given.
+        p: power: hyperviscosity ``Delta_h^p`` (1 or 2); Caughey ``(-A)^p`` (1, 2 or 3; p = 1
+            is Rayleigh damping with ``beta = alpha h / c``). The default 2 applies to both.
     """
 
     kind: str = "none"
@@ -67,8 +88,10 @@ class Stabilization:
     def __post_init__(self):
         if self.kind not in STABILIZATIONS:
             raise ValueError(f"stabilization: kind = {self.kind!r}; use one of {STABILIZATIONS}.")
-        if self.p not in (1, 2):
-            raise ValueError(f"stabilization: p = {self.p!r}; use 1 or 2.")
+        allowed = (1, 2, 3) if self.kind == "caughey" else (1, 2)
+        if self.p not in allowed:
+            raise ValueError(f"stabilization: p = {self.p!r}; use one of {allowed} for "
+                             f"kind={self.kind!r}.")
 
 
 def as_stabilization(value) -> Stabilization:
@@ -98,9 +121,9 @@ class Resolved:
     """Host-side numbers of a stabilisation on one discretisation."""
 
     kind: str
-    beta: float  # Rayleigh, in time units
+    beta: float  # Rayleigh / Caughey coefficient, in time^(2p - 1)
     gamma: float  # hyperviscosity rate
-    p: int
+    p: int  # hyperviscosity or Caughey power (1 for Rayleigh)
     h: np.ndarray  # [N] local lengths
 
     @property
@@ -115,13 +138,24 @@ def resolve_stabilization(disc, material, stab) -> Resolved:
     hm = float(np.mean(h))
     with eager():  # concrete host numbers even when simulate runs under the caller's jit
         c = float(material.wave_speed(disc.dim))
-    alpha = DEFAULT_ALPHA[stab.kind] if stab.alpha is None else float(stab.alpha)
+    alpha = stab.alpha
+    if alpha is None:
+        alpha = DEFAULT_ALPHA["rayleigh" if stab.kind == "caughey" and stab.p == 1 else stab.kind]
+    alpha = float(alpha)
+    if not (alpha >= 0 and math.isfinite(alpha)):
+        raise ValueError(f"stabilization: alpha = {alpha}; use a finite value >= 0.")
     beta = gamma = 0.0
-    if stab.kind == "rayleigh":
-        beta = float(stab.beta) if stab.beta is not None else alpha * hm / c
+    p = 1 if stab.kind == "rayleigh" else stab.p
+    if stab.kind in ("rayleigh", "caughey"):
+        beta = float(stab.beta) if stab.beta is not None else alpha * (hm / c) ** (2 * p - 1)
     elif stab.kind == "hyperviscosity":
         gamma = alpha * c / hm
-    return Resolved(stab.kind, beta, gamma, stab.p, h)
+    return Resolved(stab.kind, beta, gamma, p, h)
+
+
+def caughey_rate(res: Resolved, lam):
+    """Damping rate ``c(lambda) = beta (-lambda)^p`` of a Caughey / Rayleigh mode."""
+    return res.beta * (-np.asarray(lam, complex)) ** res.p
 
 
 def laplacian_damping(disc, res: Resolved):

@@ -25,7 +25,7 @@ import scipy.sparse.linalg as spla
 from ._condense import blocks
 from ._dynamics import _condensed_matvec, critical_dt, damping_matvec, dense_condensed
 from ._solve import as_discretization, resolve
-from ._stabilize import as_stabilization, damped_critical_dt, resolve_stabilization
+from ._stabilize import as_stabilization, caughey_rate, damped_critical_dt, resolve_stabilization
 
 __all__ = ["Spectrum", "spectrum"]
 
@@ -124,8 +124,8 @@ def spectrum(problem_or_disc, material=None, *, dense_max: int = 4000, n_extreme
         top = float(np.max(first.real))
         growth, decay = max(top, 0.0), max(-top, 0.0)
         # the damped explicit limit (exact per mode for Rayleigh; see critical_dt)
-        if res.kind == "rayleigh":
-            crit = damped_critical_dt(omega_max, res.beta * omega_max**2)
+        if res.kind in ("rayleigh", "caughey"):
+            crit = damped_critical_dt(omega_max, res.beta * omega_max ** (2 * res.p))
         else:
             crit = critical_dt(disc, material, stabilization)
     spec = Spectrum(lam, omega_max, crit, growth, growth * L / c, off, dense, res.kind, first,
@@ -138,12 +138,13 @@ def spectrum(problem_or_disc, material=None, *, dense_max: int = 4000, n_extreme
 
 def _damped_first_order(disc, material, res, lam, dense_max, n_extreme):
     """Eigenvalues mu of ``[[0, I], [A, -C]]`` for the resolved damping."""
-    if res.kind == "rayleigh":
-        # C = -beta A commutes with A: mu^2 - beta lambda mu - lambda = 0 for each lambda
+    if res.kind in ("rayleigh", "caughey"):
+        # C = beta (-A)^p commutes with A: mu^2 + c mu - lambda = 0 for each lambda, with
+        # c = beta (-lambda)^p (Rayleigh, p = 1: c = -beta lambda)
         lam = lam.astype(complex)
-        b = res.beta * lam
-        s = np.sqrt(b * b + 4 * lam)
-        return np.concatenate([(b + s) / 2, (b - s) / 2])
+        c = caughey_rate(res, lam)
+        s = np.sqrt(c * c + 4 * lam)
+        return np.concatenate([(-c + s) / 2, (-c - s) / 2])
     nI = len(blocks(disc.structure).I)
     C = damping_matvec(disc, material, res)
     op = _condensed_matvec(disc, material)

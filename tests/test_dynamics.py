@@ -16,9 +16,15 @@ def fitted_order(ns, errs, dim):
     return np.polyfit(np.log(h), np.log(errs), 1)[0]
 
 
-def reference_trajectory(disc, dt, n_steps):
-    """Leapfrog on the full collocated system, boundary rows solved densely every step."""
+def reference_trajectory(disc, dt, n_steps, beta=0.0):
+    """Leapfrog on the full collocated system, boundary rows solved densely every step.
+
+    ``beta > 0``: the Caughey p = 2 damping of simulate's default, written out densely: the
+    half-step velocity v (boundary values included), w = -(K v)/rho on the interior with
+    homogeneous boundary rows for w, and a = (K (s + beta w))/rho.
+    """
     mat, dim = disc.problem.material, disc.dim
+    rho = float(mat.rho)
     bl = blocks(disc.structure)
     I, B = bl.I, bl.B
     KII, KIB, KBI, KBB = dense_blocks(disc)
@@ -33,32 +39,47 @@ def reference_trajectory(disc, dt, n_steps):
         out[[loc[int(r)] for r in rows_v]] = np.asarray(gV)
         return out
 
-    def acc(sI, t):
-        sB = np.linalg.solve(KBB, g(t) - KBI @ sI)
-        return (KII @ sI + KIB @ sB) / float(mat.rho), sB
+    def sB_of(sI, t):
+        return np.linalg.solve(KBB, g(t) - KBI @ sI)
+
+    def acc(s_cur, s_prev, t, damped=True):
+        sB = sB_of(s_cur, t)
+        if beta == 0.0 or not damped:
+            return (KII @ s_cur + KIB @ sB) / rho
+        tp = t - dt
+        vI, vB = (s_cur - s_prev) / dt, (sB - sB_of(s_prev, tp)) / dt
+        wI = -(KII @ vI + KIB @ vB) / rho
+        wB = np.linalg.solve(KBB, -KBI @ wI)
+        return (KII @ (s_cur + beta * wI) + KIB @ (sB + beta * wB)) / rho
 
     s_cur = np.zeros(len(I))
-    a0, sB = acc(s_cur, 0.0)
-    s_prev = s_cur + 0.5 * dt * dt * a0
+    s_prev = s_cur + 0.5 * dt * dt * acc(s_cur, None, 0.0, damped=False)
+    if beta:
+        # the plain Taylor start is redone once with the damped acceleration (as simulate does)
+        s_prev = s_cur + 0.5 * dt * dt * acc(s_cur, s_prev, 0.0)
     frames = []
     for n in range(n_steps):
-        a, _ = acc(s_cur, n * dt)
+        a = acc(s_cur, s_prev, n * dt)
         s_prev, s_cur = s_cur, 2 * s_cur - s_prev + dt * dt * a
-        _, sB = acc(s_cur, (n + 1) * dt)
         u = np.zeros(disc.n * dim)
-        u[I], u[B] = s_cur, sB
+        u[I], u[B] = s_cur, sB_of(s_cur, (n + 1) * dt)
         frames.append(u.reshape(disc.n, dim))
     return np.array(frames)
 
 
+@pytest.mark.parametrize("stabilization", [None, "caughey"])
 @pytest.mark.parametrize("scene,n", [(mf.scenes.impulse_bar, 120), (mf.scenes.impulse_bar_3d, 250)])
-def test_condensed_stepping_matches_full_system(scene, n):
+def test_condensed_stepping_matches_full_system(scene, n, stabilization):
+    from mfpm_jax._stabilize import resolve_stabilization
+
     sc = scene(n=n)
     disc = mf.discretize(sc.problem, k=9 if "3d" not in sc.name else 19)
     assert not blocks(disc.structure).block_local  # traction rows couple boundary particles
-    dt = 0.5 * mf.critical_dt(disc)
-    traj = mf.simulate(disc, 40 * dt, dt=dt)
-    ref = reference_trajectory(disc, traj.dt, traj.n_steps)
+    dt = 0.5 * mf.critical_dt(disc, stabilization=stabilization)
+    traj = mf.simulate(disc, 40 * dt, dt=dt, stabilization=stabilization)
+    beta = resolve_stabilization(disc, disc.problem.material, stabilization).beta
+    assert (beta > 0) == (stabilization is not None)
+    ref = reference_trajectory(disc, traj.dt, traj.n_steps, beta)
     got = np.asarray(traj.displacement[1:])
     assert np.max(np.abs(got - ref)) <= 1e-10 * np.max(np.abs(ref))
 
@@ -76,9 +97,13 @@ def test_pure_displacement_boundaries_skip_the_boundary_solve():
 
 def test_dt_above_critical_raises_and_dt_none_uses_safety_factor():
     disc = mf.discretize(mf.scenes.impulse_bar(n=150).problem, k=9)
-    crit = mf.critical_dt(disc)
+    crit = mf.critical_dt(disc)  # of the default (damped) scheme, which simulate runs
+    assert crit < mf.critical_dt(disc, stabilization=None)
     with pytest.raises(ValueError, match="critical step"):
         mf.simulate(disc, 1.0, dt=1.5 * crit)
+    with pytest.raises(ValueError, match="stabilization=None"):  # names the way out
+        mf.simulate(disc, 1.0, dt=1.01 * crit)
+    assert mf.simulate(disc, 0.2, dt=crit).dt <= crit  # the limit itself is accepted
     traj = mf.simulate(disc, 0.5)
     assert traj.dt <= 0.9 * crit * (1 + 1e-9)
     assert traj.n_steps == int(np.ceil(0.5 / (0.9 * crit) - 1e-9))
@@ -89,7 +114,8 @@ def test_critical_dt_matches_dense_spectrum():
     from mfpm_jax._dynamics import dense_condensed
 
     lam = np.linalg.eigvals(dense_condensed(disc))
-    np.testing.assert_allclose(mf.critical_dt(disc), 2 / np.sqrt(np.max(np.abs(lam))), rtol=1e-6)
+    np.testing.assert_allclose(mf.critical_dt(disc, stabilization=None),
+                               2 / np.sqrt(np.max(np.abs(lam))), rtol=1e-6)  # fmt: skip
 
 
 def test_impulse_bar_before_reflection_converges_and_stays_bounded_after():
@@ -101,8 +127,13 @@ def test_impulse_bar_before_reflection_converges_and_stays_bounded_after():
         errs.append(rep["errors"]["stress_max"])
         assert rep["stable"]
     assert fitted_order(ns, errs, 2) >= 1.0, errs
-    full = mf.scenes.impulse_bar(n=800).run()  # t_end = 3: both reflections
-    assert full["stable"] and full["errors"]["stress_max"] < 0.1, full["errors"]
+    # t_end = 3: both reflections. Bounded and still converging (default Caughey damping:
+    # stress_max 0.22 / 0.10 / 0.054 at 460 / 1065 / 1920 particles, order 2.0; the damping
+    # costs this sharp pulse 2.7x against the undamped k = 9 scheme, benchmarks/README.md)
+    full = [mf.scenes.impulse_bar(n=n).run() for n in (800, 1600)]
+    e_full = [r["errors"]["stress_max"] for r in full]
+    assert all(r["stable"] for r in full) and max(e_full) < 0.2, e_full
+    assert fitted_order([r["n_particles"] for r in full], e_full, 2) >= 1.5, e_full
 
 
 def test_annulus_converges():
@@ -173,8 +204,10 @@ def test_bar_3d_agrees_with_2d_at_matching_resolution():
     # h = 1/20 in both: 21 x 5 x 5 and 21 x 5 particles. With nu = 0 the two bars solve the same
     # 1D wave; they must agree with each other more closely than either agrees with the exact
     # series (their error is the shared axial discretisation error).
+    # the same dt for both (the 3D scheme's, the smaller: its damped step is 0.45 of 2/omega_max
+    # against 0.62 in 2D), so that the saved times coincide
     r3 = mf.scenes.impulse_bar_3d(n=525).run(t_end=1.5)
-    r2 = mf.scenes.impulse_bar(n=105).run(t_end=1.5)
+    r2 = mf.scenes.impulse_bar(n=105).run(t_end=1.5, dt=r3["dt"])
     s3, s2 = r3["_series"], r2["_series"]
     np.testing.assert_allclose(s3["x"], s2["x"], atol=1e-12)
     np.testing.assert_allclose(s3["t"], s2["t"], atol=1e-12)
@@ -191,7 +224,8 @@ def test_spectrum_matches_dense_eigvals_and_arpack_extremes():
     spec = mf.stability.spectrum(disc)
     assert spec.dense and len(spec.eigenvalues) == len(lam)
     np.testing.assert_allclose(np.sort(np.abs(spec.eigenvalues)), np.sort(np.abs(lam)), rtol=1e-8)
-    np.testing.assert_allclose(spec.critical_dt, mf.critical_dt(disc), rtol=1e-6)
+    undamped = mf.critical_dt(disc, stabilization=None)
+    np.testing.assert_allclose(spec.critical_dt, undamped, rtol=1e-6)
     sparse = mf.stability.spectrum(disc, dense_max=10)
     assert not sparse.dense
     np.testing.assert_allclose(sparse.omega_max, spec.omega_max, rtol=1e-6)
@@ -204,7 +238,7 @@ def test_simulate_warns_when_the_spectrum_predicts_growth():
     spec = mf.stability.spectrum(disc)
     assert spec.growth_rate > 1.0  # one-sided ties on the bar: growing modes
     with pytest.warns(RuntimeWarning, match="growing"):
-        mf.simulate(disc, 12.0 / spec.growth_rate, throw=False, save_every=50)
+        mf.simulate(disc, 12.0 / spec.growth_rate, throw=False, save_every=50, stabilization=None)
 
 
 def test_growth_bound_sees_a_short_pulse_in_a_long_run():

@@ -37,7 +37,7 @@ def test_spectrum_agrees_with_explicit_condensation(small_bar):
     np.testing.assert_allclose(spec.growth_rate, np.abs(np.sqrt(lam + 0j).real).max(), rtol=1e-6)
 
 
-@pytest.mark.parametrize("kind", ["rayleigh", "hyperviscosity"])
+@pytest.mark.parametrize("kind", ["rayleigh", "caughey", "hyperviscosity"])
 def test_damped_spectrum_agrees_with_first_order_block_matrix(small_bar, kind):
     disc = small_bar
     A = explicit_condensed(disc)
@@ -47,6 +47,9 @@ def test_damped_spectrum_agrees_with_first_order_block_matrix(small_bar, kind):
                             out_axes=1)(jnp.eye(nI)))  # fmt: skip
     if kind == "rayleigh":
         np.testing.assert_allclose(C, -res.beta * A, atol=1e-9 * np.abs(A).max() * res.beta)
+    if kind == "caughey":  # the default: C = beta A^2
+        ref = res.beta * A @ A
+        np.testing.assert_allclose(C, ref, atol=1e-9 * np.abs(ref).max())
     M = np.block([[np.zeros((nI, nI)), np.eye(nI)], [A, -C]])
     mu = np.linalg.eigvals(M)
     spec = mf.stability.spectrum(disc, stabilization=kind)
@@ -56,25 +59,53 @@ def test_damped_spectrum_agrees_with_first_order_block_matrix(small_bar, kind):
     np.testing.assert_allclose(-top, spec.decay_rate, rtol=1e-5, atol=1e-10)
     assert spec.growth_rate == 0.0 and spec.decay_rate > 0  # both remove the growth here
     # the damped explicit limit is below the plain one and matches critical_dt
-    assert spec.critical_dt < mf.critical_dt(disc)
+    assert spec.critical_dt < mf.critical_dt(disc, stabilization=None)
     np.testing.assert_allclose(spec.critical_dt, mf.critical_dt(disc, stabilization=kind),
                                rtol=1e-3)  # fmt: skip
 
 
-# Measured (benchmarks/stability.py): with stabilization="rayleigh" and k = 13 kernel stencils
-# every growing mode is removed on both scenes, structured and 0.2-jittered. The library
-# default (stabilization=None) is not this, because no damping can remove the positive real
-# eigenvalues that the scenes' default k = 9 has on jittered layouts (asserted below).
-@pytest.mark.parametrize("scene,ns", [(mf.scenes.impulse_bar, (80, 150)),
-                                      (mf.scenes.annulus, (150, 250))])  # fmt: skip
+# The issue's criterion: with the default stabilisation (Caughey, C = beta A^2) and each
+# scene's default k and weights, max Re mu <= 1e-6 on every dynamic scene, structured and
+# 0.2-jittered, at two resolutions. Measured: 0 (every mode decays) in all 12 cases, while the
+# plain scheme grows at 0.08-1.2 per unit time; the damped step is 0.45-0.69 of the plain one.
+DEFAULT_CASES = [(mf.scenes.impulse_bar, (150, 300)), (mf.scenes.annulus, (150, 270)),
+                 (mf.scenes.impulse_bar_3d, (300, 500))]  # fmt: skip
+
+
+@pytest.mark.parametrize("scene,ns", DEFAULT_CASES, ids=["bar", "annulus", "bar3d"])
 @pytest.mark.parametrize("jitter", [0.0, 0.2])
-def test_rayleigh_removes_growing_modes_at_k13(scene, ns, jitter):
+def test_default_stabilization_removes_growing_modes(scene, ns, jitter):
     for n in ns:
-        disc = mf.discretize(scene(n=n, jitter=jitter).problem, k=13, weights="kernel")
+        sc = scene(n=n, jitter=jitter)
+        opts = sc.defaults
+        assert opts["stabilization"] == "caughey"
+        disc = mf.discretize(sc.problem, k=opts["k"], weights=opts["weights"])
         plain = mf.stability.spectrum(disc)
-        damped = mf.stability.spectrum(disc, stabilization="rayleigh")
-        assert plain.growth_rate > 0.1  # the plain scheme grows
+        damped = mf.stability.spectrum(disc, stabilization=opts["stabilization"])
+        assert plain.growth_rate > 0.01  # the plain scheme grows (bar3d n = 300: 0.043)
         assert damped.growth_rate <= 1e-6, (n, jitter, damped.growth_rate)
+        assert 0.3 * plain.critical_dt < damped.critical_dt < plain.critical_dt
+
+
+@pytest.mark.parametrize("jitter", [0.0, 0.2])
+def test_rod_default_k_has_no_growing_mode(jitter):
+    # rod_frequencies' default k = 3; the 1D statics default k = 5 grows (asserted too)
+    from mfpm_jax.scenes import _layouts
+    from mfpm_jax.scenes._scene import _cloud
+
+    p, tags, nrm = _layouts.rod_layout(100, None, jitter, 0)
+    prob = mf.Problem(_cloud(p, tags, nrm), mf.Material(E=1.0, nu=0.0, rho=1.0),
+                      {1: mf.Displacement(0.0), 2: mf.Traction(0.0)})  # fmt: skip
+    assert mf.stability.spectrum(mf.discretize(prob, k=3)).growth_rate <= 1e-6
+    assert mf.stability.spectrum(mf.discretize(prob, k=5)).growth_rate > 1.0
+
+
+def test_rayleigh_removes_growing_modes_at_k13():
+    # the shipped alternative: Rayleigh (beta = 0.3 h/c) at k = 13 kernel, bar and annulus
+    for scene, n in ((mf.scenes.impulse_bar, 150), (mf.scenes.annulus, 250)):
+        disc = mf.discretize(scene(n=n, jitter=0.2).problem, k=13, weights="kernel")
+        assert mf.stability.spectrum(disc).growth_rate > 0.1
+        assert mf.stability.spectrum(disc, stabilization="rayleigh").growth_rate <= 1e-6
 
 
 def test_k9_jittered_has_positive_real_eigenvalues_that_damping_cannot_remove():
@@ -93,11 +124,11 @@ def test_simulate_warning_follows_the_stabilised_spectrum():
     spec = mf.stability.spectrum(disc)
     t_end = 12.0 / spec.growth_rate
     with pytest.warns(RuntimeWarning, match="growing"):
-        mf.simulate(disc, t_end, throw=False, save_every=10**6)
-    assert mf.stability.spectrum(disc, stabilization="rayleigh").growth_rate == 0.0
+        mf.simulate(disc, t_end, throw=False, save_every=10**6, stabilization=None)
+    assert mf.stability.spectrum(disc, stabilization="caughey").growth_rate == 0.0
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
-        tr = mf.simulate(disc, t_end, throw=False, save_every=10**6, stabilization="rayleigh")
+        tr = mf.simulate(disc, t_end, throw=False, save_every=10**6)  # the default: caughey
     assert int(tr.result) == 0
 
 
@@ -107,35 +138,73 @@ def _free_bar(n, k, weights):
     return mf.discretize(mf.Problem(p.cloud, p.material, bcs), k=k, weights=weights)
 
 
-def test_long_free_vibration_keeps_energy():
-    # Free vibration from the fundamental longitudinal mode u = sin(pi x / 2L) (no load): the
-    # exact energy is constant, and its initial value is the strain energy of u0 (v0 = 0). The
-    # discrete energy is estimated as 2 <W> (twice the mean strain energy over 4 periods; the
-    # virial theorem). 2e4 steps with hyperviscosity (p = 2, alpha = 0.03, the weakest that
-    # removed the growth on this bar). Measured: 0.953 of the initial energy after 2e4 steps
-    # (t ~ 925); the issue's 1 % is NOT met (the hyperviscous damping of the fundamental,
-    # ~ gamma (h k)^4, costs ~5 % here), so this asserts what is achieved. The plain scheme
-    # blows up (growth 1.2 per unit time) and Rayleigh damping drains the energy to ~0.
+def _observer():
     import pathlib
     import sys
 
     sys.path.insert(0, str(pathlib.Path(__file__).parents[1] / "benchmarks"))
     from stability import strain_energy_observer
 
-    disc = _free_bar(150, 13, "kernel")
-    st = mf.Stabilization("hyperviscosity", alpha=0.03)
-    dt = 0.9 * mf.critical_dt(disc, stabilization=st)
+    return strain_energy_observer
+
+
+def test_long_free_vibration_keeps_energy():
+    # Free vibration from the fundamental longitudinal mode u = sin(pi x / 2L) (no load): the
+    # exact energy is constant, and its initial value is the strain energy of u0 (v0 = 0). The
+    # discrete energy is estimated as 2 <W> (twice the mean strain energy over 4 periods; the
+    # virial theorem). 2e4 steps with the defaults (k = 9 kernel, Caughey damping, dt = 0.9 of
+    # the damped critical step, t ~ 326). Measured energy after 2e4 steps: 0.9751 / 0.9943 /
+    # 0.9986 at 156 / 288 / 561 particles (the damping of the fundamental, beta omega_1^4, is
+    # O(h^3) per unit time, and 2e4 steps span a time O(h)); the plain k = 13 scheme blows up.
+    disc = _free_bar(300, 9, "kernel")
+    dt = 0.9 * mf.critical_dt(disc, stabilization="caughey")
     u0 = lambda x: jnp.stack([jnp.sin(jnp.pi * x[:, 0] / 2), 0 * x[:, 0]], axis=1)
-    tr = mf.simulate(disc, 20000 * dt, dt=dt, u0=u0, save_every=1, stabilization=st,
-                     observe=strain_energy_observer(disc), chunk=5000)  # fmt: skip
+    tr = mf.simulate(disc, 20000 * dt, dt=dt, u0=u0, save_every=1,
+                     observe=_observer()(disc), chunk=5000)  # fmt: skip
     assert tr.n_steps == 20000 and int(tr.result) == 0
     W = np.asarray(tr.observed)
     win = int(round(16 / tr.dt))
     first, last = 2 * np.mean(W[:win]) / W[0], 2 * np.mean(W[-win:]) / W[0]
-    # the virial estimate over the first 4 periods: measured 0.99983 (save_every=1; sampling
-    # every 4th step gave 0.9945, so the estimate needs every step)
+    # the virial estimate over the first 4 periods: measured 1.00009 (save_every=1; sampling
+    # every 4th step gave 0.9945 before, so the estimate needs every step)
     assert abs(first - 1) < 2e-3, first
-    assert 0.94 < last <= 1.0, last
+    assert 0.99 < last <= 1.0 + 2e-3, last  # the issue's 1 %
+
+
+def test_long_annulus_run_keeps_energy_history():
+    # 2e4 steps of the forced annulus (t ~ 781, 781 periods of the exact s(x) sin(2 pi t)) with
+    # the scene defaults. Energy = strain energy (same quadrature as above) + kinetic energy
+    # (central differences of the saved frames); the exact history is the same discrete energy
+    # of the exact field. Measured: max deviation over the last period 0.65 % of the peak
+    # energy (first period 1.3 %: the spatial error, not drift); at 270 particles 1.8 %
+    # (first 2.8 %). Without damping the run blows up (growth past the bound).
+    from mfpm_jax.scenes import _exact
+
+    sc = mf.scenes.annulus(n=510)
+    disc = mf.discretize(sc.problem, k=sc.defaults["k"], weights=sc.defaults["weights"])
+    W_of = _observer()(disc)
+    vol = jnp.asarray(mf.voronoi_volumes(np.asarray(disc.points), np.asarray(disc.normals))
+                      if disc.volumes is None else disc.volumes)  # fmt: skip
+    rho = float(disc.problem.material.rho)
+    dt = 0.9 * mf.critical_dt(disc, stabilization="caughey")
+    v0 = lambda x: _exact.annulus_velocity(x, 0.0)
+    tr = mf.simulate(disc, 20000 * dt, dt=dt, save_every=1, v0=v0,
+                     observe=lambda t, u: (W_of(t, u), u), chunk=5000)  # fmt: skip
+    assert tr.n_steps == 20000 and int(tr.result) == 0
+    W, U = (np.asarray(a) for a in tr.observed)
+    V = (U[2:] - U[:-2]) / (2 * tr.dt)
+    E = W[1:-1] + 0.5 * rho * np.einsum("n,tnc->t", np.asarray(vol), V**2)
+    per = int(round(1.0 / tr.dt))
+    times = np.asarray(tr.times)[1:-1][-per:]
+    x = disc.points
+
+    def exact_energy(t):
+        u, v = _exact.annulus_displacement(x, t), _exact.annulus_velocity(x, t)
+        return float(W_of(t, u)) + 0.5 * rho * float(jnp.sum(vol[:, None] * v**2))
+
+    E_ex = np.array([exact_energy(float(t)) for t in times])
+    dev = np.max(np.abs(E[-per:] - E_ex)) / E_ex.max()
+    assert dev < 0.01, dev
 
 
 def test_float32_bar_stable_and_close_to_float64():

@@ -13,6 +13,7 @@ from .._discretize import discretize
 from .._dynamics import critical_dt, dense_condensed, simulate
 from .._operators import build_weights
 from .._problem import Displacement, Material, Problem, Symmetry, Traction
+from .._stabilize import DEFAULT_STABILIZATION
 from . import _exact, _layouts
 from ._scene import Scene, _cloud
 
@@ -48,11 +49,16 @@ def _bar_scene(name, n, layout, jitter, seed, dim):
                                    n_terms=8)  # fmt: skip
         return jnp.zeros((len(x), dim, dim), x.dtype).at[:, 0, 0].set(sxx)
 
-    # k: complete symmetric shells of the grid (8 / 18 neighbours). k = 13 on the 2D bar gave
-    # growing modes (growth rate ~3-4 per unit time, against ~0.5 for k = 9; see issue 4 note).
-    k = 9 if dim == 2 else 19
+    # Defaults by measurement (benchmarks/README.md, "Stability"), with the default Caughey
+    # damping: 2D grid k = 9 (the complete 8-neighbour shell; k = 13 is 2x less accurate on the
+    # bar's sharp pulse), k = 13 once jittered (k = 9 then has growth 3-15 per unit time that no
+    # damping of alpha <= 1 removes, or positive real eigenvalues with voronoi weights); 3D
+    # k = 27 (k = 19 voronoi: positive real eigenvalues when jittered). Kernel weights
+    # throughout: they cut the undamped growth 2-5x.
+    k = (9 if jitter == 0 else 13) if dim == 2 else 27
     return Scene(name, problem, exact_u, exact_s,
-                 {"k": k, "weights": "voronoi", "t_end": 3.0, "dt": None, "save_every": None},
+                 {"k": k, "weights": "kernel", "t_end": 3.0, "dt": None, "save_every": None,
+                  "stabilization": DEFAULT_STABILIZATION},
                  _bar_report, dynamic=True)  # fmt: skip
 
 
@@ -137,11 +143,12 @@ def annulus(n=4000, layout=None, jitter=0.0, seed=0) -> Scene:
         "annulus", problem,
         lambda x, t=0.0: _exact.annulus_displacement(jnp.asarray(x), t),
         lambda x, t=0.0: _exact.annulus_stress(jnp.asarray(x), t, E, nu, "strain"),
-        # k = 13 with kernel weights: displacement_l2 order 2.17 at fixed CFL 0.9 (6.4e-2,
-        # 3.4e-2, 1.6e-2, 7.6e-3 at 270-1943 particles), against 1.74 for k = 9 / voronoi.
-        # Its spectrum has growth ~0.45 per unit time: harmless at t_end = 1, not for many
-        # periods (then add stabilization="rayleigh"; benchmarks/README.md, Stability).
-        {"k": 13, "weights": "kernel", "t_end": 1.0, "dt": None, "save_every": None},
+        # k = 13 with kernel weights and the default Caughey damping: displacement_l2 order 2.18
+        # at fixed CFL 0.9 (2.5e-2, 1.2e-2, 5.6e-3, 2.9e-3 at 270-1943 particles); undamped
+        # 2.17 (6.4e-2 ... 7.6e-3, larger because its step is 1.5x longer) with growth ~0.45 per
+        # unit time; k = 9 / voronoi 1.74 (benchmarks/README.md, Stability).
+        {"k": 13, "weights": "kernel", "t_end": 1.0, "dt": None, "save_every": None,
+         "stabilization": DEFAULT_STABILIZATION},
         _annulus_report, dynamic=True,
     )  # fmt: skip
 
@@ -164,7 +171,15 @@ def _annulus_report(scene, disc, opts):
 
 
 def rod_frequencies(n=200, layout=None, jitter=0.0, seed=0, k=None, n_modes=5):
-    """Angular frequencies of the fixed-free rod (E = rho = 1) from the condensed operator."""
+    """Angular frequencies of the fixed-free rod (E = rho = 1) from the condensed operator.
+
+    ``k=None`` takes 3 (the two nearest neighbours): its spectrum has no growing mode, on
+    uniform and 0.2-jittered rods, and the first 5 frequencies converge at order 1.9-2.0 with
+    errors 4x below k = 5. The 1D statics default k = 5 has complex eigenvalues at the top of
+    the spectrum (growth 4.8 per unit time at n = 50, 19 at n = 200) that no damping of
+    ``alpha <= 1`` removes (benchmarks/README.md, "Stability").
+    """
+    k = 3 if k is None else k
     p, tags, nrm = _layouts.rod_layout(n, layout, jitter, seed)
     prob = Problem(_cloud(p, tags, nrm), Material(E=1.0, nu=0.0, rho=1.0),
                    {1: Displacement(0.0), 2: Traction(0.0)})  # fmt: skip
@@ -177,7 +192,7 @@ def rod_frequencies(n=200, layout=None, jitter=0.0, seed=0, k=None, n_modes=5):
 
 def run_dynamic_scene(scene: Scene, opts: dict) -> dict:
     t0 = time.perf_counter()
-    disc = discretize(scene.problem, k=opts.get("k"), weights=opts.get("weights", "voronoi"),
+    disc = discretize(scene.problem, k=opts.get("k"), weights=opts.get("weights", "kernel"),
                       variant=opts.get("variant", "mfpm"))  # fmt: skip
     t1 = time.perf_counter()
     traj, errors, quantities, series = scene.report(scene, disc, opts)
@@ -194,7 +209,7 @@ def run_dynamic_scene(scene: Scene, opts: dict) -> dict:
     stable = int(traj.result) == 0 and (crit is None or traj.dt <= crit * (1 + 1e-9))
     return {
         "scene": scene.name, "dim": disc.dim, "n_particles": disc.n, "k": disc.k,
-        "weights": opts.get("weights", "voronoi"), "errors": errors, "quantities": quantities,
+        "weights": opts.get("weights", "kernel"), "errors": errors, "quantities": quantities,
         "timings": tim, "dt": traj.dt, "n_steps": traj.n_steps, "stable": bool(stable),
         "growth_rate": growth, "stencils": disc.stencil_quality(), "_disc": disc, "_solution": traj,
         "_series": series,
