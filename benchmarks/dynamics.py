@@ -271,9 +271,10 @@ def main():
     ap.add_argument("--only-wp", action="store_true")
     ap.add_argument("--wp-bar", type=int, nargs="*", help="bar resolutions (default 500..4000)")
     ap.add_argument("--wp-annulus", type=int, nargs="*", help="annulus resolutions")
-    ap.add_argument("--rows", nargs="*", default=None, metavar="DIM:N:STEPS",
+    ap.add_argument("--rows", nargs="*", default=None, metavar="DIM:N:STEPS[:BC]",
                     help="per-step rows instead of the default sweep, e.g. 2:1000000:40 "
-                         "3:200000:40 (the large rows of the issue)")  # fmt: skip
+                         "3:200000:40:traction (BC: traction or displacement; both if "
+                         "omitted)")  # fmt: skip
     args = ap.parse_args()
     os.makedirs(RESULTS, exist_ok=True)
     rows = []
@@ -285,16 +286,15 @@ def main():
         cfg2, cfg3 = [(1000, 2000), (10000, 600), (100000, 120)], [(1000, 1000), (10000, 200)]
         wp_bar, wp_ann = [500, 1000, 2000, 4000], [500, 1000, 2000, 4000]
     if args.rows is not None:
-        spec = [tuple(int(v) for v in r.split(":")) for r in args.rows]
-        cfg2 = [(n, st) for d, n, st in spec if d == 2]
-        cfg3 = [(n, st) for d, n, st in spec if d == 3]
+        spec = [r.split(":") for r in args.rows]
+        cfg2 = [(int(n), int(st)) + tuple(bc) for d, n, st, *bc in spec if d == "2"]
+        cfg3 = [(int(n), int(st)) + tuple(bc) for d, n, st, *bc in spec if d == "3"]
     if not args.only_wp:
-        for n, ns in cfg2:
-            per_step(rows, mf.scenes.impulse_bar, 2, n, "traction", ns, bw)
-            per_step(rows, mf.scenes.impulse_bar, 2, n, "displacement", ns, bw)
-        for n, ns in cfg3:
-            per_step(rows, mf.scenes.impulse_bar_3d, 3, n, "traction", ns, bw)
-            per_step(rows, mf.scenes.impulse_bar_3d, 3, n, "displacement", ns, bw)
+        for scene, dim, cfg in ((mf.scenes.impulse_bar, 2, cfg2),
+                                (mf.scenes.impulse_bar_3d, 3, cfg3)):
+            for n, ns, *bcs in cfg:
+                for bc in bcs or ("traction", "displacement"):
+                    per_step(rows, scene, dim, n, bc, ns, bw)
         for dim in (2, 3):
             rr = [r for r in rows if r["kind"] == "step" and r["dim"] == dim
                   and r["bc"] == "traction"]  # fmt: skip

@@ -25,7 +25,8 @@ def annulus_order():
             ns.append(r["n_particles"])
             es.append(r["errors"]["displacement_l2"])
         order = np.polyfit(np.log(np.asarray(ns, float) ** -0.5), np.log(es), 1)[0]
-        print(f"k = {k} {w} {st}: N {ns} displacement_l2 {[f'{e:.2e}' for e in es]} order {order:.2f}")
+        print(f"k = {k} {w} {st}: N {ns} displacement_l2 {[f'{e:.2e}' for e in es]} "
+              f"order {order:.2f}")
 
 
 def float32():
@@ -101,12 +102,13 @@ def caughey_cost():
             per[st] = float(np.median(ts)) / steps
         crit = {st: mf.critical_dt(disc, stabilization=st) for st in ("none", "caughey")}
         total = {st: per[st] * np.ceil(3.0 / (0.9 * crit[st])) for st in per}
-        print(f"N {disc.n}: ms/step plain {1e3 * per['none']:.3f} caughey {1e3 * per['caughey']:.3f}"
-              f" (x{per['caughey'] / per['none']:.2f}); critical dt ratio "
-              f"{crit['caughey'] / crit['none']:.3f}; time to t = 3 x{total['caughey'] / total['none']:.2f}",
-              flush=True)
+        print(f"N {disc.n}: ms/step plain {1e3 * per['none']:.3f} caughey "
+              f"{1e3 * per['caughey']:.3f} (x{per['caughey'] / per['none']:.2f}); critical dt "
+              f"ratio {crit['caughey'] / crit['none']:.3f}; time to t = 3 "
+              f"x{total['caughey'] / total['none']:.2f}", flush=True)
 
 
 if __name__ == "__main__":
-    {"annulus_order": annulus_order, "float32": float32, "arpack": arpack,
-     "first_call": first_call, "caughey_cost": caughey_cost}[sys.argv[1] if len(sys.argv) > 1 else "float32"]()  # fmt: skip
+    probes = {"annulus_order": annulus_order, "float32": float32, "arpack": arpack,
+              "first_call": first_call, "caughey_cost": caughey_cost}  # fmt: skip
+    probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()
