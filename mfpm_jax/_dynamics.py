@@ -184,7 +184,7 @@ def critical_dt(problem_or_disc, material=None, stabilization=DEFAULT_STABILIZAT
         else:
             with eager():
                 C = damping_matvec(disc, material, res)
-                Cop = spla.LinearOperator((nI, nI),
+                Cop = spla.LinearOperator((nI, nI), dtype=np.float64,
                                           matvec=lambda v: np.asarray(C(jnp.asarray(v))))
                 c_d = abs(complex(spla.eigs(Cop, k=1, which="LM", v0=v0, tol=1e-4,
                                             ncv=min(nI - 1, 20), maxiter=20000,
@@ -227,7 +227,8 @@ def _critical_dt(disc, material):
     if nI <= 64:  # ARPACK needs ncv < nI; a dense eigensolve is instant here
         lam = np.linalg.eigvals(dense_condensed(disc, material))
         return 2.0 / math.sqrt(float(np.max(np.abs(lam))))
-    A = spla.LinearOperator((nI, nI), matvec=lambda v: np.asarray(op(jnp.asarray(v))))
+    A = spla.LinearOperator((nI, nI), matvec=lambda v: np.asarray(op(jnp.asarray(v))),
+                           dtype=np.float64)
     v0 = np.random.default_rng(0).standard_normal(nI)
     # tol 1e-4 with 20 Arnoldi vectors: on the 2D bar at N = 1e4 |lambda| agreed with tol 1e-6 /
     # 40 vectors to 2.5e-7 relative, with 252 matvecs instead of 322: 0.81 s against 1.24 s on a

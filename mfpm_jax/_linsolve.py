@@ -118,7 +118,8 @@ class HostSolver:
         if kind == "lu":
             return fac.solve(b64, trans="T" if trans else "N")
         op = A.T.tocsr() if trans else A
-        M = spla.LinearOperator(op.shape, lambda v: fac.solve(v, trans="T" if trans else "N"))
+        M = spla.LinearOperator(op.shape, lambda v: fac.solve(v, trans="T" if trans else "N"),
+                                dtype=np.float64)
         cols = b64.reshape(b64.shape[0], -1)
         out = np.empty_like(cols)
         for j in range(cols.shape[1]):

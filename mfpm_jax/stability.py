@@ -95,13 +95,14 @@ def spectrum(problem_or_disc, material=None, *, dense_max: int = 4000, n_extreme
         dense = True
     else:
         op = _condensed_matvec(disc, material)
-        A = spla.LinearOperator((nI, nI), matvec=lambda v: np.asarray(op(jnp.asarray(v))))
+        A = spla.LinearOperator((nI, nI), matvec=lambda v: np.asarray(op(jnp.asarray(v))),
+                           dtype=np.float64)
         v0 = np.random.default_rng(0).standard_normal(nI)
         lam = _eigs(A, min(n_extreme, nI - 2), "LM", v0)
         # Growth rates are the real parts of the first-order system's eigenvalues
         # +-sqrt(lambda): ask ARPACK for the right-most ones of [[0, I], [A, 0]]. This may not
         # converge in full; the converged ones are kept, so growth_rate is then a lower bound.
-        F = spla.LinearOperator((2 * nI, 2 * nI), matvec=lambda w: np.concatenate(
+        F = spla.LinearOperator((2 * nI, 2 * nI), dtype=np.float64, matvec=lambda w: np.concatenate(
             [w[nI:], A.matvec(w[:nI])]))  # fmt: skip
         mu = _eigs(F, min(n_extreme, 2 * nI - 2), "LR", np.concatenate([v0, v0]))
         lam = np.concatenate([lam, mu**2])
@@ -153,7 +154,7 @@ def _damped_first_order(disc, material, res, lam, dense_max, n_extreme):
         Cd = np.asarray(jax.vmap(C, in_axes=1, out_axes=1)(jnp.eye(nI, dtype=disc.points.dtype)))
         M = np.block([[np.zeros((nI, nI)), np.eye(nI)], [A, -Cd]])
         return np.linalg.eigvals(M)
-    F = spla.LinearOperator((2 * nI, 2 * nI), matvec=lambda w: np.concatenate(
+    F = spla.LinearOperator((2 * nI, 2 * nI), dtype=np.float64, matvec=lambda w: np.concatenate(
         [w[nI:], np.asarray(op(jnp.asarray(w[:nI]))) - np.asarray(C(jnp.asarray(w[nI:])))]))
     v0 = np.random.default_rng(0).standard_normal(2 * nI)
     return _eigs(F, min(n_extreme, 2 * nI - 2), "LR", v0)
