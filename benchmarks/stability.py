@@ -37,8 +37,6 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import mfpm_jax as mf  # noqa: E402
-from mfpm_jax._stabilize import damped_critical_dt, resolve_stabilization  # noqa: E402
-from mfpm_jax.stability import _damped_first_order  # noqa: E402
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 SCENES = {"impulse_bar": mf.scenes.impulse_bar, "annulus": mf.scenes.annulus,
@@ -96,7 +94,6 @@ def spectra(cases, rows, keep, path=None):
                         print(f"  {scene_name} {layout} k={k} {w}: {str(err)[:70]}")
                         rows.append({**row, "stabilization": "none", "note": "singular stencil"})
                         continue
-                    mat = prob.material
                     sp = mf.stability.spectrum(disc)
                     lam = sp.eigenvalues
                     tol = 1e-8 * np.abs(lam).max()
@@ -104,18 +101,12 @@ def spectra(cases, rows, keep, path=None):
                     base = {**row, "omega_max": sp.omega_max, "n_positive_real": n_pos}
                     rows.append({**base, "stabilization": "none", "growth_rate": sp.growth_rate,
                                  "critical_dt": sp.critical_dt, "decay_rate": 0.0})  # fmt: skip
-                    res = resolve_stabilization(disc, mat, "rayleigh")
-                    mu = _damped_first_order(disc, mat, res, lam, 0, 0)
-                    top = float(mu.real.max())
-                    rows.append({**base, "stabilization": "rayleigh", "growth_rate": max(top, 0.0),
-                                 "decay_rate": max(-top, 0.0), "critical_dt": damped_critical_dt(
-                                     sp.omega_max, res.beta * sp.omega_max**2)})  # fmt: skip
-                    res = resolve_stabilization(disc, mat, "caughey")
-                    mu2 = _damped_first_order(disc, mat, res, lam, 0, 0)
-                    top = float(mu2.real.max())
-                    rows.append({**base, "stabilization": "caughey", "growth_rate": max(top, 0.0),
-                                 "decay_rate": max(-top, 0.0), "critical_dt": damped_critical_dt(
-                                     sp.omega_max, res.beta * sp.omega_max**4)})  # fmt: skip
+                    damped = {}
+                    for kind in ("rayleigh", "caughey"):  # exact per mode, cached eigenvalues
+                        damped[kind] = sd = mf.stability.spectrum(disc, stabilization=kind)
+                        rows.append({**base, "stabilization": kind, "growth_rate": sd.growth_rate,
+                                     "decay_rate": sd.decay_rate,
+                                     "critical_dt": sd.critical_dt})  # fmt: skip
                     if (k, w) in hyper and layout in ("structured", "jitter_0.2"):
                         sh = mf.stability.spectrum(disc, stabilization="hyperviscosity")
                         rows.append({**base, "stabilization": "hyperviscosity",
@@ -124,7 +115,8 @@ def spectra(cases, rows, keep, path=None):
                         if (scene_name, layout, k, w) in keep:
                             keep[(scene_name, layout, k, w)] = {
                                 "none": np.concatenate([np.sqrt(lam + 0j), -np.sqrt(lam + 0j)]),
-                                "rayleigh": mu, "caughey": mu2,
+                                "rayleigh": damped["rayleigh"].first_order,
+                                "caughey": damped["caughey"].first_order,
                                 "hyperviscosity": sh.first_order}
                     g = [r["growth_rate"] for r in rows[start:]]
                     if path is not None:  # written as it goes: a cut-short run keeps its rows
