@@ -98,6 +98,9 @@ def test_rod_default_k_has_no_growing_mode(jitter):
                       {1: mf.Displacement(0.0), 2: mf.Traction(0.0)})  # fmt: skip
     assert mf.stability.spectrum(mf.discretize(prob, k=3)).growth_rate <= 1e-6
     assert mf.stability.spectrum(mf.discretize(prob, k=5)).growth_rate > 1.0
+    # and rod_frequencies' default is that k = 3 operator
+    np.testing.assert_array_equal(mf.scenes.rod_frequencies(100, jitter=jitter)[0],
+                                  mf.scenes.rod_frequencies(100, jitter=jitter, k=3)[0])
 
 
 def test_rayleigh_removes_growing_modes_at_k13():
