@@ -5,6 +5,7 @@
     python benchmarks/probes.py arpack          # critical_dt ARPACK settings: |lambda|, matvecs, s
     python benchmarks/probes.py first_call      # annulus N=1e3: discretize, critical_dt, simulate
     python benchmarks/probes.py caughey_cost    # default damping vs plain: ms/step, total time
+    python benchmarks/probes.py alpha_thresholds bar 13 kernel 150,300,600  # Caughey alpha table
 """
 
 import sys
@@ -108,7 +109,38 @@ def caughey_cost():
               f"x{total['caughey'] / total['none']:.2f}", flush=True)
 
 
+def alpha_thresholds():
+    """Smallest Caughey alpha (C = alpha (h/c)^(2p-1) (-A)^p) with growth <= 1e-6, p = 1, 2, 3,
+    exact per eigenvalue of the dense spectrum: the table in benchmarks/README.md, "Stability".
+    ``python benchmarks/probes.py alpha_thresholds [scene k weights n1,n2,...]``."""
+    from mfpm_jax._stabilize import local_lengths
+
+    jax.config.update("jax_enable_x64", True)
+    scenes = {"bar": mf.scenes.impulse_bar, "annulus": mf.scenes.annulus,
+              "bar3d": mf.scenes.impulse_bar_3d}  # fmt: skip
+    args = sys.argv[2:] or ["bar", "13", "kernel", "150,300,600"]
+    name, k, w, ns = args[0], int(args[1]), args[2], [int(v) for v in args[3].split(",")]
+    for n in ns:
+        for jit in (0.0, 0.2):
+            disc = mf.discretize(scenes[name](n=n, jitter=jit).problem, k=k, weights=w)
+            lam = mf.stability.spectrum(disc).eigenvalues.astype(complex)
+            h = float(np.mean(local_lengths(disc)))
+            c = float(disc.problem.material.wave_speed(disc.dim))
+            out = []
+            for p in (1, 2, 3):
+                for a in (1e-3, 3e-3, 1e-2, 3e-2, 1e-1, 3e-1, 1.0):
+                    cr = a * (h / c) ** (2 * p - 1) * (-lam) ** p
+                    root = np.sqrt(cr * cr + 4 * lam)
+                    if max(((-cr + root) / 2).real.max(), ((-cr - root) / 2).real.max()) <= 1e-6:
+                        out.append(f"p{p}: {a:g}")
+                        break
+                else:
+                    out.append(f"p{p}: none <= 1")
+            print(name, k, w, disc.n, f"jitter {jit}", *out, flush=True)
+
+
 if __name__ == "__main__":
     probes = {"annulus_order": annulus_order, "float32": float32, "arpack": arpack,
-              "first_call": first_call, "caughey_cost": caughey_cost}  # fmt: skip
+              "first_call": first_call, "caughey_cost": caughey_cost,
+              "alpha_thresholds": alpha_thresholds}  # fmt: skip
     probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()
