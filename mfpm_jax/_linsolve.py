@@ -58,6 +58,7 @@ class HostSolver:
         self.cache_size = int(cache_size)
         self._cache: collections.OrderedDict = collections.OrderedDict()
         self._lock = threading.Lock()
+        self._last = None  # (data, entry) of the latest lookup: the per-step fast path
         self.n_factorisations = 0
 
     def matrix(self, data) -> sp.csr_matrix:
@@ -66,11 +67,22 @@ class HostSolver:
 
     def factor(self, data):
         data = np.ascontiguousarray(np.asarray(data, np.float64))
+        last = self._last
+        # The dynamics solve K_BB with the same values every step: an exact comparison with
+        # the last values (memory speed) replaces the hash (0.5 ms a step for the 2D bar's
+        # 540 kB of K_BB values at N = 1e5).
+        if last is not None and last[0].shape == data.shape and np.array_equal(last[0], data):
+            return last[1]
+        # Drop this thread's reference now, while self._last still holds the factor: the LU
+        # thread must be the one that frees it (see below).
+        del last
         key = hashlib.blake2b(data.view(np.uint8), digest_size=16).digest()
         with self._lock:
             if key in self._cache:
                 self._cache.move_to_end(key)
-                return self._cache[key][:3]
+                entry = self._cache[key][:3]
+                self._last = (data.copy(), entry)
+                return entry
         if not np.all(np.isfinite(data)):
             raise FloatingPointError("the stiffness matrix has NaN or inf entries")
         # Factorise and evict on one long-lived thread. scipy's SuperLU tracks its
@@ -82,6 +94,7 @@ class HostSolver:
 
     def _factor(self, data, key):
         with self._lock:
+            self._last = None  # it may hold a factor that is about to be evicted
             # Make room *before* factorising: the peak is the cached factors plus the new one.
             while self._cache and (len(self._cache) >= self.cache_size
                                    or self._bytes() > CACHE_BYTES):  # fmt: skip
@@ -102,6 +115,7 @@ class HostSolver:
         self.n_factorisations += 1
         with self._lock:
             self._cache[key] = entry
+            self._last = (data.copy(), entry[:3])
             # Bound by count and by bytes again (another thread may have added meanwhile).
             while len(self._cache) > 1 and (len(self._cache) > self.cache_size
                                             or self._bytes() > CACHE_BYTES):  # fmt: skip

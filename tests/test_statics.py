@@ -272,6 +272,35 @@ def test_factor_cache_is_bounded_by_bytes(monkeypatch):
     assert len(host._cache) == 4  # then the count bound (cache_size = 4) applies
 
 
+def test_repeated_values_skip_the_hash_but_not_a_change(monkeypatch):
+    # The per-step fast path compares with the last values exactly: a repeat reuses the factor
+    # without hashing, and a one-entry change (same shape) must not be mistaken for a repeat.
+    import scipy.sparse.linalg as spla
+
+    from mfpm_jax import _linsolve
+    from mfpm_jax._assembly import matrix_values
+
+    disc = mf.discretize(mf.scenes.kirsch(n=300).problem, k=13)
+    host = _linsolve.HostSolver(disc.structure.pattern, "direct", 2)
+    lam, mu = disc.problem.material.lame(2)
+    data = np.asarray(matrix_values(disc.structure.pattern, disc.plan, disc.d2, disc.d1,
+                                    lam, mu, 2))  # fmt: skip
+    b = np.linspace(1.0, 2.0, host.pattern.shape[0])
+    host.solve(data, b)
+    hashed = []
+    blake = _linsolve.hashlib.blake2b
+    monkeypatch.setattr(_linsolve.hashlib, "blake2b",
+                        lambda *a, **k: hashed.append(1) or blake(*a, **k))  # fmt: skip
+    x_repeat = host.solve(data.copy(), b)
+    changed = data.copy()
+    changed[7] *= 1.5
+    x_changed = host.solve(changed, b)
+    assert len(hashed) == 1 and host.n_factorisations == 2
+    np.testing.assert_allclose(x_repeat, spla.spsolve(host.matrix(data).tocsc(), b), rtol=1e-10)
+    np.testing.assert_allclose(x_changed, spla.spsolve(host.matrix(changed).tocsc(), b),
+                               rtol=1e-10)  # fmt: skip
+
+
 def _rss_bytes():
     with open("/proc/self/status") as fh:
         return int(fh.read().split("VmRSS:")[1].split()[0]) * 1024
