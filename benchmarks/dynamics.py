@@ -119,11 +119,14 @@ def scipy_loop(disc, dt, n_steps):
 
 
 def ell_bytes(disc):
+    """Bytes a plain step reads and writes: the Navier blocks (8 B per entry), one int32
+    neighbour index and one gathered dim-vector per interior slot, K_BI's padded rows (value,
+    int32 column, gathered entry) and the state vectors."""
     bl = blocks(disc.structure)
-    tot = 0
-    for k in ("II", "IB", "BI"):
-        pos, col = bl.ell[k]
-        tot += pos.size * (8 + 8 + 8)  # value, column index, gathered x entry
+    nIp, K = bl.nav_idx.shape
+    dim = disc.dim
+    tot = nIp * K * (dim * dim * 8 + 4 + dim * 8)
+    tot += bl.ell["BI"][0].size * (8 + 4 + 8)
     nI, nB = len(bl.I), len(bl.B)
     tot += 8 * (3 * nI + 2 * nB)  # s_prev, s_cur read, s_next written; g, s_B
     return tot

@@ -6,6 +6,7 @@
     python benchmarks/probes.py first_call      # annulus N=1e3: discretize, critical_dt, simulate
     python benchmarks/probes.py caughey_cost    # default damping vs plain: ms/step, total time
     python benchmarks/probes.py alpha_thresholds bar 13 kernel 150,300,600  # Caughey alpha table
+    python benchmarks/probes.py force_layout    # interior force layouts vs scipy CSR, ms/apply
 """
 
 import sys
@@ -139,8 +140,89 @@ def alpha_thresholds():
             print(name, k, w, disc.n, f"jitter {jit}", *out, flush=True)
 
 
+def force_layout():
+    """Interior force K_II s_I + K_IB s_B of the condensed dynamics, per application (50 in a
+    jitted loop, medians of 5): the per-dof padded rows (ELL) used before, the particle-block
+    gather of ``_condense`` (multiply-and-sum, and as an einsum), and scipy CSR. 2D bar k = 9
+    (N = 1e5) and 3D bar k = 19 (N = 2e4). ``probes.py force_layout [2:N 3:N ...]``."""
+    import jax.numpy as jnp
+    import scipy.sparse as sp
+
+    from mfpm_jax._assembly import matrix_values
+    from mfpm_jax._condense import _ell, _ell_matvec, blocks, navier_blocks
+
+    jax.config.update("jax_enable_x64", True)
+    reps = 50
+
+    def med(f, k=5):
+        ts = []
+        for _ in range(k):
+            t0 = time.perf_counter()
+            f()
+            ts.append(time.perf_counter() - t0)
+        return float(np.median(ts))
+
+    def per_apply(f, *args):
+        run = jax.jit(lambda a, *r: jax.lax.fori_loop(0, reps, lambda i, x: x + 1e-9 * f(x, *r),
+                                                       a))  # fmt: skip
+        run(*args).block_until_ready()
+        return med(lambda: run(*args).block_until_ready()) / reps
+
+    specs = sys.argv[2:] or ["2:100000", "3:20000"]
+    for spec in specs:
+        dim, n = (int(v) for v in spec.split(":"))
+        scene = mf.scenes.impulse_bar if dim == 2 else mf.scenes.impulse_bar_3d
+        disc = mf.discretize(scene(n=n).problem, k=9 if dim == 2 else 19)
+        st, bl = disc.structure, blocks(disc.structure)
+        lam, mu = disc.problem.material.lame(dim)
+        data = matrix_values(st.pattern, st.plan, disc.d2, disc.d1, lam, mu, dim)
+        nI, nB = len(bl.I), len(bl.B)
+        rng = np.random.default_rng(0)
+        sI, sB = jnp.asarray(rng.standard_normal(nI)), jnp.asarray(rng.standard_normal(nB))
+        ell = {}
+        for k in ("II", "IB"):
+            pos, col = _ell(bl.rows[k], bl.cols[k], nI)
+            ell[k] = (jnp.concatenate([data[bl.pos[k]], jnp.zeros(1)])[pos], jnp.asarray(col))
+
+        def old(x, b):
+            return _ell_matvec(*ell["II"], x) + _ell_matvec(*ell["IB"], b)
+
+        nav, idx = navier_blocks(st, disc.d2, lam, mu), jnp.asarray(bl.nav_idx)
+
+        def block(x, b, nav):  # as in _condense.condensed_operator
+            G = jnp.concatenate([x, b]).reshape(-1, dim)[idx]
+            return jnp.einsum("pcq,pq->pc", nav, G.reshape(G.shape[0], -1)).reshape(-1)
+
+        def block_mulsum(x, b, nav):
+            G = jnp.concatenate([x, b]).reshape(-1, dim)[idx]
+            return jnp.sum(nav * G.reshape(G.shape[0], 1, -1), axis=2).reshape(-1)
+
+        def block_einsum4(x, b, nav):
+            G = jnp.concatenate([x, b]).reshape(-1, dim)[idx]
+            return jnp.einsum("pcke,pke->pc", nav.reshape(nav.shape[0], dim, -1, dim),
+                              G).reshape(-1)  # fmt: skip
+
+        err = float(jnp.max(jnp.abs(block(sI, sB, nav) - old(sI, sB))) /
+                    jnp.max(jnp.abs(old(sI, sB))))  # fmt: skip
+        t_old = per_apply(old, sI, sB)
+        t_blk = per_apply(block, sI, sB, nav)
+        t_mul = per_apply(block_mulsum, sI, sB, nav)
+        t_e4 = per_apply(block_einsum4, sI, sB, nav)
+        K = sp.csr_matrix((np.asarray(data), st.pattern.indices, st.pattern.indptr),
+                          shape=st.pattern.shape)  # fmt: skip
+        KI = K[bl.I]
+        KII, KIB = KI[:, bl.I].tocsr(), KI[:, bl.B].tocsr()
+        x, b = np.asarray(sI), np.asarray(sB)
+        t_sp = med(lambda: [KII @ x + KIB @ b for _ in range(reps)]) / reps
+        print(f"{dim}D N {disc.n} (K {idx.shape[1]}): ELL {1e3 * t_old:.3f} ms, block "
+              f"{1e3 * t_blk:.3f} ms (x{t_old / t_blk:.2f}), as multiply-sum {1e3 * t_mul:.3f} ms, "
+              f"as 4-index einsum {1e3 * t_e4:.3f} ms, "
+              f"scipy CSR {1e3 * t_sp:.3f} ms (scipy/block {t_sp / t_blk:.2f}); block vs ELL "
+              f"rel. diff {err:.1e}", flush=True)
+
+
 if __name__ == "__main__":
     probes = {"annulus_order": annulus_order, "float32": float32, "arpack": arpack,
               "first_call": first_call, "caughey_cost": caughey_cost,
-              "alpha_thresholds": alpha_thresholds}  # fmt: skip
+              "alpha_thresholds": alpha_thresholds, "force_layout": force_layout}  # fmt: skip
     probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()

@@ -7,7 +7,12 @@ Split dofs and rows into interior (I, Navier rows) and boundary (B, BC rows):
 
 so s_B = K_BB^{-1} (g - K_BI s_I) and rho s_I'' = K~ s_I + K_IB K_BB^{-1} g + b_I with
 K~ = K_II - K_IB K_BB^{-1} K_BI. K~ is never formed: each step applies K_BI, one K_BB solve,
-K_IB and K_II. The K_BB solve is
+and the interior force K_II s_I + K_IB s_B. That force is applied matrix-free in particle blocks:
+one gather of each neighbour's displacement vector (one int32 index per neighbour, not one per
+matrix entry) contracted with the ``[nI, dim, W dim]`` Navier blocks built once per operator.
+On 2 CPU cores it is 2.3-2.5x faster than the per-dof padded-row (ELL) product it replaced,
+and on par with a scipy CSR product (2D bar N = 1e5, 3D bar N = 2e4;
+``python benchmarks/probes.py force_layout``). The K_BB solve is
 
 * skipped when every boundary row is a value row on the particle's own dofs (pure
   displacement / symmetry-normal boundaries): K_BB is block diagonal and its dim x dim blocks are
@@ -30,11 +35,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._assembly import Pattern, matrix_values
+from ._assembly import Pattern, matrix_values, second_name
 from ._discretize import Structure
 from ._linsolve import HostSolver, linear_solve
 
-__all__ = ["Blocks", "blocks", "condensed_operator", "DENSE_BB_MAX"]
+__all__ = ["Blocks", "blocks", "condensed_operator", "navier_blocks", "DENSE_BB_MAX"]
 
 # Largest K_BB (rows) inverted densely; above it the host sparse LU is used per step.
 DENSE_BB_MAX = 800
@@ -60,6 +65,12 @@ class Blocks:
         bb_block: ``(particle_index, c, e)`` of each K_BB entry for the block inverse.
         n_bp: number of boundary particles.
         bb_solver: host LU for a general K_BB above ``DENSE_BB_MAX`` rows (else None).
+        ell: ``{"BI": (pos, col)}`` padded-row layout of K_BI.
+        nav_idx: ``[nI_particles, W]`` int32 neighbours of each interior particle, as rows of
+            ``concatenate([s_I, s_B]).reshape(-1, dim)``; W is the largest interior neighbour
+            count (boundary rows may have more neighbours, and their padding is dropped).
+        nav_slots, nav_valid: ``[nI_particles, W]`` neighbour-table slot of each entry, and
+            whether it is a real neighbour.
     """
 
     I: np.ndarray
@@ -72,6 +83,9 @@ class Blocks:
     n_bp: int
     bb_solver: HostSolver | None
     ell: dict
+    nav_idx: np.ndarray
+    nav_slots: np.ndarray
+    nav_valid: np.ndarray
 
 
 @functools.lru_cache(maxsize=8)
@@ -98,10 +112,19 @@ def blocks(structure: Structure) -> Blocks:
         sub = _sub_pattern(rows["BB"], cols["BB"], len(B), len(B))
         # K_BB is small (boundary rows only); keep enough LUs for a vmapped batch of materials
         solver = HostSolver(sub, "direct", dim, cache_size=256)
-    n_rows = {"II": len(I), "IB": len(I), "BI": len(B), "BB": len(B)}
-    ell = {k: _ell(rows[k], cols[k], n_rows[k]) for k in ("II", "IB", "BI")}
-    return Blocks(I, B, pos, rows, cols, block_local,
-                  (bpart_loc, rb_ % dim, cb_ % dim), len(bparts), solver, ell)  # fmt: skip
+    ell = {"BI": _ell(rows["BI"], cols["BI"], len(B))}
+    # Interior particles come first in I (particle-major, ascending), boundary ones in B.
+    interior = structure.plan.interior
+    row_of = np.empty(n, np.int64)
+    row_of[interior] = np.arange(len(interior))
+    row_of[bparts] = len(interior) + np.arange(len(bparts))
+    mask = structure.mask[interior]
+    width = max(int(mask.sum(axis=1).max(initial=0)), 1)
+    slots = np.argsort(~mask, axis=1, kind="stable")[:, :width]  # real neighbours first
+    nav_idx = row_of[np.take_along_axis(structure.neighbours[interior], slots, 1)]
+    valid = np.take_along_axis(mask, slots, 1)
+    return Blocks(I, B, pos, rows, cols, block_local, (bpart_loc, rb_ % dim, cb_ % dim),
+                  len(bparts), solver, ell, nav_idx.astype(np.int32), slots, valid)  # fmt: skip
 
 
 def _ell(rows, cols, n_rows):
@@ -122,6 +145,21 @@ def _ell_matvec(vals, cols, x):
     return jnp.sum(vals * x[cols], axis=1)
 
 
+def navier_blocks(structure: Structure, d2: dict, lam, mu):
+    """``[nI, dim(c), W dim(e)]`` Navier blocks of the interior rows in the slots of
+    ``Blocks.nav_idx``, zero on padding (the values of the interior rows of
+    :func:`matrix_values`)."""
+    bl, dim = blocks(structure), structure.dim
+    w = {k: jnp.take_along_axis(v, jnp.asarray(bl.nav_slots), axis=1) for k, v in d2.items()}
+    lap = sum(w[second_name(c, c)] for c in range(dim))
+    blk = jnp.stack(
+        [jnp.stack([(lam + mu) * w[second_name(c, e)] + (mu * lap if c == e else 0.0)
+                    for e in range(dim)], axis=-1) for c in range(dim)], axis=1,
+    )  # [nI, dim(c), W, dim(e)]  # fmt: skip
+    blk = jnp.where(bl.nav_valid[:, None, :, None], blk, 0.0)
+    return blk.reshape(blk.shape[0], dim, -1)
+
+
 @functools.lru_cache(maxsize=8)
 def _builder(structure: Structure):
     """One jitted build of the condensed blocks per structure: called eagerly (critical_dt,
@@ -135,7 +173,7 @@ def _builder(structure: Structure):
     @jax.jit
     def build(d2, d1, lam, mu):
         data = matrix_values(structure.pattern, structure.plan, d2, d1, lam, mu, dim)
-        dII, dIB, dBI, dBB = (data[bl.pos[k]] for k in ("II", "IB", "BI", "BB"))
+        dBI, dBB = (data[bl.pos[k]] for k in ("BI", "BB"))
         # Equilibrate boundary rows (value rows ~1, traction rows ~E/h): exact, better
         # conditioned.
         scale = jax.lax.stop_gradient(jax.ops.segment_max(
@@ -151,8 +189,8 @@ def _builder(structure: Structure):
             bb = jnp.linalg.inv(K_BB)
         else:
             bb = dBB  # the host LU is built (and cached) from the values
-        return {"II": ell_vals(dII, "II"), "IB": ell_vals(dIB, "IB"),
-                "BI": ell_vals(dBI, "BI"), "scale": scale, "bb": bb}  # fmt: skip
+        return {"nav": navier_blocks(structure, d2, lam, mu), "BI": ell_vals(dBI, "BI"),
+                "scale": scale, "bb": bb}
 
     return build
 
@@ -180,12 +218,15 @@ def condensed_operator(structure: Structure, d2, d1, lam, mu):
         def solve_bb(r):
             return linear_solve(bl.bb_solver, bb, r)
 
-    cII, cIB, cBI = (bl.ell[k][1] for k in ("II", "IB", "BI"))
+    cBI, nav_idx = bl.ell["BI"][1], bl.nav_idx
 
     def boundary(s_I, g):
         return solve_bb(g / arr["scale"] - _ell_matvec(arr["BI"], cBI, s_I))
 
     def force_I(s_I, s_B):
-        return _ell_matvec(arr["II"], cII, s_I) + _ell_matvec(arr["IB"], cIB, s_B)
+        # One contraction over the flattened (neighbour, component) axis: as a four-index
+        # einsum ("pcke,pke->pc") XLA:CPU was 1.5-2.8x slower (probes.py force_layout).
+        G = jnp.concatenate([s_I, s_B]).reshape(-1, dim)[nav_idx]  # [nI, W, dim(e)]
+        return jnp.einsum("pcq,pq->pc", arr["nav"], G.reshape(G.shape[0], -1)).reshape(-1)
 
     return boundary, force_I

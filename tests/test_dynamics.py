@@ -251,3 +251,31 @@ def test_growth_bound_sees_a_short_pulse_in_a_long_run():
     z = jnp.zeros(2 * len(disc.plan.interior))
     scale = _displacement_scale(disc, sc.problem.material, sc.problem.bcs, None, 60.0, z, z)
     assert 0.9 < scale <= 1.0 + 1e-9, scale
+
+
+@pytest.mark.parametrize("scene,n,k", [(mf.scenes.impulse_bar, 150, 9),
+                                       (mf.scenes.impulse_bar, 150, 13),
+                                       (mf.scenes.lame_sphere, 300, 27)])  # fmt: skip
+def test_matrix_free_force_equals_assembled_rows(scene, n, k):
+    # The condensed force gathers particle blocks in compacted neighbour slots. The 2D bar
+    # with k = 9 has 9 neighbours at every interior particle but 11 slots (boundary ties), so
+    # the slots are cut; with k = 13 interior rows have 13, 15 or 18 neighbours, and the 3D
+    # octant 27-30, so padding stays. The result must be the assembled K_II s_I + K_IB s_B.
+    from mfpm_jax._assembly import matrix_values
+    from mfpm_jax._condense import condensed_operator
+
+    disc = mf.discretize(scene(n=n).problem, k=k)
+    st, dim = disc.structure, disc.dim
+    counts = st.mask[st.plan.interior].sum(axis=1)
+    assert counts.min() < counts.max() or counts.max() < st.mask.shape[1]  # what is tested
+    lam, mu = disc.problem.material.lame(dim)
+    data = np.asarray(matrix_values(st.pattern, st.plan, disc.d2, disc.d1, lam, mu, dim))
+    K = np.zeros(st.pattern.shape)
+    np.add.at(K, (st.pattern.row_ids, st.pattern.indices), data)
+    bl = blocks(st)
+    rng = np.random.default_rng(1)
+    s_I, s_B = rng.standard_normal(len(bl.I)), rng.standard_normal(len(bl.B))
+    _, force = condensed_operator(st, disc.d2, disc.d1, lam, mu)
+    ref = K[np.ix_(bl.I, bl.I)] @ s_I + K[np.ix_(bl.I, bl.B)] @ s_B
+    got = np.asarray(force(jnp.asarray(s_I), jnp.asarray(s_B)))
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
