@@ -69,8 +69,8 @@ class Blocks:
         nav_idx: ``[nI_particles, W]`` int32 neighbours of each interior particle, as rows of
             ``concatenate([s_I, s_B]).reshape(-1, dim)``; W is the largest interior neighbour
             count (boundary rows may have more neighbours, and their padding is dropped).
-        nav_slots, nav_valid: ``[nI_particles, W]`` neighbour-table slot of each entry, and
-            whether it is a real neighbour.
+        nav_valid: ``[nI_particles, W]`` whether each slot is a real neighbour. The slots are
+            the first W of the neighbour table, which is padded at the end.
     """
 
     I: np.ndarray
@@ -84,7 +84,6 @@ class Blocks:
     bb_solver: HostSolver | None
     ell: dict
     nav_idx: np.ndarray
-    nav_slots: np.ndarray
     nav_valid: np.ndarray
 
 
@@ -120,11 +119,11 @@ def blocks(structure: Structure) -> Blocks:
     row_of[bparts] = len(interior) + np.arange(len(bparts))
     mask = structure.mask[interior]
     width = max(int(mask.sum(axis=1).max(initial=0)), 1)
-    slots = np.argsort(~mask, axis=1, kind="stable")[:, :width]  # real neighbours first
-    nav_idx = row_of[np.take_along_axis(structure.neighbours[interior], slots, 1)]
-    valid = np.take_along_axis(mask, slots, 1)
+    if np.any(mask[:, width:]):
+        raise RuntimeError("internal: the neighbour table must be padded at the end of rows")
+    nav_idx = row_of[structure.neighbours[interior, :width]].astype(np.int32)
     return Blocks(I, B, pos, rows, cols, block_local, (bpart_loc, rb_ % dim, cb_ % dim),
-                  len(bparts), solver, ell, nav_idx.astype(np.int32), slots, valid)  # fmt: skip
+                  len(bparts), solver, ell, nav_idx, mask[:, :width])  # fmt: skip
 
 
 def _ell(rows, cols, n_rows):
@@ -150,7 +149,8 @@ def navier_blocks(structure: Structure, d2: dict, lam, mu):
     ``Blocks.nav_idx``, zero on padding (the values of the interior rows of
     :func:`matrix_values`)."""
     bl, dim = blocks(structure), structure.dim
-    w = {k: jnp.take_along_axis(v, jnp.asarray(bl.nav_slots), axis=1) for k, v in d2.items()}
+    W = bl.nav_idx.shape[1]
+    w = {k: v[:, :W] for k, v in d2.items()}  # a slice: nothing to constant-fold at compile
     lap = sum(w[second_name(c, c)] for c in range(dim))
     blk = jnp.stack(
         [jnp.stack([(lam + mu) * w[second_name(c, e)] + (mu * lap if c == e else 0.0)
