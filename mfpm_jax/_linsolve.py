@@ -32,6 +32,7 @@ __all__ = ["HostSolver", "linear_solve", "DIRECT_MAX_DOFS"]
 # third of it in 3D, where LU fill grows much faster. See benchmarks/README.md.
 DIRECT_MAX_DOFS = 600_000
 CACHE_BYTES = 2 * 1024**3  # factors kept beyond the newest, by their L + U size
+SPLU_CHECK_RTOL = 1e-10  # largest backward error of the fast SuperLU factor (_splu)
 _LU_THREAD = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="mfpm-lu")
 
 
@@ -102,7 +103,7 @@ class HostSolver:
         A = self.matrix(data)
         if self.method == "direct":
             try:
-                fac = spla.splu(A.tocsc(), permc_spec="COLAMD")
+                fac = _splu(A)
             except RuntimeError as err:  # "Factor is exactly singular"
                 raise np.linalg.LinAlgError(
                     f"the collocation matrix is singular ({err}); check that every boundary "
@@ -147,6 +148,31 @@ class HostSolver:
                 )
             out[:, j] = x
         return out.reshape(b64.shape)
+
+
+def _splu(A: sp.csr_matrix):
+    """SuperLU with a minimum-degree ordering of A + A^T and diagonal-preferring pivoting.
+
+    MFPM's pattern is nearly symmetric (neighbour relations mostly are: 95-97 % on Kirsch),
+    and this ordering fills less than the column ordering COLAMD: Kirsch k = 21, N = 16k and
+    64k: fill 12.3x / 18.0x against 18.5x / 29.1x, factorisation 1.8x / 2.1x faster (Lame
+    k = 60, N = 3.3k: 1.2x faster). Pivoting only below 0.1 of the column maximum can be less
+    stable, so the factor is checked on a random right-hand side and redone with COLAMD and
+    partial pivoting if its normwise backward error |Ax - b| / (|A| |x| + |b|) (infinity
+    norms) is above ``SPLU_CHECK_RTOL``. Measured on the row-equilibrated Kirsch and Lame
+    matrices (raw and row-equilibrated): 4e-17 to 4e-16 with either ordering.
+    """
+    Ac = A.tocsc()
+    fac = spla.splu(Ac, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.1,
+                    options={"SymmetricMode": True})  # fmt: skip
+    b = np.random.default_rng(0).standard_normal(A.shape[0])
+    x = fac.solve(b)
+    norm_A = spla.norm(A, np.inf)
+    eta = np.abs(A @ x - b).max() / (norm_A * np.abs(x).max() + np.abs(b).max())
+    if not eta <= SPLU_CHECK_RTOL:
+        del fac
+        fac = spla.splu(Ac, permc_spec="COLAMD")
+    return fac
 
 
 def _callback(host: HostSolver, data, b, trans: bool):

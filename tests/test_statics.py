@@ -272,19 +272,29 @@ def test_factor_cache_is_bounded_by_bytes(monkeypatch):
     assert len(host._cache) == 4  # then the count bound (cache_size = 4) applies
 
 
+def _equilibrated_kirsch_values(n, k):
+    # Row-equilibrated values, as solve_static passes them (raw rows span ~1 to ~E/h^2, and
+    # two pivot orders then agree only to ~cond * eps, 1e-8 here).
+    from mfpm_jax._assembly import matrix_values
+
+    disc = mf.discretize(mf.scenes.kirsch(n=n).problem, k=k)
+    lam, mu = disc.problem.material.lame(2)
+    p = disc.structure.pattern
+    data = np.asarray(matrix_values(p, disc.plan, disc.d2, disc.d1, lam, mu, 2))
+    row_max = np.zeros(p.shape[0])
+    np.maximum.at(row_max, p.row_ids, np.abs(data))
+    return disc, data / row_max[p.row_ids]
+
+
 def test_repeated_values_skip_the_hash_but_not_a_change(monkeypatch):
     # The per-step fast path compares with the last values exactly: a repeat reuses the factor
     # without hashing, and a one-entry change (same shape) must not be mistaken for a repeat.
     import scipy.sparse.linalg as spla
 
     from mfpm_jax import _linsolve
-    from mfpm_jax._assembly import matrix_values
 
-    disc = mf.discretize(mf.scenes.kirsch(n=300).problem, k=13)
+    disc, data = _equilibrated_kirsch_values(300, 13)
     host = _linsolve.HostSolver(disc.structure.pattern, "direct", 2)
-    lam, mu = disc.problem.material.lame(2)
-    data = np.asarray(matrix_values(disc.structure.pattern, disc.plan, disc.d2, disc.d1,
-                                    lam, mu, 2))  # fmt: skip
     b = np.linspace(1.0, 2.0, host.pattern.shape[0])
     host.solve(data, b)
     hashed = []
@@ -299,6 +309,29 @@ def test_repeated_values_skip_the_hash_but_not_a_change(monkeypatch):
     np.testing.assert_allclose(x_repeat, spla.spsolve(host.matrix(data).tocsc(), b), rtol=1e-10)
     np.testing.assert_allclose(x_changed, spla.spsolve(host.matrix(changed).tocsc(), b),
                                rtol=1e-10)  # fmt: skip
+
+
+def test_superlu_falls_back_to_colamd_when_the_check_fails(monkeypatch):
+    # The default factor (minimum degree on A + A^T, diagonal pivoting) is checked on a random
+    # right-hand side; a residual above SPLU_CHECK_RTOL redoes it with COLAMD and partial
+    # pivoting. Forcing the check to fail must still give the right solution, via COLAMD.
+    import scipy.sparse.linalg as spla
+
+    from mfpm_jax import _linsolve
+
+    disc, data = _equilibrated_kirsch_values(300, 13)
+    specs = []
+    splu = _linsolve.spla.splu
+    monkeypatch.setattr(_linsolve.spla, "splu",
+                        lambda A, **k: specs.append(k["permc_spec"]) or splu(A, **k))  # fmt: skip
+    b = np.linspace(1.0, 2.0, disc.structure.pattern.shape[0])
+    for rtol, expect in ((1e-10, ["MMD_AT_PLUS_A"]), (0.0, ["MMD_AT_PLUS_A", "COLAMD"])):
+        specs.clear()
+        monkeypatch.setattr(_linsolve, "SPLU_CHECK_RTOL", rtol)
+        host = _linsolve.HostSolver(disc.structure.pattern, "direct", 2)
+        x = host.solve(data, b)
+        assert specs == expect
+        np.testing.assert_allclose(x, spla.spsolve(host.matrix(data).tocsc(), b), rtol=1e-10)
 
 
 def _rss_bytes():
