@@ -16,7 +16,9 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import hashlib
+import itertools
 import threading
+import weakref
 
 import jax
 import jax.numpy as jnp
@@ -31,9 +33,36 @@ __all__ = ["HostSolver", "linear_solve", "DIRECT_MAX_DOFS"]
 # Above this many unknowns the automatic choice is ILU-preconditioned GMRES (2D), and above a
 # third of it in 3D, where LU fill grows much faster. See benchmarks/README.md.
 DIRECT_MAX_DOFS = 600_000
-CACHE_BYTES = 2 * 1024**3  # factors kept beyond the newest, by their L + U size
+# Factors kept beyond the newest, by their L + U size, over all solvers together: a sweep over
+# sizes keeps each discretisation's solver alive (jitted closures hold it), and with a
+# per-solver bound a Kirsch sweep was killed for memory at N = 128k.
+CACHE_BYTES = 2 * 1024**3
 SPLU_CHECK_RTOL = 1e-10  # largest backward error of the fast SuperLU factor (_splu)
 _LU_THREAD = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="mfpm-lu")
+_SOLVERS: weakref.WeakSet = weakref.WeakSet()
+_TICK = itertools.count()  # global use order of cached factors
+
+
+def _evict(limit: int, keep=None) -> None:
+    """Drop the least recently used factors of all solvers until their bytes are <= limit
+    (never ``keep = (solver, key)``). Runs on ``_LU_THREAD``, so SuperLU frees there."""
+    while True:
+        total, cands = 0, []
+        for sol in list(_SOLVERS):
+            with sol._lock:
+                for key, e in sol._cache.items():
+                    total += e[3]
+                    if keep is None or keep[0] is not sol or keep[1] != key:
+                        cands.append((sol._used.get(key, -1), id(sol), key, sol))
+        if total <= limit or not cands:
+            return
+        _, _, key, sol = min(cands, key=lambda c: c[:2])
+        with sol._lock:
+            entry = sol._cache.pop(key)
+            sol._used.pop(key, None)
+            if sol._last is not None and sol._last[1][1] is entry[1]:
+                sol._last = None
+        del entry
 
 
 class HostSolver:
@@ -59,8 +88,10 @@ class HostSolver:
         self.cache_size = int(cache_size)
         self._cache: collections.OrderedDict = collections.OrderedDict()
         self._lock = threading.Lock()
-        self._last = None  # (data, entry) of the latest lookup: the per-step fast path
+        self._last = None  # (data, entry, key) of the latest lookup: the per-step fast path
+        self._used: dict = {}  # key -> global use tick (for the cross-solver byte bound)
         self.n_factorisations = 0
+        _SOLVERS.add(self)
 
     def matrix(self, data) -> sp.csr_matrix:
         p = self.pattern
@@ -73,6 +104,9 @@ class HostSolver:
         # the last values (memory speed) replaces the hash (0.5 ms a step for the 2D bar's
         # 540 kB of K_BB values at N = 1e5).
         if last is not None and last[0].shape == data.shape and np.array_equal(last[0], data):
+            with self._lock:
+                if last[2] in self._used:
+                    self._used[last[2]] = next(_TICK)
             return last[1]
         # Drop this thread's reference now, while self._last still holds the factor: the LU
         # thread must be the one that frees it (see below).
@@ -81,8 +115,9 @@ class HostSolver:
         with self._lock:
             if key in self._cache:
                 self._cache.move_to_end(key)
+                self._used[key] = next(_TICK)
                 entry = self._cache[key][:3]
-                self._last = (data.copy(), entry)
+                self._last = (data.copy(), entry, key)
                 return entry
         if not np.all(np.isfinite(data)):
             raise FloatingPointError("the stiffness matrix has NaN or inf entries")
@@ -97,9 +132,9 @@ class HostSolver:
         with self._lock:
             self._last = None  # it may hold a factor that is about to be evicted
             # Make room *before* factorising: the peak is the cached factors plus the new one.
-            while self._cache and (len(self._cache) >= self.cache_size
-                                   or self._bytes() > CACHE_BYTES):  # fmt: skip
-                self._cache.popitem(last=False)
+            while len(self._cache) >= self.cache_size:
+                self._used.pop(self._cache.popitem(last=False)[0], None)
+        _evict(CACHE_BYTES)
         A = self.matrix(data)
         if self.method == "direct":
             try:
@@ -116,18 +151,19 @@ class HostSolver:
         self.n_factorisations += 1
         with self._lock:
             self._cache[key] = entry
-            self._last = (data.copy(), entry[:3])
+            self._used[key] = next(_TICK)
+            self._last = (data.copy(), entry[:3], key)
             # Bound by count and by bytes again (another thread may have added meanwhile).
-            while len(self._cache) > 1 and (len(self._cache) > self.cache_size
-                                            or self._bytes() > CACHE_BYTES):  # fmt: skip
-                self._cache.popitem(last=False)
+            while len(self._cache) > self.cache_size:
+                self._used.pop(self._cache.popitem(last=False)[0], None)
+        _evict(CACHE_BYTES + entry[3], keep=(self, key))  # the others stay within the bound
         return entry[:3]
 
     def _bytes(self) -> int:
         return sum(e[3] for e in self._cache.values())
 
     def solve(self, data, b, trans: bool = False) -> np.ndarray:
-        """Solve ``K x = b`` (or ``K^T x = b``) on the host; ``b`` is ``[ndof]`` or ``[ndof, r]``."""
+        """Solve ``K x = b`` (or ``K^T x = b``) on the host; ``b``: ``[ndof]`` or ``[ndof, r]``."""
         kind, fac, A = self.factor(data)
         b64 = np.asarray(b, np.float64)
         if kind == "lu":

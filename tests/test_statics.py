@@ -334,6 +334,27 @@ def test_superlu_falls_back_to_colamd_when_the_check_fails(monkeypatch):
         np.testing.assert_allclose(x, spla.spsolve(host.matrix(data).tocsc(), b), rtol=1e-10)
 
 
+def test_factor_byte_bound_spans_all_solvers(monkeypatch):
+    # A sweep over sizes keeps each discretisation's solver alive, so the byte bound is global:
+    # a new factor in one solver evicts the least recently used factors of the others.
+    from mfpm_jax import _linsolve
+
+    disc, data = _equilibrated_kirsch_values(300, 13)
+    a = _linsolve.HostSolver(disc.structure.pattern, "direct", 2)
+    b = _linsolve.HostSolver(disc.structure.pattern, "direct", 2)
+    a.factor(data)
+    a.factor(data * 1.1)
+    size = a._bytes() / 2
+    monkeypatch.setattr(_linsolve, "CACHE_BYTES", int(1.5 * size))  # room for one old factor
+    b.factor(data * 1.2)  # a's older factor goes first, then the bound holds
+    assert len(a._cache) == 1 and len(b._cache) == 1
+    assert a._bytes() + b._bytes() <= 2 * size * 1.01
+    a.factor(data * 1.1)  # a cache hit makes a's factor the most recent one
+    b.factor(data * 1.3)  # so b's own older factor is dropped, not a's
+    assert len(a._cache) == 1 and len(b._cache) == 1
+    assert b._last is not None and a._last is not None
+
+
 def _rss_bytes():
     with open("/proc/self/status") as fh:
         return int(fh.read().split("VmRSS:")[1].split()[0]) * 1024
