@@ -55,12 +55,13 @@ def _sub_pattern(rows_local, cols_local, n_rows, n_cols) -> Pattern:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Blocks:
-    """Host index maps from the CSR data of K into its four blocks.
+    """Host index maps from the CSR data of K into its boundary-row blocks K_BI and K_BB,
+    and the particle-block gather of the interior rows.
 
     Attributes:
         I, B: ``[nI]``, ``[nB]`` interior and boundary dofs (rows = dofs).
-        pos: dict block name -> ``[nnz_block]`` positions in the CSR data.
-        rows, cols: dict block name -> local row / column indices.
+        pos: ``"BI"``/``"BB"`` -> ``[nnz_block]`` positions in the CSR data.
+        rows, cols: ``"BI"``/``"BB"`` -> local row / column indices.
         block_local: K_BB couples only dofs of the same particle.
         bb_block: ``(particle_index, c, e)`` of each K_BB entry for the block inverse.
         n_bp: number of boundary particles.
@@ -99,9 +100,11 @@ def blocks(structure: Structure) -> Blocks:
     loc[I], loc[B] = np.arange(len(I)), np.arange(len(B))
     r, c = p.row_ids, p.indices
     pos, rows, cols = {}, {}, {}
-    for name, rb, cb in (("II", False, False), ("IB", False, True),
-                         ("BI", True, False), ("BB", True, True)):  # fmt: skip
-        sel = np.flatnonzero((is_b[r] == rb) & (is_b[c] == cb))
+    # Boundary rows only: the interior rows are applied from the Navier blocks, and their index
+    # maps would be three nnz-long int64 arrays (about 0.9 GB at the 2D bar's N = 1e6).
+    row_b = is_b[r]
+    for name, cb in (("BI", False), ("BB", True)):
+        sel = np.flatnonzero(row_b & (is_b[c] == cb))
         pos[name], rows[name], cols[name] = sel, loc[r[sel]], loc[c[sel]]
     rb_, cb_ = r[pos["BB"]], c[pos["BB"]]
     block_local = bool(np.all(rb_ // dim == cb_ // dim))
