@@ -38,6 +38,7 @@ DIRECT_MAX_DOFS = 600_000
 # per-solver bound a Kirsch sweep was killed for memory at N = 128k.
 CACHE_BYTES = 2 * 1024**3
 SPLU_CHECK_RTOL = 1e-10  # largest backward error of the fast SuperLU factor (_splu)
+ROW_SPREAD_MAX = 10.0  # largest row-maximum ratio for that factor; else COLAMD (_splu)
 _LU_THREAD = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="mfpm-lu")
 _SOLVERS: weakref.WeakSet = weakref.WeakSet()
 _TICK = itertools.count()  # global use order of cached factors
@@ -101,8 +102,8 @@ class HostSolver:
         data = np.ascontiguousarray(np.asarray(data, np.float64))
         last = self._last
         # The dynamics solve K_BB with the same values every step: an exact comparison with
-        # the last values (memory speed) replaces the hash (0.5 ms a step for the 2D bar's
-        # 540 kB of K_BB values at N = 1e5).
+        # the last values (memory speed) replaces the blake2b hash of them (the 2D bar's
+        # 250 kB of K_BB values at N = 1e5; its step went from 5.59 to 5.47 ms).
         if last is not None and last[0].shape == data.shape and np.array_equal(last[0], data):
             with self._lock:
                 if last[2] in self._used:
@@ -195,10 +196,19 @@ def _splu(A: sp.csr_matrix):
     k = 60, N = 3.3k: 1.2x faster). Pivoting only below 0.1 of the column maximum can be less
     stable, so the factor is checked on a random right-hand side and redone with COLAMD and
     partial pivoting if its normwise backward error |Ax - b| / (|A| |x| + |b|) (infinity
-    norms) is above ``SPLU_CHECK_RTOL``. Measured on the row-equilibrated Kirsch and Lame
-    matrices (raw and row-equilibrated): 4e-17 to 4e-16 with either ordering.
+    norms) is above ``SPLU_CHECK_RTOL``. Measured on the Kirsch and Lame matrices, raw and
+    row-equilibrated: 4e-17 to 4e-16 with either ordering.
+
+    Diagonal pivoting needs comparable rows: on the raw Kirsch matrix (value rows ~1, Navier
+    rows ~E/h^2) it departed from the ordering and took 47 s against COLAMD's 3.1 s at
+    N = 16k (fill 75x). The callers pass row-equilibrated matrices (solve_static and the
+    K_BB of the dynamics); a matrix whose row maxima spread by more than ``ROW_SPREAD_MAX``
+    goes straight to COLAMD. All figures: ``python benchmarks/probes.py splu_ordering``.
     """
     Ac = A.tocsc()
+    row_max = abs(A).max(axis=1).toarray().ravel()
+    if not row_max.max() <= ROW_SPREAD_MAX * row_max.min():
+        return spla.splu(Ac, permc_spec="COLAMD")
     fac = spla.splu(Ac, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.1,
                     options={"SymmetricMode": True})  # fmt: skip
     b = np.random.default_rng(0).standard_normal(A.shape[0])

@@ -332,6 +332,12 @@ def test_superlu_falls_back_to_colamd_when_the_check_fails(monkeypatch):
         x = host.solve(data, b)
         assert specs == expect
         np.testing.assert_allclose(x, spla.spsolve(host.matrix(data).tocsc(), b), rtol=1e-10)
+    # Rows of very different size (the raw values: value rows ~1, Navier rows ~E/h^2) make
+    # diagonal pivoting fill badly, so they go straight to COLAMD.
+    specs.clear()
+    host = _linsolve.HostSolver(disc.structure.pattern, "direct", 2)
+    host.factor(data * np.where(np.arange(data.size) % 2, 1.0, 1e4))
+    assert specs == ["COLAMD"]
 
 
 def test_factor_byte_bound_spans_all_solvers(monkeypatch):
