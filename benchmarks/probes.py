@@ -7,6 +7,8 @@
     python benchmarks/probes.py caughey_cost    # default damping vs plain: ms/step, total time
     python benchmarks/probes.py alpha_thresholds bar 13 kernel 150,300,600  # Caughey alpha table
     python benchmarks/probes.py force_layout    # interior force layouts vs scipy CSR, ms/apply
+    python benchmarks/probes.py callback_cost   # per-step cost of the host K_BB solve (2D bar)
+    python benchmarks/probes.py splu_ordering [--rss]  # SuperLU orderings: time, fill, error
 """
 
 import sys
@@ -147,6 +149,7 @@ def force_layout():
     (N = 1e5) and 3D bar k = 19 (N = 2e4). ``probes.py force_layout [2:N 3:N ...]``."""
     import jax.numpy as jnp
     import scipy.sparse as sp
+    from dynamics import med
 
     from mfpm_jax._assembly import matrix_values
     from mfpm_jax._condense import _ell, _ell_matvec, blocks, navier_blocks
@@ -154,19 +157,11 @@ def force_layout():
     jax.config.update("jax_enable_x64", True)
     reps = 50
 
-    def med(f, k=5):
-        ts = []
-        for _ in range(k):
-            t0 = time.perf_counter()
-            f()
-            ts.append(time.perf_counter() - t0)
-        return float(np.median(ts))
-
     def per_apply(f, *args):
         run = jax.jit(lambda a, *r: jax.lax.fori_loop(0, reps, lambda i, x: x + 1e-9 * f(x, *r),
                                                        a))  # fmt: skip
         run(*args).block_until_ready()
-        return med(lambda: run(*args).block_until_ready()) / reps
+        return med(lambda: run(*args).block_until_ready(), 5) / reps
 
     specs = sys.argv[2:] or ["2:100000", "3:20000"]
     for spec in specs:
@@ -179,10 +174,17 @@ def force_layout():
         nI, nB = len(bl.I), len(bl.B)
         rng = np.random.default_rng(0)
         sI, sB = jnp.asarray(rng.standard_normal(nI)), jnp.asarray(rng.standard_normal(nB))
+        # the per-dof padded rows (ELL) of K_II and K_IB that the block force replaced
+        r, c = st.pattern.row_ids, st.pattern.indices
+        is_b = np.zeros(st.pattern.shape[0], bool)
+        is_b[bl.B] = True
+        loc = np.empty(st.pattern.shape[0], np.int64)
+        loc[bl.I], loc[bl.B] = np.arange(nI), np.arange(nB)
         ell = {}
-        for k in ("II", "IB"):
-            pos, col = _ell(bl.rows[k], bl.cols[k], nI)
-            ell[k] = (jnp.concatenate([data[bl.pos[k]], jnp.zeros(1)])[pos], jnp.asarray(col))
+        for k, cb in (("II", False), ("IB", True)):
+            sel = np.flatnonzero(~is_b[r] & (is_b[c] == cb))
+            pos, col = _ell(loc[r[sel]], loc[c[sel]], nI)
+            ell[k] = (jnp.concatenate([data[sel], jnp.zeros(1)])[pos], jnp.asarray(col))
 
         def old(x, b):
             return _ell_matvec(*ell["II"], x) + _ell_matvec(*ell["IB"], b)
@@ -213,7 +215,7 @@ def force_layout():
         KI = K[bl.I]
         KII, KIB = KI[:, bl.I].tocsr(), KI[:, bl.B].tocsr()
         x, b = np.asarray(sI), np.asarray(sB)
-        t_sp = med(lambda: [KII @ x + KIB @ b for _ in range(reps)]) / reps
+        t_sp = med(lambda: [KII @ x + KIB @ b for _ in range(reps)], 5) / reps
         print(f"{dim}D N {disc.n} (K {idx.shape[1]}): ELL {1e3 * t_old:.3f} ms, block "
               f"{1e3 * t_blk:.3f} ms (x{t_old / t_blk:.2f}), as multiply-sum {1e3 * t_mul:.3f} ms, "
               f"as 4-index einsum {1e3 * t_e4:.3f} ms, "
@@ -221,8 +223,100 @@ def force_layout():
               f"rel. diff {err:.1e}", flush=True)
 
 
+def callback_cost():
+    """Per-step cost of the host K_BB solve in the condensed leapfrog (2D traction bar, k = 9,
+    plain update): the warm step time as benchmarks/dynamics.py measures it, then again with
+    the K_BB solve replaced by a scaling (wrong numbers, same shapes), and scipy's
+    ``splu.solve`` of the same K_BB alone. ``probes.py callback_cost [N ...]``."""
+    import scipy.sparse.linalg as spla
+    from dynamics import bar_problem, med, scipy_blocks, time_mfpm
+
+    import mfpm_jax._condense as condense
+
+    jax.config.update("jax_enable_x64", True)
+    real = condense.linear_solve
+    for n in [int(v) for v in sys.argv[2:]] or [10000, 100000]:
+        disc = mf.discretize(bar_problem(mf.scenes.impulse_bar, n, "traction"), k=9)
+        dt = 0.5 * mf.critical_dt(disc, stabilization=None)
+        steps = max(40, 6_000_000 // disc.n)
+        t_real = time_mfpm(disc, dt, steps // 4, steps)[0]
+        condense.linear_solve = lambda host, data, r: r * 1.0000001
+        try:  # a new discretisation, so that nothing compiled with the real solve is reused
+            disc = mf.discretize(bar_problem(mf.scenes.impulse_bar, n, "traction"), k=9)
+            dt_none = 0.5 * mf.critical_dt(disc, stabilization=None)  # its own operator's
+            t_none = time_mfpm(disc, dt_none, steps // 4, steps)[0]
+        finally:
+            condense.linear_solve = real
+        KBB = scipy_blocks(disc)[3]
+        lu = spla.splu(KBB, permc_spec="COLAMD")
+        rhs = np.ones(KBB.shape[0])
+        t_lu = med(lambda: [lu.solve(rhs) for _ in range(100)], 5) / 100
+        print(f"N {disc.n} (K_BB {KBB.shape[0]} rows): step {1e3 * t_real:.3f} ms, without the "
+              f"K_BB solve {1e3 * t_none:.3f} ms (the solve: {1e3 * (t_real - t_none):.3f} ms); "
+              f"splu.solve alone {1e3 * t_lu:.3f} ms", flush=True)
+
+
+def splu_ordering():
+    """SuperLU on the scene matrices, raw and row-equilibrated: COLAMD with partial pivoting
+    against minimum degree on A + A^T with diagonal pivoting (``_linsolve._splu``):
+    factorisation time, fill (L + U nnz / A nnz), normwise backward error on a random b, and
+    the pattern's symmetric fraction. ``--rss``: peak resident memory and time of one
+    ``kirsch(n=64000).run()`` per ordering, each in a fresh process."""
+    import subprocess
+
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from mfpm_jax._assembly import matrix_values
+
+    jax.config.update("jax_enable_x64", True)
+    if "--rss" in sys.argv:
+        code = (
+            "import sys, resource, time, jax; jax.config.update('jax_enable_x64', True)\n"
+            "import mfpm_jax as mf; from mfpm_jax import _linsolve as L\n"
+            "if sys.argv[1] == 'COLAMD':\n"
+            "    L._splu = lambda A: L.spla.splu(A.tocsc(), permc_spec='COLAMD')\n"
+            "t0 = time.perf_counter(); mf.scenes.kirsch(n=64000).run()\n"
+            "print(sys.argv[1], 'kirsch(n=64000).run():', round(time.perf_counter() - t0, 1),"
+            " 's, peak RSS', round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2),"
+            " 'GB', flush=True)\n"
+        )  # fmt: skip
+        for spec in ("MMD_AT_PLUS_A", "COLAMD"):
+            subprocess.run([sys.executable, "-c", code, spec], check=True)
+        return
+    cases = {"kirsch:16000": (mf.scenes.kirsch, 16000, 21, 2),
+             "kirsch:64000": (mf.scenes.kirsch, 64000, 21, 2),
+             "lame:3310": (mf.scenes.lame_sphere, 3310, 60, 3)}  # fmt: skip
+    options = {"COLAMD": {"permc_spec": "COLAMD"},
+               "MMD_AT_PLUS_A": {"permc_spec": "MMD_AT_PLUS_A", "diag_pivot_thresh": 0.1,
+                                 "options": {"SymmetricMode": True}}}  # fmt: skip
+    for name in [a for a in sys.argv[2:] if not a.startswith("-")] or list(cases):
+        scene, n, k, dim = cases[name]
+        disc = mf.discretize(scene(n=n).problem, k=k, weights="kernel")
+        st = disc.structure
+        lam, mu = disc.problem.material.lame(dim)
+        data = np.asarray(matrix_values(st.pattern, st.plan, disc.d2, disc.d1, lam, mu, dim))
+        A0 = sp.csr_matrix((data, st.pattern.indices, st.pattern.indptr), shape=st.pattern.shape)
+        nz = abs(A0) > 0
+        sym = nz.multiply(nz.T).nnz / A0.nnz
+        b = np.random.default_rng(0).standard_normal(A0.shape[0])
+        for eq in ("raw", "equilibrated"):
+            A = A0 if eq == "raw" else sp.diags(1 / abs(A0).max(axis=1).toarray().ravel()) @ A0
+            for spec, kw in options.items():
+                t0 = time.perf_counter()
+                lu = spla.splu(A.tocsc(), **kw)
+                t = time.perf_counter() - t0
+                x = lu.solve(b)
+                eta = np.abs(A @ x - b).max() / (spla.norm(A, np.inf) * np.abs(x).max()
+                                                 + np.abs(b).max())  # fmt: skip
+                print(f"{name} (N {disc.n}, symmetric {sym:.3f}) {eq:12s} {spec:13s}: factor "
+                      f"{t:6.2f} s, fill {(lu.L.nnz + lu.U.nnz) / A.nnz:5.1f}x, backward error "
+                      f"{eta:.1e}", flush=True)
+
+
 if __name__ == "__main__":
     probes = {"annulus_order": annulus_order, "float32": float32, "arpack": arpack,
               "first_call": first_call, "caughey_cost": caughey_cost,
-              "alpha_thresholds": alpha_thresholds, "force_layout": force_layout}  # fmt: skip
+              "alpha_thresholds": alpha_thresholds, "force_layout": force_layout,
+              "callback_cost": callback_cost, "splu_ordering": splu_ordering}  # fmt: skip
     probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()
