@@ -9,6 +9,7 @@
     python benchmarks/probes.py force_layout    # interior force layouts vs scipy CSR, ms/apply
     python benchmarks/probes.py callback_cost   # per-step cost of the host K_BB solve (2D bar)
     python benchmarks/probes.py splu_ordering [--rss]  # SuperLU orderings: time, fill, error
+    python benchmarks/probes.py solver_3d [3310 10094]  # Lame k=60: direct / ILU / block Jacobi
 """
 
 import sys
@@ -314,9 +315,50 @@ def splu_ordering():
                       f"{eta:.1e}", flush=True)
 
 
+def solver_3d():
+    """Lame octant (scene defaults, k = 60, kernel weights): the three HostSolver methods on
+    the row-equilibrated matrix that solve_static factorises. Time of factorisation plus one
+    solve (a random right-hand side), fill, GMRES iterations, and the error against SuperLU
+    (direct is skipped above 40k dofs: 66 s at 30k dofs, fill growing like N^1.5 or worse)."""
+    import scipy.sparse as sp
+
+    from mfpm_jax import _linsolve
+    from mfpm_jax._assembly import matrix_values
+
+    jax.config.update("jax_enable_x64", True)
+    for n in [int(float(a)) for a in sys.argv[2:]] or [3310, 10094]:
+        disc = mf.discretize(mf.scenes.lame_sphere(n=n).problem, k=60, weights="kernel")
+        st = disc.structure
+        lam, mu = disc.problem.material.lame(3)
+        data = np.asarray(matrix_values(st.pattern, st.plan, disc.d2, disc.d1, lam, mu, 3))
+        A = sp.csr_matrix((data, st.pattern.indices, st.pattern.indptr), shape=st.pattern.shape)
+        data = data / abs(A).max(axis=1).toarray().ravel()[st.pattern.row_ids]
+        b = np.random.default_rng(0).standard_normal(A.shape[0])
+        ref = None
+        for method in ("direct", "iterative", "block_jacobi"):
+            if method == "direct" and A.shape[0] > 40_000:
+                continue
+            host = _linsolve.HostSolver(st.pattern, method, 3, points=np.asarray(disc.points))
+            calls = []
+            gmres = _linsolve.spla.gmres
+            _linsolve.spla.gmres = lambda *a, **k: gmres(
+                *a, callback=lambda r: calls.append(1), callback_type="pr_norm", **k)
+            t0 = time.perf_counter()
+            x = host.solve(data, b)
+            t = time.perf_counter() - t0
+            _linsolve.spla.gmres = gmres
+            ref = x if ref is None else ref
+            diff = np.abs(x - ref).max() / np.abs(ref).max()
+            print(f"lame N {disc.n} ({A.shape[0]} dofs, nnz {A.nnz}) {method:12s}: factor + "
+                  f"solve {t:6.2f} s, fill {host._bytes() / 12 / A.nnz:5.1f}x, GMRES iterations "
+                  f"{len(calls)}, rel. diff to the first {diff:.1e}", flush=True)
+            del host
+
+
 if __name__ == "__main__":
     probes = {"annulus_order": annulus_order, "float32": float32, "arpack": arpack,
               "first_call": first_call, "caughey_cost": caughey_cost,
               "alpha_thresholds": alpha_thresholds, "force_layout": force_layout,
-              "callback_cost": callback_cost, "splu_ordering": splu_ordering}  # fmt: skip
+              "callback_cost": callback_cost, "splu_ordering": splu_ordering,
+              "solver_3d": solver_3d}  # fmt: skip
     probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()

@@ -199,7 +199,10 @@ def discretize(
             ``"unit"``, or ``"kernel"`` (``exp(-(|d|/h_i)^2)``, no volumes needed).
         variant: ``"mfpm"`` (u_i is not an unknown) or ``"msph"`` (it is).
         tie_rtol: points within ``(1 + tie_rtol) r_k`` count as tied with the k-th and are kept.
-        solver: ``"auto"``, ``"direct"`` (SuperLU) or ``"iterative"`` (ILU-GMRES).
+        solver: ``"auto"``, ``"direct"`` (SuperLU), ``"iterative"`` (ILU-GMRES) or
+            ``"block_jacobi"`` (GMRES with SuperLU factors of ~1250-particle groups). ``"auto"``
+            is direct up to 600k unknowns in 2D and 6k in 3D, then ILU-GMRES (2D) or block
+            Jacobi (3D); see ``mfpm_jax/_linsolve.py``.
 
     Returns:
         :class:`Discretization`. Singular stencils raise ``ValueError`` naming the particles.
@@ -238,7 +241,7 @@ def discretize(
     plan = classify(cloud, problem.bcs)
     pattern = build_pattern(nbr.astype(np.int64), mask, plan, dim)
     timings["assemble"] = lap()
-    host = HostSolver(pattern, solver, dim)
+    host = HostSolver(pattern, solver, dim, points=cloud.points)
     structure = Structure(len(cloud.points), dim, int(k), weights, variant, nbr, mask,
                           volumes, plan, pattern, host, cloud.boundary_tags)  # fmt: skip
     points = jnp.asarray(cloud.points, dtype=jnp.result_type(float))

@@ -7,14 +7,23 @@ factorisation (forward mode), cotangents one transposed solve (reverse mode), an
 compose, so Hessian-vector products work. The factorisation is cached by the bytes of the
 matrix values, so the adjoint and tangent solves reuse the primal's LU.
 
-Default method: SuperLU (``scipy.sparse.linalg.splu``) up to ``DIRECT_MAX_DOFS`` unknowns,
-GMRES preconditioned by an incomplete LU beyond; both transpose cleanly.
+Methods (``HostSolver``): ``"direct"``, SuperLU (``scipy.sparse.linalg.splu``);
+``"iterative"``, GMRES preconditioned by SuperLU's incomplete LU; ``"block_jacobi"``, GMRES
+preconditioned by exact SuperLU factors of the diagonal blocks of particle groups cut by
+recursive coordinate bisection (non-overlapping additive Schwarz). All three transpose
+cleanly. The automatic choice is direct up to ``DIRECT_MAX_DOFS`` unknowns in 2D (ILU-GMRES
+beyond) and up to ``DIRECT_MAX_DOFS_3D`` in 3D (block Jacobi beyond), where LU fill grows much
+faster. Factorisation + one solve on the Lame octant, k = 60 (``python benchmarks/probes.py
+solver_3d``): SuperLU / ILU-GMRES / block Jacobi 1.0 / - / 0.96 s at 5.2k dofs, 3.8 / - / 1.7 s
+at 7.3k, 5.5 / 6.9 / 2.1 s at 9.9k and 60 / 87 / 9.5 s at 30k dofs (fill 28x / 18x / 5.4x;
+block Jacobi took 113 GMRES iterations there).
 """
 
 from __future__ import annotations
 
 import collections
 import concurrent.futures
+import functools
 import hashlib
 import itertools
 import threading
@@ -28,11 +37,13 @@ import scipy.sparse.linalg as spla
 
 from ._assembly import Pattern, matvec
 
-__all__ = ["HostSolver", "linear_solve", "DIRECT_MAX_DOFS"]
+__all__ = ["HostSolver", "linear_solve", "DIRECT_MAX_DOFS", "DIRECT_MAX_DOFS_3D"]
 
-# Above this many unknowns the automatic choice is ILU-preconditioned GMRES (2D), and above a
-# third of it in 3D, where LU fill grows much faster. See benchmarks/README.md.
+# Above this many unknowns the automatic choice is ILU-preconditioned GMRES in 2D, and above
+# DIRECT_MAX_DOFS_3D block-Jacobi GMRES in 3D (see the module docstring).
 DIRECT_MAX_DOFS = 600_000
+DIRECT_MAX_DOFS_3D = 6_000
+BLOCK_PARTICLES = 1250  # particles per block-Jacobi group (fastest of 1.2k / 2.5k at Lame 30k)
 # Factors kept beyond the newest, by their L + U size, over all solvers together: a sweep over
 # sizes keeps each discretisation's solver alive (jitted closures hold it), and with a
 # per-solver bound a Kirsch sweep was killed for memory at N = 128k.
@@ -71,21 +82,37 @@ class HostSolver:
 
     Args:
         pattern: the fixed sparsity.
-        method: ``"direct"``, ``"iterative"`` or ``"auto"``.
-        dim: spatial dimension (for the automatic choice).
+        method: ``"direct"``, ``"iterative"``, ``"block_jacobi"`` or ``"auto"`` (module
+            docstring).
+        dim: spatial dimension (for the automatic choice, and the dofs of a particle:
+            unknowns are interleaved, dof = particle * dim + component).
         rtol: GMRES relative tolerance.
         cache_size: factorisations kept (least recently used dropped). A vmapped batch of
             distinct matrices needs one entry per member, or every step refactorises.
+        points: ``[N, dim]`` positions, for the block-Jacobi groups (None: consecutive
+            particles).
     """
 
     def __init__(self, pattern: Pattern, method: str = "auto", dim: int = 2, rtol=1e-12,
-                 cache_size: int = 4):  # fmt: skip
-        if method not in ("auto", "direct", "iterative"):
-            raise ValueError(f"solver: `method` = {method!r}; use 'auto', 'direct' or 'iterative'.")
+                 cache_size: int = 4, points=None):  # fmt: skip
+        methods = ("auto", "direct", "iterative", "block_jacobi")
+        if method not in methods:
+            raise ValueError(f"solver: `method` = {method!r}; use one of {methods}.")
         if method == "auto":
-            limit = DIRECT_MAX_DOFS if dim < 3 else DIRECT_MAX_DOFS // 3
-            method = "direct" if pattern.shape[0] <= limit else "iterative"
+            if dim < 3:
+                method = "direct" if pattern.shape[0] <= DIRECT_MAX_DOFS else "iterative"
+            else:
+                method = "direct" if pattern.shape[0] <= DIRECT_MAX_DOFS_3D else "block_jacobi"
         self.pattern, self.method, self.rtol = pattern, method, rtol
+        self.restart, self.maxiter = 200, 50  # GMRES: Krylov size, restarts
+        self.groups = None
+        if method == "block_jacobi":
+            n = pattern.shape[0] // dim
+            if points is None:
+                points = np.arange(n, dtype=np.float64)[:, None]
+            points = np.asarray(points, np.float64).reshape(n, -1)
+            self.groups = [(g[:, None] * dim + np.arange(dim)).ravel()
+                           for g in _bisect(points, np.arange(n), BLOCK_PARTICLES)]  # fmt: skip
         self.cache_size = int(cache_size)
         self._cache: collections.OrderedDict = collections.OrderedDict()
         self._lock = threading.Lock()
@@ -146,6 +173,17 @@ class HostSolver:
                     f"set has a condition that pins rigid motions (a Displacement or Symmetry)."
                 ) from err
             entry = ("lu", fac, A, 12 * (fac.L.nnz + fac.U.nnz))  # float64 value + int32 index
+        elif self.method == "block_jacobi":
+            fac = []
+            for g in self.groups:
+                try:
+                    fac.append((g, _splu(A[g][:, g])))
+                except RuntimeError as err:
+                    raise np.linalg.LinAlgError(
+                        f"a diagonal block of the collocation matrix is singular ({err}); "
+                        f"use solver='direct' or 'iterative'."
+                    ) from err
+            entry = ("bj", fac, A, sum(12 * (f.L.nnz + f.U.nnz) for _, f in fac))
         else:
             fac = spla.spilu(A.tocsc(), drop_tol=1e-5, fill_factor=20)
             entry = ("ilu", fac, A, 12 * (fac.L.nnz + fac.U.nnz))
@@ -170,21 +208,45 @@ class HostSolver:
         if kind == "lu":
             return fac.solve(b64, trans="T" if trans else "N")
         op = A.T.tocsr() if trans else A
-        M = spla.LinearOperator(op.shape, lambda v: fac.solve(v, trans="T" if trans else "N"),
-                                dtype=np.float64)
+        tr = "T" if trans else "N"
+        if kind == "bj":
+            precondition = functools.partial(_block_solve, fac, tr)
+        else:
+            precondition = functools.partial(fac.solve, trans=tr)
+        M = spla.LinearOperator(op.shape, precondition, dtype=np.float64)
         cols = b64.reshape(b64.shape[0], -1)
         out = np.empty_like(cols)
         for j in range(cols.shape[1]):
             x, info = spla.gmres(op, cols[:, j], M=M, rtol=self.rtol, atol=0.0,
-                                 restart=200, maxiter=50)  # fmt: skip
+                                 restart=self.restart, maxiter=self.maxiter)  # fmt: skip
             if info != 0:
                 res = np.linalg.norm(op @ x - cols[:, j]) / max(np.linalg.norm(cols[:, j]), 1e-300)
                 raise RuntimeError(
-                    f"GMRES did not converge (info={info}, relative residual {res:.1e}); "
-                    f"use method='direct' or a larger k."
+                    f"GMRES ({self.method}) did not converge (info={info}, relative residual "
+                    f"{res:.1e}); use solver='direct', another iterative solver, or a larger k."
                 )
             out[:, j] = x
         return out.reshape(b64.shape)
+
+
+def _block_solve(fac, trans, v):
+    """Block-Jacobi preconditioner: each group's dofs solved with its own diagonal block."""
+    z = np.empty_like(v)
+    for g, f in fac:
+        z[g] = f.solve(v[g], trans=trans)
+    return z
+
+
+def _bisect(points, idx, size):
+    """Recursive coordinate bisection of particles ``idx`` into groups of about ``size``:
+    each cut halves the group count across the widest extent (compact, near-cubic groups)."""
+    parts = -(-len(idx) // size)
+    if parts <= 1:
+        return [np.sort(idx)]
+    x = points[idx]
+    order = idx[np.argsort(x[:, np.argmax(np.ptp(x, axis=0))], kind="stable")]
+    cut = len(order) * (parts // 2) // parts
+    return _bisect(points, order[:cut], size) + _bisect(points, order[cut:], size)
 
 
 def _splu(A: sp.csr_matrix):

@@ -248,6 +248,44 @@ def test_iterative_solver_matches_direct_and_gradients_agree():
     np.testing.assert_allclose(g_i, g_d, rtol=1e-6)
 
 
+def test_block_jacobi_solver_matches_direct_and_gradients_agree(monkeypatch):
+    # The 3D automatic choice beyond DIRECT_MAX_DOFS_3D, here lowered so that the Lame octant
+    # at 1183 particles (k = 60) takes it, cut into groups of at most 300 particles.
+    from mfpm_jax import _linsolve
+
+    monkeypatch.setattr(_linsolve, "DIRECT_MAX_DOFS_3D", 1000)
+    monkeypatch.setattr(_linsolve, "BLOCK_PARTICLES", 300)
+    scene = mf.scenes.lame_sphere(n=1183)
+    opts = {"k": scene.defaults["k"], "weights": scene.defaults["weights"]}
+    direct = mf.discretize(scene.problem, solver="direct", **opts)
+    blocks = mf.discretize(scene.problem, **opts)
+    host = blocks.structure.solver
+    assert host.method == "block_jacobi" and len(host.groups) == 4, host.method
+    # The groups partition the dofs, keep each particle's dofs together and are compact.
+    dofs = np.concatenate(host.groups)
+    assert np.array_equal(np.sort(dofs), np.arange(3 * blocks.n))
+    x = np.asarray(blocks.points)
+    for g in host.groups:
+        assert np.array_equal(g[::3] // 3, g[1::3] // 3) and len(g) <= 3 * 300
+        span = np.prod(np.ptp(x[g[::3] // 3], axis=0))
+        assert span <= 0.5 * np.prod(np.ptp(x, axis=0)), span
+    u_d = mf.solve_static(direct).displacement
+    u_b = mf.solve_static(blocks).displacement
+    assert float(jnp.max(jnp.abs(u_b - u_d))) <= 1e-8 * float(jnp.max(jnp.abs(u_d)))
+
+    def loss(disc, E):  # the gradient runs the transposed (adjoint) block-Jacobi solve
+        return jnp.sum(mf.solve_static(disc, material=mf.Material(E=E, nu=0.3)).displacement ** 2)
+
+    g_d = jax.grad(lambda E: loss(direct, E))(1.0)
+    g_b = jax.grad(lambda E: loss(blocks, E))(1.0)
+    np.testing.assert_allclose(g_b, g_d, rtol=1e-6)
+    # A GMRES that cannot converge says so, and names the way out (jax re-raises the
+    # callback's RuntimeError as its runtime error, a ValueError, with the message kept).
+    host.rtol, host.maxiter = 1e-30, 1
+    with pytest.raises((RuntimeError, ValueError), match="did not converge.*solver='direct'"):
+        mf.solve_static(blocks, material=mf.Material(E=2.0, nu=0.3))
+
+
 def test_factor_cache_is_bounded_by_bytes(monkeypatch):
     from mfpm_jax import _linsolve
     from mfpm_jax._assembly import matrix_values
