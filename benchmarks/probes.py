@@ -350,7 +350,7 @@ def solver_3d():
             ref = x if ref is None else ref
             diff = np.abs(x - ref).max() / np.abs(ref).max()
             print(f"lame N {disc.n} ({A.shape[0]} dofs, nnz {A.nnz}) {method:12s}: factor + "
-                  f"solve {t:6.2f} s, fill {host._bytes() / 12 / A.nnz:5.1f}x, GMRES iterations "
+                  f"solve {t:6.2f} s, fill {host._bytes() / _linsolve.FACTOR_BYTES_PER_ENTRY / A.nnz:5.1f}x, GMRES iterations "
                   f"{len(calls)}, rel. diff to the first {diff:.1e}", flush=True)
             del host
 

@@ -52,6 +52,7 @@ FEM_DOFS = [1000, 3000, 10000, 30000, 60000, 100000, 200000]
 FEM_DOFS_QUICK = [1000, 3000]
 FEM_METHODS = [("fem_p2_graded", 2, True), ("fem_p2_uniform", 2, False), ("fem_p1_graded", 1, True)]
 SIZE_CAP_S = 240.0  # stop a sweep once one size takes longer than this
+SINGLE_RUN = False  # --single-run: one scene.run() per size (memory; see _mfpm_row)
 
 
 # -- csv -----------------------------------------------------------------------------------------
@@ -91,11 +92,20 @@ def upsert(rows, row):
 def _mfpm_row(scene_name, scene, dim):
     t0 = time.perf_counter()
     rep = scene.run()
-    rep2 = scene.run()
-    t1, t2 = rep["timings"], rep2["timings"]
-    warm = t2["neighbours"] + t2["volumes"] + t2["assemble"] + t2["operators"] + t2["solve"]
-    e = rep["errors"]
+    t1, e = rep["timings"], rep["errors"]
+    rep["_disc"].structure.solver.clear()  # free the factors before the next discretisation
     n = int(rep["n_particles"])
+    del rep
+    if SINGLE_RUN:
+        # One run: its own second solve (fresh values, no compile, no cached factor) is the
+        # warm solve, and the operators' time includes their JIT, so "warm" is an upper bound.
+        t2 = dict(t1)
+    else:
+        rep2 = scene.run()
+        t2 = rep2["timings"]
+        rep2["_disc"].structure.solver.clear()
+        del rep2
+    warm = t2["neighbours"] + t2["volumes"] + t2["assemble"] + t2["operators"] + t2["solve"]
     nan = float("nan")
     row = {
         "method": "mfpm", "scene": scene_name, "n": float(n), "n_dofs": float(dim * n),
@@ -347,8 +357,12 @@ def main(argv=None):
                     help="wall budget for the whole sweep (sizes not started after it are skipped)")
     ap.add_argument("--kirsch-n", default=None, help="comma list overriding the Kirsch MFPM sizes")
     ap.add_argument("--lame-n", default=None, help="comma list overriding the Lame sizes")
+    ap.add_argument("--single-run", action="store_true",
+                    help="one run per MFPM size, warm = its second solve (Lame 1e5: two runs "
+                         "needed more than 22 GB)")  # fmt: skip
     args = ap.parse_args(argv)
-    global KIRSCH_N, LAME_N
+    global KIRSCH_N, LAME_N, SINGLE_RUN
+    SINGLE_RUN = args.single_run
     if args.kirsch_n:
         KIRSCH_N = [int(float(v)) for v in args.kirsch_n.split(",")]
     if args.lame_n:

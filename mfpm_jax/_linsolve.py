@@ -48,6 +48,11 @@ BLOCK_PARTICLES = 1250  # particles per block-Jacobi group (fastest of 1.2k / 2.
 # sizes keeps each discretisation's solver alive (jitted closures hold it), and with a
 # per-solver bound a Kirsch sweep was killed for memory at N = 128k.
 CACHE_BYTES = 2 * 1024**3
+# Resident bytes per L + U entry of a SuperLU factor, for that bound: the process grew by
+# 1.6-1.9x the 12 B of a float64 value and an int32 index (Kirsch k = 21 at 32k direct: 0.92
+# GB for 0.48 GB counted that way; Lame k = 60 at 3.3k direct 0.54 / 0.30 GB, at 10k block
+# Jacobi 0.54 / 0.34 GB). Counted at 12 B, the factors kept under the bound took twice it.
+FACTOR_BYTES_PER_ENTRY = 24
 SPLU_CHECK_RTOL = 1e-10  # largest backward error of the fast SuperLU factor (_splu)
 ROW_SPREAD_MAX = 10.0  # largest row-maximum ratio for that factor; else COLAMD (_splu)
 _LU_THREAD = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="mfpm-lu")
@@ -172,7 +177,7 @@ class HostSolver:
                     f"the collocation matrix is singular ({err}); check that every boundary "
                     f"set has a condition that pins rigid motions (a Displacement or Symmetry)."
                 ) from err
-            entry = ("lu", fac, A, 12 * (fac.L.nnz + fac.U.nnz))  # float64 value + int32 index
+            entry = ("lu", fac, A, _factor_bytes(fac))
         elif self.method == "block_jacobi":
             fac = []
             for g in self.groups:
@@ -183,10 +188,10 @@ class HostSolver:
                         f"a diagonal block of the collocation matrix is singular ({err}); "
                         f"use solver='direct' or 'iterative'."
                     ) from err
-            entry = ("bj", fac, A, sum(12 * (f.L.nnz + f.U.nnz) for _, f in fac))
+            entry = ("bj", fac, A, sum(_factor_bytes(f) for _, f in fac))
         else:
             fac = spla.spilu(A.tocsc(), drop_tol=1e-5, fill_factor=20)
-            entry = ("ilu", fac, A, 12 * (fac.L.nnz + fac.U.nnz))
+            entry = ("ilu", fac, A, _factor_bytes(fac))
         self.n_factorisations += 1
         with self._lock:
             self._cache[key] = entry
@@ -197,6 +202,22 @@ class HostSolver:
                 self._used.pop(self._cache.popitem(last=False)[0], None)
         _evict(CACHE_BYTES + entry[3], keep=(self, key))  # the others stay within the bound
         return entry[:3]
+
+    def clear(self) -> None:
+        """Free every cached factor now (on the LU thread, where SuperLU must free them).
+
+        The discretisation keeps its solver, and jitted kernels keep the discretisation, so
+        a script that moves on to another large problem calls this to release the old factors
+        before the next one is built (the byte bound only evicts when a new factor is made).
+        """
+
+        def run():
+            with self._lock:
+                self._last = None
+                self._cache.clear()
+                self._used.clear()
+
+        _LU_THREAD.submit(run).result()
 
     def _bytes(self) -> int:
         return sum(e[3] for e in self._cache.values())
@@ -227,6 +248,10 @@ class HostSolver:
                 )
             out[:, j] = x
         return out.reshape(b64.shape)
+
+
+def _factor_bytes(fac) -> int:
+    return FACTOR_BYTES_PER_ENTRY * (fac.L.nnz + fac.U.nnz)
 
 
 def _block_solve(fac, trans, v):
@@ -292,9 +317,13 @@ def _callback(host: HostSolver, data, b, trans: bool):
     )
 
 
-def linear_solve(host: HostSolver, data, b):
-    """``x = K(data)^{-1} b``, differentiable in ``data`` and ``b`` (all modes, vmap)."""
-    pattern = host.pattern
+def linear_solve(host: HostSolver, data, b, pattern: Pattern | None = None):
+    """``x = K(data)^{-1} b``, differentiable in ``data`` and ``b`` (all modes, vmap).
+
+    ``pattern``: the JAX matvec's pattern, if its index arrays are traced (default
+    ``host.pattern``); the host solve always uses ``host.pattern``.
+    """
+    pattern = host.pattern if pattern is None else pattern
     data = jnp.asarray(data)
     b = jnp.asarray(b, data.dtype)
     return jax.lax.custom_linear_solve(

@@ -123,20 +123,28 @@ def assemble_rhs(disc: Discretization, bcs, body_force, t=0.0):
     return f.at[plan.v_particle * dim + plan.v_slot].set(gV)
 
 
+# The pattern's nnz-long index arrays go into the static kernel as arguments: closed over,
+# they were constants, copied into each compiled executable and kept alive by this cache
+# (Lame N = 20k, k = 60: resident 1.91 -> 1.78 GB when the first factorisation starts).
+_PATTERN_ARRAYS = ("indices", "row_ids", "n_keep", "t_keep", "to_csr", "t_unique")
+
+
 @functools.lru_cache(maxsize=8)
 def _static_kernel(structure: Structure):
     @jax.jit
-    def run(d2, d1, lam, mu, f):
-        data = matrix_values(structure.pattern, structure.plan, d2, d1, lam, mu, structure.dim)
+    def run(d2, d1, lam, mu, f, arrays):
+        pattern = dataclasses.replace(structure.pattern, **arrays)
+        data = matrix_values(pattern, structure.plan, d2, d1, lam, mu, structure.dim)
         # Equilibrate rows: Navier rows scale like E/h^2, traction rows like E/h, value rows
         # like 1. Any positive row scaling leaves the solution (and its derivatives) unchanged,
         # so the scale is held out of differentiation.
-        rows = jnp.asarray(structure.pattern.row_ids)
+        rows = pattern.row_ids
         r = jax.lax.stop_gradient(
             jax.ops.segment_max(jnp.abs(data), rows, num_segments=f.shape[0]))
-        return linear_solve(structure.solver, data / r[rows], f / r)
+        return linear_solve(structure.solver, data / r[rows], f / r, pattern)
 
-    return run
+    arrays = {name: getattr(structure.pattern, name) for name in _PATTERN_ARRAYS}  # numpy
+    return functools.partial(run, arrays=arrays)
 
 
 @functools.lru_cache(maxsize=8)

@@ -283,7 +283,7 @@ def test_block_jacobi_solver_matches_direct_and_gradients_agree(monkeypatch):
     # callback's RuntimeError as its runtime error, a ValueError, with the message kept).
     host.rtol, host.maxiter = 1e-30, 1
     with pytest.raises((RuntimeError, ValueError), match="did not converge.*solver='direct'"):
-        mf.solve_static(blocks, material=mf.Material(E=2.0, nu=0.3))
+        jax.block_until_ready(mf.solve_static(blocks, material=mf.Material(E=2.0, nu=0.3)))
 
 
 def test_factor_cache_is_bounded_by_bytes(monkeypatch):
@@ -397,6 +397,11 @@ def test_factor_byte_bound_spans_all_solvers(monkeypatch):
     b.factor(data * 1.3)  # so b's own older factor is dropped, not a's
     assert len(a._cache) == 1 and len(b._cache) == 1
     assert b._last is not None and a._last is not None
+    a.clear()  # frees a's factors now (a script moving on to another problem); b keeps its own
+    assert a._bytes() == 0 and a._last is None and len(b._cache) == 1
+    count = a.n_factorisations
+    a.factor(data * 1.1)
+    assert a.n_factorisations == count + 1
 
 
 def _rss_bytes():
