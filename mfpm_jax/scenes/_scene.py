@@ -142,11 +142,17 @@ def lame_sphere(n=4000, layout=None, jitter=0.0, seed=0, *, radial_refinement=1.
     ring patterns (``"graded"``, ``"shells"``) with k = 27 and Voronoi weights the error stalled
     near 0.1-0.2 (fitted order ~1.2 over 570-6.6k particles); the cube-sphere with k = 27-33
     was unstable (errors > 1) and with k = 45 converged slowly; with k = 60 and kernel weights
-    it converges at order > 2 (see benchmarks/README.md). ``radial_refinement`` is passed to
-    the layout (radial spacing = angular spacing / factor); 1.5 measured worse than 1.
+    it converges, fast up to ~5k particles (order > 2) and then erratically: displacement_l2
+    2.0e-2, 2.6e-2, 1.2e-2, 1.9e-2, 8.5e-3 at 5.6k, 10k, 20k, 30k, 51k particles (fitted order
+    1.65 over 1.7k-51k; benchmarks/README.md). The interior and inner-traction rows each
+    contribute an error falling at about second order, of opposite sign, and their sum
+    depends on how the shells' radial spacing compares with the angular one, which rounding
+    changes from one n to the next. ``radial_refinement`` is passed to the layout (radial
+    spacing = angular spacing / factor); 1.5 measured worse than 1.
 
-    Cost: k = 60 in 3D makes the sparse solve the bottleneck (SuperLU, about N^2.1): 5 s at
-    3.3k particles on 2 cores, hence the default n = 4000; n = 20000 works but takes minutes.
+    Cost: k = 60 in 3D gives ~170 nonzeros per row. SuperLU's fill grows too fast for that (60
+    s at 10k particles), so beyond 6k unknowns the automatic solver is block-Jacobi GMRES
+    (9.5 s there); a warm solve takes 12 s at 10k particles and 80 s at 51k on 2 cores.
     """
     E, nu, pr = 1.0, 0.3, 1.0
     layout = "cubesphere" if layout is None else layout
