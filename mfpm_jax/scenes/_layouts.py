@@ -556,7 +556,8 @@ def lame_sphere_layout(
             every radius, and a logically structured, smoothly varying grid within each
             patch, with boundary particles exactly on the spheres and the symmetry planes.
             The default of ``mf.scenes.lame_sphere`` (with k = 60 and kernel weights it
-            converges at order > 2 where the ring patterns stall; benchmarks/README.md).
+            converges, at fitted order 1.6 over 1.7k-101k particles and not monotonically,
+            where the ring patterns stall; benchmarks/README.md).
 
     Args:
         n: target particle count; the result is within a few percent of it.
