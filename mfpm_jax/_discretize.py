@@ -13,10 +13,18 @@ import numpy as np
 from ._assembly import Pattern, build_pattern, first_names, second_names
 from ._checks import eager, is_traced
 from ._linsolve import HostSolver
-from ._neighbours import DEFAULT_K, neighbours
-from ._operators import Operators, build_weights, check_stencils, operators
+from ._operators import (
+    Operators,
+    build_weights,
+    check_order,
+    check_stencils,
+    min_neighbours,
+    operators,
+    unknowns,
+)
 from ._problem import Problem
 from ._rows import RowPlan, classify
+from ._stencils import COND_MAX, Stencils, default_k, grow, stencil_table
 from ._volumes import voronoi_volumes
 
 __all__ = ["Discretization", "discretize", "WEIGHTS"]
@@ -39,17 +47,23 @@ class Structure:
     volumes: np.ndarray | None
     plan: RowPlan
     pattern: Pattern
-    solver: HostSolver
+    solver: HostSolver | None
     tags: tuple
+    order: int = 2
+    k_rows: np.ndarray | None = None
+    grown: np.ndarray | None = None
 
     @functools.cached_property
     def proj_weights(self):
         """``[N, K]`` projection weights (volumes of the neighbours, 0 on padding)."""
-        vol = np.ones(self.n) if self.volumes is None else self.volumes
-        w = np.where(self.mask, vol[self.neighbours], 0.0)
-        if self.variant == "mfpm":
-            w[:, 0] = 0.0
-        return w
+        return _projection(self.volumes, self.neighbours, self.mask, self.variant)
+
+
+def _projection(volumes, nbr, mask, variant):
+    w = np.where(mask, (1.0 if volumes is None else volumes[nbr]), 0.0)
+    if variant == "mfpm":
+        w[:, 0] = 0.0
+    return w
 
 
 class Discretization:
@@ -61,7 +75,10 @@ class Discretization:
         neighbours: ``[N, K]`` int32 table, self first; ``mask``: ``[N, K]`` bool.
         volumes: ``[N]`` Voronoi volumes (None unless ``weights="voronoi"``).
         tags, normals: the cloud's ``[N, m]`` tags and ``[N, m, dim]`` normals.
-        k: the requested neighbour count; ``K = neighbours.shape[1]`` is the padded width.
+        k: the requested neighbour count inside; ``K = neighbours.shape[1]`` is the padded width.
+        order: degree of the Taylor fit (2, 3 or 4).
+        k_rows: ``[N]`` requested neighbour count of each particle (larger near the boundary
+            at orders 3 and 4, and larger still where a stencil was grown).
         d2: second-derivative weights ``{name: [nI, K]}`` at the interior particles.
         d1: first-derivative weights ``{name: [nU, K]}`` at the particles with traction rows.
         ops: the full :class:`Operators` (all derivatives at all particles; built on demand).
@@ -82,6 +99,8 @@ class Discretization:
     mask = property(lambda self: self.structure.mask)
     volumes = property(lambda self: self.structure.volumes)
     k = property(lambda self: self.structure.k)
+    order = property(lambda self: self.structure.order)
+    k_rows = property(lambda self: self.structure.k_rows)
     dim = property(lambda self: self.structure.dim)
     n = property(lambda self: self.structure.n)
     tags = property(lambda self: self.problem.cloud.tags)
@@ -106,7 +125,7 @@ class Discretization:
         vol = None if s.weights != "voronoi" else s.volumes
         return self._cached("ops", lambda: operators(
             self.points, s.neighbours, vol, s.mask, variant=s.variant,
-            kernel=s.weights == "kernel", check=False))  # fmt: skip
+            kernel=s.weights == "kernel", check=False, order=s.order))  # fmt: skip
 
     @property
     def first_derivatives(self):
@@ -148,8 +167,14 @@ class Discretization:
         asym = np.linalg.norm(d.sum(1) / cnt[:, None], axis=-1) / h
         inner = self.plan.interior
         piv = np.asarray(self.pivot) if self.pivot is not None else np.array([np.nan])
+        k_rows = self.structure.k_rows
+        grown = self.structure.grown
         return {
-            "k": self.k, "K": int(nbr.shape[1]), "mean_neighbours": float(mask.sum(1).mean()),
+            "k": self.k, "K": int(nbr.shape[1]), "order": self.order,
+            "mean_neighbours": float(mask.sum(1).mean()),
+            "k_min": int(k_rows.min()), "k_max": int(k_rows.max()),
+            "k_counts": {int(v): int(c) for v, c in zip(*np.unique(k_rows, return_counts=True))},
+            "grown": int(0 if grown is None else len(grown)),
             "min_pivot": float(np.nanmin(piv)),
             "asymmetry_interior_median": float(np.median(asym[inner])) if len(inner) else 0.0,
             "asymmetry_interior_max": float(np.max(asym[inner])) if len(inner) else 0.0,
@@ -158,10 +183,17 @@ class Discretization:
 
 def _weights(structure: Structure, points, rows, names):
     x = jnp.asarray(points)
-    nbr = structure.neighbours[rows]
-    w = jnp.asarray(structure.proj_weights[rows], x.dtype)
-    return build_weights(x[rows], x[nbr], w, names=names, variant=structure.variant,
-                         kernel=structure.weights == "kernel")  # fmt: skip
+    K = structure.neighbours.shape[1]
+    # Padding comes last, so the rows' own widest stencil bounds the columns worth computing
+    # (interior rows are narrower than the boundary rows at orders 3 and 4); the rest is 0.
+    width = max(int(structure.mask[rows].sum(axis=1).max()), 2) if len(rows) else K
+    nbr = structure.neighbours[rows, :width]
+    w = jnp.asarray(structure.proj_weights[rows, :width], x.dtype)
+    out, h, pivot = build_weights(x[rows], x[nbr], w, names=names, variant=structure.variant,
+                                  kernel=structure.weights == "kernel", order=structure.order)
+    if width < K:
+        out = {r: jnp.pad(v, ((0, 0), (0, K - width))) for r, v in out.items()}
+    return out, h, pivot
 
 
 def _interior_and_traction_weights(structure: Structure, points):
@@ -186,19 +218,32 @@ def discretize(
     variant: str = "mfpm",
     tie_rtol: float = 1e-6,
     *,
+    order: int | None = None,
+    k_boundary: int | None = None,
     solver: str = "auto",
 ) -> Discretization:
     """Discretise a problem: tie-complete neighbour tables, volumes, rows and weights.
 
     Args:
         problem: the :class:`Problem`.
-        k: neighbours per particle including itself; None picks ``DEFAULT_K[dim]``
-            (5, 13, 27 for 1D, 2D, 3D: complete symmetric shells on regular layouts, and
-            robust on jittered ones; see ``mfpm_jax/_neighbours.py``).
+        k: neighbours per particle including itself; None picks the default for the dimension
+            and order: ``DEFAULT_K[dim]`` (5, 13, 27 in 1D, 2D, 3D) at order 2, and
+            ``STENCIL_K[dim, order]`` at orders 3 and 4 (2D: 21 and 30; see
+            ``mfpm_jax/_stencils.py``).
         weights: projection weights: ``"voronoi"`` (bounded Voronoi volumes, the paper),
             ``"unit"``, or ``"kernel"`` (``exp(-(|d|/h_i)^2)``, no volumes needed).
         variant: ``"mfpm"`` (u_i is not an unknown) or ``"msph"`` (it is).
         tie_rtol: points within ``(1 + tie_rtol) r_k`` count as tied with the k-th and are kept.
+        order: degree of the Taylor fit: 2 (the paper), 3 or 4. The same first and second
+            derivatives come out, exact for polynomials of that degree, so the rows, solves,
+            condensation and gradients are unchanged. None means 2, the order whose dynamics
+            stability is established; the scenes pick their own by measurement
+            (``benchmarks/README.md``).
+        k_boundary: at orders 3 and 4, neighbours of the particles on a boundary or whose
+            stencil reaches one (one-sided stencils need more); None picks the default with
+            ``k``'s, or ``k`` itself when ``k`` is given. At orders 3 and 4 a stencil whose
+            scaled moment matrix has a condition number above 1e8 is also grown, a few
+            neighbours at a time; ``disc.k_rows`` and ``disc.stencil_quality()`` show the counts.
         solver: ``"auto"``, ``"direct"`` (SuperLU), ``"iterative"`` (ILU-GMRES) or
             ``"block_jacobi"`` (GMRES with SuperLU factors of ~1250-particle groups). ``"auto"``
             is direct up to 600k unknowns in 2D and 6k in 3D, then ILU-GMRES (2D) or block
@@ -216,22 +261,35 @@ def discretize(
         raise ValueError(f"discretize: `weights` = {weights!r}; use one of {WEIGHTS}.")
     if variant not in ("mfpm", "msph"):
         raise ValueError(f"discretize: `variant` = {variant!r}; use 'mfpm' or 'msph'.")
+    order = check_order(2 if order is None else order, "discretize")
     dim = cloud.dim
-    k = DEFAULT_K[dim] if k is None else k
+    k_in, k_b = default_k(dim, order)
+    if k is not None:
+        k_in, k_b = k, k
+    if k_boundary is not None:
+        if order == 2:
+            raise ValueError(
+                "discretize: `k_boundary` applies at orders 3 and 4; at order 2 every particle "
+                "uses `k`. Drop `k_boundary` or pass order=3 or 4."
+            )
+        k_b = k_boundary
     clock = [time.perf_counter()]
 
     def lap():
         clock.append(time.perf_counter())
         return clock[-1] - clock[-2]
 
-    nbr, mask = neighbours(cloud.points, k, tie_rtol)
+    need = min_neighbours(dim, variant, order)
+    for name, value in (("k", k_in), ("k_boundary", k_b)):
+        if isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value < need:
+            raise ValueError(
+                f"discretize: `{name}` = {value} is below the {need} neighbours (self included) "
+                f"that the {dim}D order-{order} {variant} moment matrix needs; use "
+                f"{name} >= {need}."
+            )
+    boundary = np.any(np.asarray(cloud.tags) > 0, axis=1)
+    tree, st = stencil_table(cloud.points, boundary, k_in, k_b, tie_rtol, "discretize")
     timings = {"neighbours": lap()}
-    need = len(second_names(dim)) + len(first_names(dim)) + (variant == "mfpm")
-    if k < need:
-        raise ValueError(
-            f"discretize: `k` = {k} is below the {need} neighbours (self included) that the "
-            f"{dim}D {variant} moment matrix needs; use k >= {need}."
-        )
     volumes = None
     if weights == "voronoi":
         volumes = cloud.volumes
@@ -239,24 +297,55 @@ def discretize(
             volumes = voronoi_volumes(cloud.points, cloud.normals)
     timings["volumes"] = lap()
     plan = classify(cloud, problem.bcs)
-    pattern = build_pattern(nbr.astype(np.int64), mask, plan, dim)
-    timings["assemble"] = lap()
-    host = HostSolver(pattern, solver, dim, points=cloud.points)
-    structure = Structure(len(cloud.points), dim, int(k), weights, variant, nbr, mask,
-                          volumes, plan, pattern, host, cloud.boundary_tags)  # fmt: skip
     points = jnp.asarray(cloud.points, dtype=jnp.result_type(float))
+    structure = _structure(cloud, st, int(k_in), weights, variant, volumes, plan, order)
     d2, d1, pivot = jax.block_until_ready(_interior_and_traction_weights(structure, points))
+    rows = np.concatenate([plan.interior, plan.traction_particles])
+    if order > 2:
+        grown = _grow(tree, cloud.points, st, structure, rows, pivot, tie_rtol)
+        if grown is not st:
+            st = grown
+            structure = _structure(cloud, st, int(k_in), weights, variant, volumes, plan, order)
+            d2, d1, pivot = jax.block_until_ready(
+                _interior_and_traction_weights(structure, points))
     timings["operators"] = lap()
     if pivot is not None:
-        rows = np.concatenate([plan.interior, plan.traction_particles])
-        _check(cloud.points, nbr, mask, rows, np.asarray(pivot), variant)
+        _check(cloud.points, st.neighbours, st.mask, rows, np.asarray(pivot), variant, order)
+    pattern = build_pattern(st.neighbours.astype(np.int64), st.mask, plan, dim)
+    host = HostSolver(pattern, solver, dim, points=cloud.points)
+    structure = dataclasses.replace(structure, pattern=pattern, solver=host)
+    timings["assemble"] = lap()
     disc = Discretization(problem, structure, points, d2, d1, pivot)
     disc.timings = timings
     return disc
 
 
-def _check(points, nbr, mask, rows, pivot, variant):
+def _structure(cloud, st: Stencils, k, weights, variant, volumes, plan, order) -> Structure:
+    """A structure without pattern and solver yet (the stencils may still grow)."""
+    return Structure(len(cloud.points), cloud.dim, k, weights, variant, st.neighbours, st.mask,
+                     volumes, plan, None, None, cloud.boundary_tags, order, st.k_rows,
+                     st.grown)  # fmt: skip
+
+
+def _grow(tree, points, st: Stencils, structure: Structure, rows, pivot, tie_rtol) -> Stencils:
+    """Grow the ill-conditioned stencils: the rows with operators, screened by their pivot
+    (``cond > COND_MAX`` implies ``pivot < m / COND_MAX``, see ``build_weights``), and the
+    value-row particles, which have no operator rows but whose stresses use their stencils."""
+    m = len(unknowns(structure.dim, structure.variant, structure.order))
+    screened = rows[np.asarray(pivot) < m / COND_MAX] if pivot is not None else rows[:0]
+    others = np.setdiff1d(np.arange(structure.n), rows)
+    check = np.union1d(screened, others)
+    if not check.size:
+        return st
+    grown = grow(tree, points, st, check,
+                 lambda nbr, mask: _projection(structure.volumes, nbr, mask, structure.variant),
+                 variant=structure.variant, order=structure.order,
+                 kernel=structure.weights == "kernel", tie_rtol=tie_rtol, func="discretize")
+    return grown
+
+
+def _check(points, nbr, mask, rows, pivot, variant, order):
     """Host check of the pivots of the stencils that were built; names global indices."""
     full = np.ones(len(points))
     full[rows] = pivot
-    check_stencils(points, nbr, mask, full, variant)
+    check_stencils(points, nbr, mask, full, variant, order)

@@ -57,21 +57,20 @@ def knn(points, k: int) -> np.ndarray:
     return _self_first(idx).astype(np.int32)
 
 
-def _self_first(idx: np.ndarray) -> np.ndarray:
+def _self_first(idx: np.ndarray, own: np.ndarray | None = None) -> np.ndarray:
     # cKDTree returns self first except when an exact tie at distance 0 exists (excluded by
     # the duplicate check); enforce it anyway so that column 0 is always the particle.
-    n = idx.shape[0]
-    own = np.arange(n)
+    own = np.arange(idx.shape[0]) if own is None else own
     if np.array_equal(idx[:, 0], own):
         return idx
     pos = np.argmax(idx == own[:, None], axis=1)
     idx = idx.copy()
-    idx[own, pos] = idx[:, 0]
+    idx[np.arange(len(idx)), pos] = idx[:, 0]
     idx[:, 0] = own
     return idx
 
 
-def neighbours(points, k: int, tie_rtol: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+def neighbours(points, k, tie_rtol: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
     """Tie-complete neighbourhoods: the k nearest plus every point tied with the k-th.
 
     Particle i keeps every point j with ``|x_j - x_i| <= (1 + tie_rtol) * r_k(i)``, where
@@ -80,7 +79,8 @@ def neighbours(points, k: int, tie_rtol: float = 1e-6) -> tuple[np.ndarray, np.n
 
     Args:
         points: ``[N, dim]`` coordinates (host-only).
-        k: the minimum neighbour count, self included.
+        k: the minimum neighbour count, self included: an int, or an ``[N]`` int array of
+            per-particle counts (larger stencils near a boundary, say), all in one table.
         tie_rtol: relative distance tolerance that defines a tie.
 
     Returns:
@@ -89,27 +89,64 @@ def neighbours(points, k: int, tie_rtol: float = 1e-6) -> tuple[np.ndarray, np.n
     """
     p = check_points(points, "neighbours")
     n = len(p)
-    k = _check_k(k, n, "neighbours")
+    k_rows = _check_k_rows(k, n, "neighbours")
     if not (0.0 <= float(tie_rtol) < 0.5):
         raise ValueError(f"neighbours: `tie_rtol` = {tie_rtol}; use a value in [0, 0.5).")
     tree = cKDTree(p)
     check_no_duplicates(p, tree, "neighbours")
-    extra = max(4, k)  # room for a tied shell beyond the k-th; grown below if needed
+    return _tie_complete(tree, p, k_rows, tie_rtol)
+
+
+def _check_k_rows(k, n: int, func: str) -> np.ndarray:
+    if np.ndim(k) == 0:
+        return np.full(n, _check_k(k, n, func), dtype=np.int64)
+    ks = np.asarray(k)
+    if ks.shape != (n,) or not np.issubdtype(ks.dtype, np.integer):
+        raise ValueError(
+            f"{func}: `k` must be an int or an [N] = [{n}] int array, got shape {ks.shape} "
+            f"and dtype {ks.dtype}."
+        )
+    for value in (int(ks.min()), int(ks.max())):
+        _check_k(value, n, func)
+    return ks.astype(np.int64)
+
+
+def _tie_complete(tree, p, k_rows, tie_rtol, rows=None):
+    """Tie-complete neighbourhoods of ``p[rows]`` (all if None) with per-row counts."""
+    dist, idx = _query(tree, p if rows is None else p[rows], k_rows, tie_rtol)
+    return _cut(dist, idx, k_rows, tie_rtol, rows)
+
+
+def _query(tree, q, k_rows, tie_rtol):
+    """Sorted distances and indices, wide enough to hold every row's tied shell."""
+    n, m = tree.n, len(q)
+    k_max = int(np.max(k_rows))
+    extra = max(4, k_max)  # room for a tied shell beyond the k-th; grown below if needed
     while True:
-        kq = min(n, k + extra)
-        dist, idx = tree.query(p, k=kq)
-        dist = dist.reshape(n, kq)
-        idx = np.asarray(idx, dtype=np.int64).reshape(n, kq)
-        # The absolute floor keeps exact ties on a grid tied after round-off.
-        cut = dist[:, k - 1] * (1.0 + tie_rtol) + 1e-12 * dist[:, 1:2].ravel()
-        keep = dist <= cut[:, None]
-        counts = keep.sum(axis=1)
+        kq = min(n, k_max + extra)
+        dist, idx = tree.query(q, k=kq)
+        dist = dist.reshape(m, kq)
+        idx = np.asarray(idx, dtype=np.int64).reshape(m, kq)
+        counts = _keep(dist, k_rows, tie_rtol).sum(axis=1)
         if kq == n or counts.max() < kq:
-            break
+            return dist, idx
         extra *= 2
-    width = int(counts.max())
-    idx, keep = _self_first(idx[:, :width]), keep[:, :width]
-    idx = np.where(keep, idx, np.arange(n)[:, None])
+
+
+def _keep(dist, k_rows, tie_rtol):
+    # The absolute floor keeps exact ties on a grid tied after round-off.
+    r_k = dist[np.arange(len(dist)), np.asarray(k_rows) - 1]
+    cut = r_k * (1.0 + tie_rtol) + 1e-12 * dist[:, 1]
+    return dist <= cut[:, None]
+
+
+def _cut(dist, idx, k_rows, tie_rtol, rows=None):
+    """The padded, masked table of the first k_rows (tie-complete) of a sorted query."""
+    keep = _keep(dist, k_rows, tie_rtol)
+    width = int(keep.sum(axis=1).max())
+    own = np.arange(len(idx)) if rows is None else np.asarray(rows)
+    idx, keep = _self_first(idx[:, :width], own), keep[:, :width]
+    idx = np.where(keep, idx, own[:, None])
     return idx.astype(np.int32), keep
 
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from ._checks import check_points, head, host_array, is_traced
 
-__all__ = ["Operators", "operators", "derivative_names", "condition_numbers"]
+__all__ = ["Operators", "operators", "derivative_names", "condition_numbers", "min_neighbours"]
 
 # Multi-indices in the paper's order (eq. 5 and its 2D reduction k = 1, 2, 4, 5, 7).
 _ALPHAS = {
@@ -58,14 +58,49 @@ def derivative_names(dim: int, variant: str = "mfpm") -> tuple[str, ...]:
     return ("value",) + names if variant == "msph" else names
 
 
+ORDERS = (2, 3, 4)
+
+
 def _alpha(name: str, dim: int) -> tuple[int, ...]:
-    return (0,) * dim if name == "value" else _ALPHAS[dim][name]
+    if name == "value":
+        return (0,) * dim
+    if name in _ALPHAS[dim]:
+        return _ALPHAS[dim][name]
+    return tuple(name.count(c) for c in "xyz"[:dim])
+
+
+def _name(alpha) -> str:
+    return "".join(c * a for c, a in zip("xyz", alpha))
+
+
+@functools.cache
+def unknowns(dim: int, variant: str = "mfpm", order: int = 2) -> tuple[str, ...]:
+    """Every Taylor coefficient of the moment system at ``order``, in solve order.
+
+    The paper's first and second derivatives (:func:`derivative_names`) come first; orders 3
+    and 4 append every monomial of degree 3 (and 4), named by their letters (``"xxy"``). Only
+    the derivative names are ever returned as operators: the higher terms are unknowns that
+    absorb the Taylor remainder, which is what makes the first and second derivatives exact for
+    polynomials of degree ``order``.
+    """
+    names = list(derivative_names(dim, variant))
+    for degree in range(3, order + 1):
+        for a in sorted(_monomial_exponents(dim, degree), reverse=True):
+            names.append(_name(a))
+    return tuple(names)
+
+
+def _monomial_exponents(dim: int, degree: int):
+    if dim == 1:
+        return [(degree,)]
+    return [(a,) + rest for a in range(degree + 1)
+            for rest in _monomial_exponents(dim - 1, degree - a)]  # fmt: skip
 
 
 @functools.partial(
     jax.tree_util.register_dataclass,
     data_fields=["neighbours", "mask", "weights", "h", "pivot"],
-    meta_fields=["dim", "variant"],
+    meta_fields=["dim", "variant", "order"],
 )
 @dataclasses.dataclass(frozen=True)
 class Operators:
@@ -77,10 +112,12 @@ class Operators:
         weights: dict from derivative name (``"x"``, ``"xy"``, ...) to ``[N, K]`` weights, so
             that ``(D_r u)_i = sum_k weights[r][i, k] * u[neighbours[i, k]]``.
         h: ``[N]`` local lengths used to scale the moment matrices.
-        pivot: ``[N]`` smallest Cholesky pivot ratio of the scaled moment matrix, in (0, 1];
-            a lower bound of ``1 / cond``. Near 0 means a (nearly) singular stencil.
+        pivot: ``[N]`` an estimate of ``1 / cond`` of the scaled moment matrix, in (0, 1]
+            (order 2: the smallest Cholesky pivot ratio; orders 3, 4: ``1 / trace(S^-1)``,
+            see :func:`build_weights`). Near 0 means a (nearly) singular stencil.
         dim: spatial dimension.
         variant: ``"mfpm"`` or ``"msph"``.
+        order: degree of the Taylor fit (2, 3 or 4).
     """
 
     neighbours: jax.Array
@@ -90,6 +127,7 @@ class Operators:
     pivot: jax.Array
     dim: int
     variant: str
+    order: int = 2
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -134,6 +172,9 @@ def _monomials(d, alphas):
 # temporaries stay in cache (4096 rows at K = 12, 2048 at K = 30). Up to _DIRECT_ENTRIES
 # neighbour entries in all, one block without the loop is faster.
 _BLOCK_ENTRIES = 49152
+# Moment systems up to this size (2D order 4) are solved by the entry-unrolled Cholesky;
+# larger ones (3D orders 3 and 4) by batched LAPACK, whose program does not grow like m^3.
+_UNROLL_MAX = 14
 _DIRECT_ENTRIES = 1 << 18
 
 
@@ -141,8 +182,8 @@ def _block_rows(k: int) -> int:
     return 1 << max(8, round(math.log2(_BLOCK_ENTRIES / k)))
 
 
-@functools.partial(jax.jit, static_argnames=("names", "variant", "kernel"))
-def build_weights(centres, nbr_points, w, *, names, variant="mfpm", kernel=False):
+@functools.partial(jax.jit, static_argnames=("names", "variant", "kernel", "order"))
+def build_weights(centres, nbr_points, w, *, names, variant="mfpm", kernel=False, order=2):
     """Operator weights for a batch of particles (the jitted, differentiable kernel).
 
     Args:
@@ -155,10 +196,16 @@ def build_weights(centres, nbr_points, w, *, names, variant="mfpm", kernel=False
 
     Returns:
         ``(weights, h, pivot)``: dict name -> ``[R, K]``, ``[R]`` local lengths and ``[R]``
-        smallest pivot ratios.
+        pivots, estimates of ``1 / cond`` of the Jacobi-scaled moment matrix ``S`` (size m,
+        unit diagonal, so ``1 <= lambda_max <= m``): at order 2 the smallest Cholesky pivot
+        ratio (``>= lambda_min``), at orders 3 and 4 ``1 / trace(S^-1)``, which lies in
+        ``[lambda_min / m, lambda_min]``; so there ``cond(S) > c`` implies ``pivot < m / c``,
+        an exact screen for the stencil growth.
     """
     rows, k = centres.shape[0], nbr_points.shape[1]
-    block = functools.partial(_build_block, names=names, variant=variant, kernel=kernel)
+    dim = centres.shape[-1]
+    kern = _build_block if len(unknowns(dim, variant, order)) <= _UNROLL_MAX else _build_block_dense
+    block = functools.partial(kern, names=names, variant=variant, kernel=kernel, order=order)
     c = _block_rows(k)
     if rows <= c or rows * k <= _DIRECT_ENTRIES:
         return block(centres, nbr_points, w)
@@ -179,17 +226,8 @@ def build_weights(centres, nbr_points, w, *, names, variant="mfpm", kernel=False
     return jax.tree.unflatten(tree, out)
 
 
-def _build_block(centres, nbr_points, w, *, names, variant, kernel):
-    """:func:`build_weights` on one block of rows.
-
-    Written for XLA on CPU, which fuses cheap elementwise producers into every consumer (an
-    ``[R]`` value used by an ``[R, K]`` expression is recomputed K times) and duplicates them
-    across consumers: the divides below are deliberate, since a divide counts as expensive
-    and is computed once (replacing them by reciprocal multiplies measured slower).
-    """
-    dim = centres.shape[-1]
-    k = nbr_points.shape[1]
-    unknowns = derivative_names(dim, variant)
+def _scaled_offsets(centres, nbr_points, w, kernel):
+    """Offsets ``d = x_j - x_i``, local lengths ``h_i`` and normalised (kernel) weights."""
     d = nbr_points - centres[:, None, :]
     valid = w > 0
     r2 = jnp.sum(d * d, axis=-1)
@@ -200,11 +238,30 @@ def _build_block(centres, nbr_points, w, *, names, variant, kernel):
     w = w / jnp.max(w, axis=1, keepdims=True)
     if kernel:
         w = w * jnp.exp(-((r / h[:, None]) ** 2))
+    return h, w, d
+
+
+def _factorial(alpha) -> float:
+    return float(np.prod([math.factorial(a) for a in alpha]))
+
+
+def _build_block(centres, nbr_points, w, *, names, variant, kernel, order=2):
+    """:func:`build_weights` on one block of rows.
+
+    Written for XLA on CPU, which fuses cheap elementwise producers into every consumer (an
+    ``[R]`` value used by an ``[R, K]`` expression is recomputed K times) and duplicates them
+    across consumers: the divides below are deliberate, since a divide counts as expensive
+    and is computed once (replacing them by reciprocal multiplies measured slower).
+    """
+    dim = centres.shape[-1]
+    k = nbr_points.shape[1]
+    terms = unknowns(dim, variant, order)
+    h, w, d = _scaled_offsets(centres, nbr_points, w, kernel)
 
     # Unknowns that are not requested go first (their rows of M^{-1} are not needed).
-    order = [u for u in unknowns if u not in names] + [u for u in unknowns if u in names]
-    m = len(order)
-    W = _monomials(d / h[:, None, None], [_alpha(u, dim) for u in order])  # m x [R, K]
+    seq = [u for u in terms if u not in names] + [u for u in terms if u in names]
+    m = len(seq)
+    W = _monomials(d / h[:, None, None], [_alpha(u, dim) for u in seq])  # m x [R, K]
     B = [w * Wa for Wa in W]
     M = {(a, b): jnp.sum(B[a] * W[b], axis=1) for a in range(m) for b in range(a + 1)}
     S = [jnp.sum(Ba, axis=1) for Ba in B]  # row sums of B, for the row-sum correction
@@ -229,8 +286,8 @@ def _build_block(centres, nbr_points, w, *, names, variant, kernel):
     col0 = jnp.arange(k) == 0
     out = {}
     for i in range(m - len(names), m):
-        alpha = _alpha(order[i], dim)
-        fact = float(np.prod([math.factorial(a) for a in alpha])) if alpha else 1.0
+        alpha = _alpha(seq[i], dim)
+        fact = _factorial(alpha)
         minv = [sum(X[q, i] * X[q, b] for q in range(max(i, b), m)) for b in range(m)]
         hp = h ** sum(alpha) / fact  # weights scale back by fact / h^|alpha|
         g = sum((minv[b] / hp)[:, None] * B[b] for b in range(m))
@@ -239,9 +296,57 @@ def _build_block(centres, nbr_points, w, *, names, variant, kernel):
             # sum_b (M^{-1})_rb S_b is known per particle, so no reduction over g is needed.
             total = sum(minv[b] * S[b] for b in range(m)) / hp
             g = g - jnp.where(col0, total[:, None], 0.0)
-        out[order[i]] = g
-    pivot = functools.reduce(jnp.minimum, pivots)
-    return {u: out[u] for u in unknowns if u in names}, h, pivot
+        out[seq[i]] = g
+    if order == 2:
+        pivot = functools.reduce(jnp.minimum, pivots)
+    else:
+        # trace(S^-1) of the Jacobi-scaled S = D^-1/2 M D^-1/2 is sum_i M_ii (M^-1)_ii: a
+        # bound on the conditioning that the stencil growth can rely on (see `_pivot_doc`).
+        tr = sum(M[i, i] * sum(X[q, i] ** 2 for q in range(i, m)) for i in range(m))
+        pivot = 1.0 / tr
+    return {u: out[u] for u in terms if u in names}, h, pivot
+
+
+def _build_block_dense(centres, nbr_points, w, *, names, variant, kernel, order):
+    """:func:`_build_block` for the large moment systems of 3D orders 3 and 4 (19, 34 terms).
+
+    Unrolling the Cholesky factorisation entry by entry, as :func:`_build_block` does, grows
+    the program like m^3, and its compile time with it: past about 14 terms that costs more
+    than it saves. Here the ``[R, m, m]`` moment matrices are Jacobi-scaled,
+    ``S = D^-1/2 M D^-1/2``, and factorised by batched LAPACK calls. With ``X = L^-1``
+    (``S = L L^T``) the requested rows of ``M^-1`` are ``D^-1/2 (X^T X)_r D^-1/2``.
+    The pivot is ``1 / trace(S^-1) = 1 / |X|_F^2``, as in :func:`_build_block` at orders 3, 4.
+    """
+    dim = centres.shape[-1]
+    k = nbr_points.shape[1]
+    terms = unknowns(dim, variant, order)
+    alphas = [_alpha(u, dim) for u in terms]
+    m = len(terms)
+    h, w, d = _scaled_offsets(centres, nbr_points, w, kernel)
+    W = jnp.stack(_monomials(d / h[:, None, None], alphas), axis=-1)  # [R, K, m]
+    B = w[..., None] * W
+    M = jnp.einsum("rka,rkb->rab", B, W)
+    diag = jnp.diagonal(M, axis1=1, axis2=2)
+    dg = 1.0 / jnp.sqrt(jnp.where(diag > 0, diag, 1.0))  # [R, m]
+    S = M * dg[:, :, None] * dg[:, None, :]
+    # The floor keeps a singular stencil's factor finite; its pivot rejects it afterwards.
+    L = jnp.linalg.cholesky(S + 1e-14 * jnp.eye(m, dtype=S.dtype))
+    eye = jnp.broadcast_to(jnp.eye(m, dtype=S.dtype), S.shape)
+    X = jax.lax.linalg.triangular_solve(L, eye, left_side=True, lower=True)
+    sel = np.array([terms.index(u) for u in names])
+    # Rows of S^-1 for the requested terms, scaled back to M^-1: [R, n_req, m]
+    minv = jnp.einsum("rqa,rqb->rab", X[:, :, sel], X) * dg[:, sel, None] * dg[:, None, :]
+    scale = jnp.stack([h ** sum(alphas[i]) / _factorial(alphas[i]) for i in sel], axis=-1)
+    g = jnp.einsum("rab,rkb->rak", minv / scale[:, :, None], B)  # [R, n_req, K]
+    col0 = jnp.arange(k) == 0
+    out = {}
+    for j, u in enumerate(names):
+        gu = g[:, j]
+        if variant == "mfpm":
+            gu = gu - jnp.where(col0, jnp.sum(gu, axis=1)[:, None], 0.0)
+        out[u] = gu
+    pivot = 1.0 / jnp.sum(X * X, axis=(1, 2))
+    return out, h, pivot
 
 
 # -- public builder ------------------------------------------------------------------------------
@@ -257,6 +362,7 @@ def operators(
     variant: str = "mfpm",
     kernel: bool = False,
     check: bool = True,
+    order: int = 2,
 ) -> Operators:
     """Build MFPM derivative operators on a fixed neighbour table.
 
@@ -276,6 +382,11 @@ def operators(
             too, adding a ``"value"`` operator; matrices of size 3, 6 and 10).
         kernel: also weight by the smooth kernel ``exp(-(|d|/h_i)^2)``.
         check: on concrete inputs, raise ``ValueError`` for singular moment matrices.
+        order: degree of the Taylor fit, 2 (the paper), 3 or 4. Every order returns the same
+            first and second derivatives; at order p they are exact for polynomials of degree
+            p, so first derivatives converge like h^p and second like h^(p-1). The moment
+            system has every monomial of degree 1..p (2D: 5, 9, 14 terms; 3D: 9, 19, 34), so
+            the stencils need more neighbours (see :func:`min_neighbours`).
 
     Returns:
         :class:`Operators`.
@@ -287,6 +398,7 @@ def operators(
     """
     if variant not in ("mfpm", "msph"):
         raise ValueError(f"operators: `variant` = {variant!r}; use 'mfpm' or 'msph'.")
+    order = check_order(order, "operators")
     traced = is_traced(points)
     pts = points if traced else check_points(points, "operators")
     n, dim = pts.shape
@@ -312,14 +424,14 @@ def operators(
             f"operators: `derivatives` {unknown or names} not available in {dim}D; "
             f"choose from {all_names}."
         )
-    m = len(all_names)
+    m = len(unknowns(dim, variant, order))
     counts = mask.sum(axis=1) - (variant == "mfpm")
     few = np.flatnonzero(counts < m)
     if few.size:
         raise ValueError(
             f"operators: particle(s) {head(few)} have {int(counts.min())} neighbour(s) but the "
-            f"{dim}D {variant} moment matrix has {m} unknowns; increase k to at least "
-            f"{m + (variant == 'mfpm')}."
+            f"{dim}D order-{order} {variant} moment matrix has {m} unknowns; increase k to at "
+            f"least {min_neighbours(dim, variant, order)}."
         )
     dtype = jnp.result_type(float)
     x = jnp.asarray(pts, dtype=dtype)
@@ -338,15 +450,27 @@ def operators(
     if variant == "mfpm":
         w = w.at[:, 0].set(0.0)  # self adds nothing to the MFPM moments (d = 0)
     weights, h, pivot = build_weights(
-        x, x[nbr_j], w, names=names, variant=variant, kernel=bool(kernel)
+        x, x[nbr_j], w, names=names, variant=variant, kernel=bool(kernel), order=order
     )
-    ops = Operators(nbr_j, mask_j, weights, h, pivot, dim, variant)
+    ops = Operators(nbr_j, mask_j, weights, h, pivot, dim, variant, order)
     if check and not traced and not is_traced(volumes):
-        check_stencils(np.asarray(pts), nbr, mask, np.asarray(pivot), variant)
+        check_stencils(np.asarray(pts), nbr, mask, np.asarray(pivot), variant, order)
     return ops
 
 
-def check_stencils(points, nbr, mask, pivot, variant="mfpm") -> None:
+def check_order(order, func: str) -> int:
+    """Validate a Taylor order (2, 3 or 4)."""
+    if isinstance(order, bool) or order not in ORDERS:
+        raise ValueError(f"{func}: `order` = {order!r}; use 2 (the paper), 3 or 4.")
+    return int(order)
+
+
+def min_neighbours(dim: int, variant: str = "mfpm", order: int = 2) -> int:
+    """The fewest neighbours (self included) a stencil of this order can have."""
+    return len(unknowns(dim, variant, order)) + (variant == "mfpm")
+
+
+def check_stencils(points, nbr, mask, pivot, variant="mfpm", order=2) -> None:
     """Raise ``ValueError`` naming particles whose moment matrix is (nearly) singular."""
     bad = np.flatnonzero(~(pivot > SINGULAR_PIVOT))
     if not bad.size:
@@ -360,7 +484,8 @@ def check_stencils(points, nbr, mask, pivot, variant="mfpm") -> None:
         cause = {1: "all neighbours coincide", 2: "collinear neighbours",
                  3: "coplanar neighbours"}[dim]  # fmt: skip
     else:
-        cause = "neighbours too few or badly spread for a quadratic fit"
+        fit = {2: "quadratic", 3: "cubic", 4: "quartic"}[order]
+        cause = f"neighbours too few or badly spread for a {fit} fit"
     raise ValueError(
         f"operators: singular moment matrix at particle(s) {head(bad)} (pivot ratio "
         f"{float(np.nan_to_num(pivot[i])):.2e} at particle {i}); likely cause: {cause}. "
@@ -382,7 +507,7 @@ def condition_numbers(ops: Operators, points, volumes=None) -> np.ndarray:
     p = np.asarray(points, dtype=np.float64)
     nbr, mask = np.asarray(ops.neighbours), np.asarray(ops.mask)
     dim = p.shape[1]
-    alphas = [_alpha(u, dim) for u in derivative_names(dim, ops.variant)]
+    alphas = [_alpha(u, dim) for u in unknowns(dim, ops.variant, ops.order)]
     d = (p[nbr] - p[:, None, :]) / np.asarray(ops.h)[:, None, None]
     vol = np.ones(len(p)) if volumes is None else np.asarray(volumes, dtype=np.float64)
     w = np.where(mask, vol[nbr], 0.0)

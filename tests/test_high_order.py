@@ -1,0 +1,231 @@
+"""Taylor order 3 and 4 operators: exactness, convergence rates, stencils, Kirsch, gradients."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mfpm_jax as mf
+from mfpm_jax._operators import unknowns
+from mfpm_jax._stencils import COND_MAX, STENCIL_K
+
+AX = "xyz"
+NAMES = {1: ("x", "xx"), 2: ("x", "y", "xx", "yy", "xy"),
+         3: ("x", "y", "z", "xx", "yy", "zz", "xy", "yz", "xz")}  # fmt: skip
+
+
+def cloud(n, dim, jitter, seed=0):
+    """A grid on [0, 1]^dim with n points a side, interior points jittered by jitter * h."""
+    h = 1.0 / (n - 1)
+    g = np.stack(np.meshgrid(*[np.linspace(0, 1, n)] * dim, indexing="ij"), -1).reshape(-1, dim)
+    inner = np.all((g > h / 2) & (g < 1 - h / 2), axis=1)
+    rng = np.random.default_rng(seed)
+    g[inner] += jitter * h * rng.uniform(-1, 1, (inner.sum(), dim))
+    return g, h, ~inner
+
+
+def table(points, boundary, dim, order):
+    k, kb = STENCIL_K[dim, order]
+    k_rows = np.where(boundary, kb, k)
+    return mf.neighbours(points, k_rows)
+
+
+def derivatives(f, x):
+    """Exact first and second derivatives of a scalar field, by autodiff."""
+    x = jnp.asarray(x)
+    jac = jax.vmap(jax.grad(lambda p: f(p[None])[0]))(x)
+    hes = jax.vmap(jax.hessian(lambda p: f(p[None])[0]))(x)
+    out = {AX[a]: jac[:, a] for a in range(x.shape[1])}
+    for a, b in itertools.combinations_with_replacement(range(x.shape[1]), 2):
+        out["".join(sorted(AX[a] + AX[b]))] = hes[:, a, b]
+    return out
+
+
+def polynomial(dim, degree, seed=3):
+    """A random polynomial with every monomial of degree <= ``degree``."""
+    exps = [e for e in itertools.product(range(degree + 1), repeat=dim) if sum(e) <= degree]
+    c = np.random.default_rng(seed).normal(size=len(exps))
+
+    def f(x):
+        return sum(ci * jnp.prod(jnp.stack([x[:, a] ** e[a] for a in range(dim)]), axis=0)
+                   for ci, e in zip(c, exps))  # fmt: skip
+
+    return f
+
+
+def test_unknowns_count_every_monomial():
+    counts = {(d, p): len(unknowns(d, "mfpm", p)) for d in (1, 2, 3) for p in (2, 3, 4)}
+    assert counts == {(1, 2): 2, (1, 3): 3, (1, 4): 4, (2, 2): 5, (2, 3): 9, (2, 4): 14,
+                      (3, 2): 9, (3, 3): 19, (3, 4): 34}  # fmt: skip
+    assert unknowns(2, "mfpm", 4)[:5] == mf.derivative_names(2)
+
+
+@pytest.mark.parametrize(("dim", "order", "n"),
+                         [(1, 3, 25), (1, 4, 25), (2, 3, 11), (2, 4, 11), (3, 3, 7), (3, 4, 8)])
+def test_polynomial_exactness(dim, order, n):
+    """At order p every derivative is exact for polynomials of degree p, at every particle:
+    interior and one-sided boundary stencils, on a cloud jittered by 0.3 h."""
+    p, h, boundary = cloud(n, dim, 0.3)
+    nbr, mask = table(p, boundary, dim, order)
+    ops = mf.operators(p, nbr, mf.voronoi_volumes(p), mask, order=order)
+    assert ops.order == order and set(ops.weights) == set(NAMES[dim])
+    f = polynomial(dim, order)
+    got = ops.apply(f(jnp.asarray(p)))
+    want = derivatives(f, p)
+    for name in NAMES[dim]:
+        scale = float(jnp.max(jnp.abs(want[name])))
+        err = float(jnp.max(jnp.abs(got[name] - want[name]))) / scale
+        assert err < 1e-8, (name, err)
+    # One degree more is not reproduced: the test can tell the orders apart.
+    g = polynomial(dim, order + 1, seed=5)
+    miss = ops.apply(g(jnp.asarray(p)))["x"] - derivatives(g, p)["x"]
+    assert float(jnp.max(jnp.abs(miss))) > 1e-6
+
+
+def _rates(dim, order, sizes, jitter):
+    f = lambda x: jnp.sin(2 * x[:, 0] + 0.5) * jnp.cos(1.5 * x[:, -1] - 0.3) + x[:, 0] ** 2
+    hs, e1, e2 = [], [], []
+    for n in sizes:
+        p, h, boundary = cloud(n, dim, jitter)
+        nbr, mask = table(p, boundary, dim, order)
+        ops = mf.operators(p, nbr, None, mask, order=order, kernel=True)
+        got, want = ops.apply(f(jnp.asarray(p))), derivatives(f, p)
+        first = [r for r in NAMES[dim] if len(r) == 1]
+        second = [r for r in NAMES[dim] if len(r) == 2]
+        err = lambda names: max(float(jnp.max(jnp.abs(got[r] - want[r]))) for r in names)
+        hs.append(h), e1.append(err(first)), e2.append(err(second))
+    slope = lambda e: np.polyfit(np.log(hs), np.log(e), 1)[0]
+    return slope(e1), slope(e2)
+
+
+@pytest.mark.parametrize(("dim", "order", "sizes"),
+                         [(1, 3, (21, 41, 81, 161)), (1, 4, (21, 41, 81, 161)),
+                          (2, 3, (9, 17, 33)), (2, 4, (9, 17, 33))])
+@pytest.mark.parametrize("jitter", [0.0, 0.2])
+def test_convergence_rates(dim, order, sizes, jitter):
+    """Max-norm errors over every particle: first derivatives converge like h^p, second like
+    h^(p-1) (fitted slopes), structured and jittered by 0.2 h."""
+    s1, s2 = _rates(dim, order, sizes, jitter)
+    assert order - 0.15 <= s1 <= order + 1.5, s1
+    assert order - 1.15 <= s2 <= order + 1.5, s2
+
+
+def test_order_two_is_the_default_and_order_validated():
+    sc = mf.scenes.rod_1d(n=40)
+    a = mf.discretize(sc.problem)
+    b = mf.discretize(sc.problem, order=2)
+    assert a.order == b.order == 2
+    for r in a.d2:
+        np.testing.assert_array_equal(np.asarray(a.d2[r]), np.asarray(b.d2[r]))
+    with pytest.raises(ValueError, match="`order` = 5; use 2"):
+        mf.discretize(sc.problem, order=5)
+    with pytest.raises(ValueError, match="`order` = 3.0"):
+        mf.operators(np.linspace(0, 1, 10)[:, None], mf.knn(np.linspace(0, 1, 10)[:, None], 5),
+                     order=3.0)
+    with pytest.raises(ValueError, match="k_boundary` applies at orders 3 and 4"):
+        mf.discretize(sc.problem, k_boundary=9)
+    with pytest.raises(ValueError, match=r"`k` = 4 is below the 5 neighbours"):
+        mf.discretize(sc.problem, order=4, k=4)
+
+
+def test_stencils_larger_near_the_boundary_and_visible():
+    sc = mf.scenes.kirsch(n=600)
+    disc = mf.discretize(sc.problem, weights="kernel", order=3)
+    k, kb = STENCIL_K[2, 3]
+    boundary = np.any(np.asarray(disc.tags) > 0, axis=1)
+    assert np.all(disc.k_rows[boundary] >= kb)
+    inner = disc.plan.interior
+    # Interior particles whose k-stencil reaches no boundary particle keep k.
+    assert np.sum(disc.k_rows[inner] == k) > 0.5 * len(inner)
+    q = disc.stencil_quality()
+    assert q["order"] == 3 and q["k_min"] == k and q["k_max"] >= kb
+    assert sum(q["k_counts"].values()) == disc.n
+    # One table: padding last, and each row holds at least its own count.
+    assert np.all(disc.mask.sum(axis=1) >= disc.k_rows)
+    assert not np.any(np.diff(disc.mask.astype(int), axis=1) > 0)
+
+
+def test_ill_conditioned_stencils_grow_or_fail_clearly():
+    """A particle whose neighbours lie close to a line cannot carry a quartic fit: its stencil
+    grows until the condition number passes COND_MAX, and if the cloud offers nothing better,
+    discretize names the particle and the condition number."""
+    sc = mf.scenes.kirsch(n=600)
+    grown = mf.discretize(sc.problem, weights="kernel", order=4, k=30, k_boundary=30)
+    assert len(grown.structure.grown) > 0
+    g = grown.structure.grown
+    assert np.all(grown.k_rows[g] > 30)
+    from mfpm_jax._stencils import moment_conditions
+
+    s = grown.structure
+    cond = moment_conditions(np.asarray(grown.points), s.neighbours[g], s.mask[g],
+                             s.proj_weights[g], variant="mfpm", order=4, kernel=True)
+    assert np.all(cond <= COND_MAX)
+    # A thin strip two particles wide: no stencil in it can fit y^3 and y^4.
+    x = np.linspace(0, 1, 60)
+    pts = np.concatenate([np.stack([x, 0 * x], 1), np.stack([x + 0.004, 0.01 + 0 * x], 1)])
+    tags = np.zeros(len(pts), int)
+    tags[[0, 60]] = 1
+    normals = np.zeros((len(pts), 2))
+    normals[[0, 60], 0] = -1.0
+    cl = mf.Cloud(pts, tags=tags, normals=normals)
+    pr = mf.Problem(cl, mf.Material(E=1.0, nu=0.3), {1: mf.Displacement([0.0, 0.0])})
+    with pytest.raises(ValueError, match=r"stays ill-conditioned \(condition number"):
+        mf.discretize(pr, weights="unit", order=4)
+
+
+def kirsch_errors(disc, sol, scene):
+    x = np.asarray(disc.points)
+    u, s = np.asarray(sol.displacement), np.asarray(sol.stress)
+    ue = np.asarray(scene.exact_displacement(x))
+    hole = np.any(np.asarray(disc.tags) == 1, axis=1)
+    th = np.arctan2(x[hole, 1], x[hole, 0])
+    c, sn = np.cos(th), np.sin(th)
+    stt = s[hole, 0, 0] * sn**2 + s[hole, 1, 1] * c**2 - 2 * s[hole, 0, 1] * sn * c
+    exact = np.asarray(scene.exact_stress(x[hole]))
+    ett = exact[:, 0, 0] * sn**2 + exact[:, 1, 1] * c**2 - 2 * exact[:, 0, 1] * sn * c
+    return np.linalg.norm(u - ue) / np.linalg.norm(ue), np.max(np.abs(stt - ett)) / 100.0
+
+
+def test_kirsch_order_four_converges_fast():
+    """Order 4 on the default layout: hole-edge stress error below 1e-3 with fewer than 1e4
+    unknowns, and third order or better in it and in the displacement (4 resolutions)."""
+    hs, eu, es = [], [], []
+    for n in (500, 1000, 2000, 4000):
+        sc = mf.scenes.kirsch(n=n)
+        disc = mf.discretize(sc.problem, weights="kernel", order=4)
+        e_u, e_s = kirsch_errors(disc, mf.solve_static(disc), sc)
+        hs.append(len(disc.points) ** -0.5), eu.append(e_u), es.append(e_s)
+    slope = lambda e: np.polyfit(np.log(hs), np.log(e), 1)[0]
+    assert 2 * len(disc.points) <= 1e4 and es[-1] <= 1e-3, es
+    assert 3.0 <= slope(eu) <= 6.0, (eu, slope(eu))
+    assert 3.0 <= slope(es) <= 6.0, (es, slope(es))
+
+
+def test_kirsch_order_four_jittered_still_converges():
+    eu = []
+    for n in (1000, 4000):
+        sc = mf.scenes.kirsch(n=n, jitter=0.2, seed=1)
+        disc = mf.discretize(sc.problem, weights="kernel", order=4)
+        eu.append(kirsch_errors(disc, mf.solve_static(disc), sc)[0])
+    # 4x the particles, h halved: at least second order on the jittered cloud.
+    assert eu[1] < eu[0] / 4, eu
+
+
+def test_position_gradients_at_order_four():
+    """jax.grad through with_points at order 4 matches central differences of with_points."""
+    sc = mf.scenes.kirsch(n=300)
+    disc = mf.discretize(sc.problem, weights="kernel", order=4)
+    x0 = jnp.asarray(disc.points)
+    i = int(disc.plan.interior[len(disc.plan.interior) // 2])
+    direction = jnp.zeros_like(x0).at[i].set(jnp.array([0.6, -0.8]))
+
+    def loss(t):
+        sol = mf.solve_static(disc.with_points(x0 + t * direction))
+        return jnp.sum(sol.displacement[:, 0] ** 2)
+
+    g = jax.grad(loss)(0.0)
+    eps = 1e-6
+    fd = (loss(eps) - loss(-eps)) / (2 * eps)
+    assert abs(float(g) - float(fd)) <= 1e-5 * abs(float(fd)), (g, fd)
