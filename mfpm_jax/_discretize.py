@@ -15,7 +15,7 @@ from ._checks import eager, is_traced
 from ._linsolve import HostSolver
 from ._operators import (
     Operators,
-    build_weights,
+    build_weights_on_table,
     check_order,
     check_stencils,
     min_neighbours,
@@ -189,8 +189,9 @@ def _weights(structure: Structure, points, rows, names):
     width = max(int(structure.mask[rows].sum(axis=1).max()), 2) if len(rows) else K
     nbr = structure.neighbours[rows, :width]
     w = jnp.asarray(structure.proj_weights[rows, :width], x.dtype)
-    out, h, pivot = build_weights(x[rows], x[nbr], w, names=names, variant=structure.variant,
-                                  kernel=structure.weights == "kernel", order=structure.order)
+    out, h, pivot = build_weights_on_table(
+        x, nbr, w, names=names, variant=structure.variant,
+        kernel=structure.weights == "kernel", order=structure.order)  # fmt: skip
     if width < K:
         out = {r: jnp.pad(v, ((0, 0), (0, K - width))) for r, v in out.items()}
     return out, h, pivot

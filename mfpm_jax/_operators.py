@@ -202,24 +202,48 @@ def build_weights(centres, nbr_points, w, *, names, variant="mfpm", kernel=False
         ``[lambda_min / m, lambda_min]``; so there ``cond(S) > c`` implies ``pivot < m / c``,
         an exact screen for the stencil growth.
     """
-    rows, k = centres.shape[0], nbr_points.shape[1]
-    dim = centres.shape[-1]
-    kern = _build_block if len(unknowns(dim, variant, order)) <= _UNROLL_MAX else _build_block_dense
+    fetch = lambda cut: (cut(centres), cut(nbr_points), cut(w))
+    return _blocked(fetch, centres.shape[0], nbr_points.shape[1], centres.shape[-1],
+                    names=names, variant=variant, kernel=kernel, order=order)  # fmt: skip
+
+
+@functools.partial(jax.jit, static_argnames=("names", "variant", "kernel", "order"))
+def build_weights_on_table(x, nbr, w, *, names, variant="mfpm", kernel=False, order=2):
+    """:func:`build_weights` for the rows of a neighbour table, gathering inside the kernel.
+
+    Each row block gathers its own positions, so the ``[R, K, dim]`` neighbour coordinates are
+    never written to memory as a whole.
+
+    Args:
+        x: ``[N, dim]`` all positions.
+        nbr: ``[R, K]`` int32 neighbour indices of the rows, self in column 0.
+        w: ``[R, K]`` projection weights, 0 on padding (and, for MFPM, on self).
+        names, variant, kernel, order: as :func:`build_weights`.
+    """
+    fetch = lambda cut: (x[cut(nbr)[:, 0]], x[cut(nbr)], cut(w))
+    return _blocked(fetch, nbr.shape[0], nbr.shape[1], x.shape[-1], names=names,
+                    variant=variant, kernel=kernel, order=order)  # fmt: skip
+
+
+def _blocked(fetch, rows, k, dim, *, names, variant, kernel, order):
+    """Run the row kernel on ``fetch(cut)`` (the inputs of a row slice ``cut``) by blocks."""
+    small = len(unknowns(dim, variant, order)) <= _UNROLL_MAX
+    kern = _build_block if small else _build_block_dense
     block = functools.partial(kern, names=names, variant=variant, kernel=kernel, order=order)
     c = _block_rows(k)
     if rows <= c or rows * k <= _DIRECT_ENTRIES:
-        return block(centres, nbr_points, w)
+        return block(*fetch(lambda a: a))
     # Row blocks in a loop, written in place into the outputs: every temporary is [c, K]
     # and stays in cache, and only the outputs are touched in main memory. The last block
     # is aligned to the end (rows it shares with the one before are recomputed, identically).
-    leaves, tree = jax.tree.flatten(jax.eval_shape(block, centres[:c], nbr_points[:c], w[:c]))
+    first = fetch(lambda a: a[:c])
+    leaves, tree = jax.tree.flatten(jax.eval_shape(block, *first))
     # Distinct fill values: XLA would merge equal ones into one buffer plus copies.
     init = [jnp.full((rows,) + x.shape[1:], float(i), x.dtype) for i, x in enumerate(leaves)]
 
     def body(b, acc):
         s = jnp.minimum(b * c, rows - c)
-        cut = lambda a: jax.lax.dynamic_slice_in_dim(a, s, c)
-        res = jax.tree.leaves(block(cut(centres), cut(nbr_points), cut(w)))
+        res = jax.tree.leaves(block(*fetch(lambda a: jax.lax.dynamic_slice_in_dim(a, s, c))))
         return [jax.lax.dynamic_update_slice_in_dim(a, r, s, 0) for a, r in zip(acc, res)]
 
     out = jax.lax.fori_loop(0, -(-rows // c), body, init)
@@ -402,11 +426,15 @@ def operators(
     traced = is_traced(points)
     pts = points if traced else check_points(points, "operators")
     n, dim = pts.shape
-    nbr = np.asarray(host_array(neighbours, "neighbours", "operators"), dtype=np.int64)
+    if is_traced(neighbours):
+        host_array(neighbours, "neighbours", "operators")  # raises: tables are host-side
+    nbr = np.asarray(neighbours)
     if nbr.ndim != 2 or nbr.shape[0] != n:
         raise ValueError(
             f"operators: `neighbours` has shape {nbr.shape}; expected [N, K] with N = {n}."
         )
+    if not np.issubdtype(nbr.dtype, np.integer):
+        raise ValueError(f"operators: `neighbours` has dtype {nbr.dtype}; expected integers.")
     if nbr.min() < 0 or nbr.max() >= n:
         raise ValueError("operators: `neighbours` holds indices outside [0, N).")
     if not np.array_equal(nbr[:, 0], np.arange(n)):
@@ -446,16 +474,21 @@ def operators(
             raise ValueError(f"operators: `volumes` must be finite and > 0; see {head(bad)}.")
         vol = jnp.asarray(vol, dtype)
     nbr_j, mask_j = jnp.asarray(nbr, jnp.int32), jnp.asarray(mask)
-    w = jnp.where(mask_j, vol[nbr_j], 0.0)
-    if variant == "mfpm":
-        w = w.at[:, 0].set(0.0)  # self adds nothing to the MFPM moments (d = 0)
-    weights, h, pivot = build_weights(
-        x, x[nbr_j], w, names=names, variant=variant, kernel=bool(kernel), order=order
-    )
+    weights, h, pivot = _table_weights(x, nbr_j, mask_j, vol, names=names, variant=variant,
+                                       kernel=bool(kernel), order=order)  # fmt: skip
     ops = Operators(nbr_j, mask_j, weights, h, pivot, dim, variant, order)
     if check and not traced and not is_traced(volumes):
         check_stencils(np.asarray(pts), nbr, mask, np.asarray(pivot), variant, order)
     return ops
+
+
+@functools.partial(jax.jit, static_argnames=("names", "variant", "kernel", "order"))
+def _table_weights(x, nbr, mask, vol, *, names, variant, kernel, order):
+    w = jnp.where(mask, vol[nbr], 0.0)
+    if variant == "mfpm":
+        w = w.at[:, 0].set(0.0)  # self adds nothing to the MFPM moments (d = 0)
+    return build_weights_on_table(x, nbr, w, names=names, variant=variant, kernel=kernel,
+                                  order=order)  # fmt: skip
 
 
 def check_order(order, func: str) -> int:
