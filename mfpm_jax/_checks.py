@@ -86,3 +86,33 @@ def eager():
     if isinstance(jnp.zeros(()) + 0, jax.core.Tracer):
         return jax.ensure_compile_time_eval()
     return contextlib.nullcontext()
+
+
+# Peak resident bytes per entry of the block pattern (N k dim^2 entries), and a fixed part for
+# the JAX runtime and compiled kernels: fitted so that the estimate bounds the peak resident
+# sets of the Kirsch (2D, k = 21, direct) and Lame (3D, k = 60) runs from above
+# (benchmarks/README.md, "CLI memory estimate").
+BYTES_PER_ENTRY = 800
+BASE_BYTES = 6e8
+
+
+def memory_estimate(n: int, k: int, dim: int) -> float:
+    """Upper estimate in bytes of a scene run's peak memory from N, k and the dimension."""
+    return BASE_BYTES + BYTES_PER_ENTRY * float(n) * float(k) * dim * dim
+
+
+def available_memory() -> float | None:
+    """Bytes of memory available to a new allocation (``MemAvailable``), or None if unknown."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024.0
+    except OSError:
+        pass
+    try:
+        import os
+
+        return float(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None

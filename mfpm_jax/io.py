@@ -1,14 +1,66 @@
-"""VTK output through meshio (optional ``io`` extra)."""
+"""Output files: VTK through meshio (optional ``io`` extra), JSON, and atomic replacement.
+
+Every writer here goes through :func:`atomic_write`: the data goes to a temporary file in the
+target's directory, which is renamed over the target only once it is complete. An error or
+Ctrl-C part-way leaves the earlier file as it was, never a truncated one.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import json
+import os
+import tempfile
+
 import numpy as np
 
-__all__ = ["write_vtu"]
+__all__ = ["write_vtu", "write_json", "atomic_write"]
+
+
+@contextlib.contextmanager
+def atomic_write(path):
+    """Yield a temporary path in ``path``'s directory that replaces ``path`` on success.
+
+    Write the whole output to the yielded name; when the block ends without an exception the
+    file is synced and renamed over ``path``. The temporary file sits in the same directory
+    (a rename across file systems is not atomic) and keeps ``path``'s suffix, so writers that
+    pick a format from the name still see it. On any exception, ``KeyboardInterrupt``
+    included, it is removed and ``path`` is left as it was.
+
+    Args:
+        path: the target file.
+    """
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    stem, suffix = os.path.splitext(os.path.basename(path))
+    fd, tmp = tempfile.mkstemp(prefix=f".{stem}.", suffix=f".part{suffix}", dir=folder)
+    os.close(fd)
+    try:
+        yield tmp
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        # mkstemp creates the file 0600; give it the permissions a plain open() would
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path, obj, **dump_kw) -> None:
+    """Write ``obj`` as JSON to ``path`` atomically (see :func:`atomic_write`)."""
+    with atomic_write(path) as tmp, open(tmp, "w") as fh:
+        json.dump(obj, fh, **dump_kw)
+        fh.write("\n")
 
 
 def write_vtu(path, cloud_or_points, fields: dict) -> None:
     """Write particles and point data to a ``.vtu`` file that ParaView opens.
+
+    The file is written to a temporary name and renamed (:func:`atomic_write`).
 
     Args:
         path: output file name.
@@ -39,4 +91,6 @@ def write_vtu(path, cloud_or_points, fields: dict) -> None:
             v = w.reshape(n, 9)
         data[name] = v
     cells = [("vertex", np.arange(n).reshape(-1, 1))]
-    meshio.Mesh(pts3, cells, point_data=data).write(path)
+    mesh = meshio.Mesh(pts3, cells, point_data=data)
+    with atomic_write(path) as tmp:
+        mesh.write(tmp, file_format="vtu")

@@ -22,6 +22,15 @@ def _figure(ncols=1, figsize=(6, 4.5)):
     return fig, fig.subplots(1, ncols)
 
 
+def _save(fig, path) -> None:
+    """Write the figure to a temporary file beside ``path`` and rename it (atomic)."""
+    from .io import atomic_write
+
+    fig.tight_layout()
+    with atomic_write(path) as tmp:
+        fig.savefig(tmp, dpi=120)
+
+
 def scatter(ax, points, values, *, s=4, cmap="viridis", label=None):
     """Particles coloured by a field (2D, or the first two coordinates)."""
     p = np.asarray(points)
@@ -92,8 +101,7 @@ def plot_scene(scene, disc, sol, path) -> None:
         fig, a0 = _figure(1, (6, 5))
         scatter(a0, x, sxx, label="sigma_xx")
         a0.set_title(f"{scene.name}: sigma_xx, N = {len(x)}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _save(fig, path)
 
 
 def plot_dynamic(scene, series: dict, path) -> None:
@@ -121,5 +129,4 @@ def plot_dynamic(scene, series: dict, path) -> None:
         a0.set_xlabel("t")
         a0.set_ylabel("||u - u_exact|| / max_t ||u_exact||")
         a0.set_title(f"{scene.name}: displacement error")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _save(fig, path)

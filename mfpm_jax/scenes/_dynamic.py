@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import jax
@@ -15,12 +16,28 @@ from .._operators import build_weights
 from .._problem import Displacement, Material, Problem, Symmetry, Traction
 from .._stabilize import DEFAULT_STABILIZATION
 from . import _exact, _layouts
-from ._scene import Scene, _cloud
+from ._scene import Scene, _cloud, discretize_kwargs
 
 __all__ = ["impulse_bar", "impulse_bar_3d", "annulus", "rod_frequencies"]
 
 BAR = {"E": 100.0, "rho": 100.0, "nu": 0.0, "sigma0": -100.0, "b": 100.0, "t0": 0.3,
        "L": 1.0, "H": 0.2}  # fmt: skip
+
+
+# Defaults by measurement (benchmarks/README.md, "Stability"), with the default Caughey
+# damping: 2D grid k = 9 (the complete 8-neighbour shell; k = 13 is 2x less accurate on the
+# bar's sharp pulse), k = 13 once jittered (k = 9 then has growth 3-15 per unit time that no
+# damping of alpha <= 1 removes, or positive real eigenvalues with voronoi weights); 3D
+# k = 27 (k = 19 voronoi: positive real eigenvalues when jittered). Kernel weights
+# throughout: they cut the undamped growth 2-5x.
+BAR_K = {2: 9, 3: 27}
+BAR_K_JITTERED = {2: 13, 3: 27}
+BAR_DEFAULTS = {"weights": "kernel", "order": None, "t_end": 3.0, "dt": None,
+                "save_every": None, "stabilization": DEFAULT_STABILIZATION}  # fmt: skip
+# k = 13 with kernel weights and the default Caughey damping: second order at fixed CFL, and
+# better than k = 9 / voronoi (benchmarks/README.md, Stability).
+ANNULUS_DEFAULTS = {"k": 13, "weights": "kernel", "order": None, "t_end": 1.0, "dt": None,
+                    "save_every": None, "stabilization": DEFAULT_STABILIZATION}  # fmt: skip
 
 
 def _bar_scene(name, n, layout, jitter, seed, dim):
@@ -49,16 +66,8 @@ def _bar_scene(name, n, layout, jitter, seed, dim):
                                    n_terms=8)  # fmt: skip
         return jnp.zeros((len(x), dim, dim), x.dtype).at[:, 0, 0].set(sxx)
 
-    # Defaults by measurement (benchmarks/README.md, "Stability"), with the default Caughey
-    # damping: 2D grid k = 9 (the complete 8-neighbour shell; k = 13 is 2x less accurate on the
-    # bar's sharp pulse), k = 13 once jittered (k = 9 then has growth 3-15 per unit time that no
-    # damping of alpha <= 1 removes, or positive real eigenvalues with voronoi weights); 3D
-    # k = 27 (k = 19 voronoi: positive real eigenvalues when jittered). Kernel weights
-    # throughout: they cut the undamped growth 2-5x.
-    k = (9 if jitter == 0 else 13) if dim == 2 else 27
-    return Scene(name, problem, exact_u, exact_s,
-                 {"k": k, "weights": "kernel", "t_end": 3.0, "dt": None, "save_every": None,
-                  "stabilization": DEFAULT_STABILIZATION},
+    k = (BAR_K_JITTERED if jitter else BAR_K)[dim]
+    return Scene(name, problem, exact_u, exact_s, {"k": k, **BAR_DEFAULTS},
                  _bar_report, dynamic=True)  # fmt: skip
 
 
@@ -106,14 +115,21 @@ def _sigma_xx_observer(disc, material, rows):
 def _bar_report(scene, disc, opts):
     rows = _axis(disc)
     mat = scene.problem.material
+    observe = _sigma_xx_observer(disc, mat, rows)
+    if opts.get("keep_frames"):  # the frames too, for a field output of the last one
+        sigma = observe
+        observe = lambda t, u: (sigma(t, u), u)
     traj = simulate(disc, opts["t_end"], dt=opts.get("dt"), save_every=opts.get("save_every") or 1,
-                    observe=_sigma_xx_observer(disc, mat, rows), throw=False,
+                    observe=observe, throw=False,
                     progress=opts.get("progress", False),
                     stabilization=opts.get("stabilization"))  # fmt: skip
     x = np.asarray(disc.points)[rows, 0]
     t = np.asarray(traj.times)
     ex = np.asarray(_exact.bar_stress_xx(x[None, :], t[:, None], BAR["L"], 1.0, BAR["sigma0"],
                                          BAR["b"], BAR["t0"], n_terms=8))  # fmt: skip
+    if opts.get("keep_frames"):
+        sigma_rows, frames = traj.observed
+        traj = dataclasses.replace(traj, displacement=frames, observed=sigma_rows)
     num = np.asarray(traj.observed)
     s0 = abs(BAR["sigma0"])
     errors = {"stress_l2": float(np.sqrt(np.mean((num - ex) ** 2)) / s0),
@@ -143,12 +159,7 @@ def annulus(n=4000, layout=None, jitter=0.0, seed=0) -> Scene:
         "annulus", problem,
         lambda x, t=0.0: _exact.annulus_displacement(jnp.asarray(x), t),
         lambda x, t=0.0: _exact.annulus_stress(jnp.asarray(x), t, E, nu, "strain"),
-        # k = 13 with kernel weights and the default Caughey damping: displacement_l2 order 2.18
-        # at fixed CFL 0.9 (2.5e-2, 1.2e-2, 5.6e-3, 2.9e-3 at 270-1943 particles); undamped
-        # 2.17 (6.4e-2 ... 7.6e-3, larger because its step is 1.5x longer) with growth ~0.45 per
-        # unit time; k = 9 / voronoi 1.74 (benchmarks/README.md, Stability).
-        {"k": 13, "weights": "kernel", "t_end": 1.0, "dt": None, "save_every": None,
-         "stabilization": DEFAULT_STABILIZATION},
+        dict(ANNULUS_DEFAULTS),
         _annulus_report, dynamic=True,
     )  # fmt: skip
 
@@ -166,8 +177,9 @@ def _annulus_report(scene, disc, opts):
     ex = [np.asarray(scene.exact_displacement(x, t[i])) for i in range(len(t))]
     ref = max(np.linalg.norm(e) for e in ex)
     errs = [float(np.linalg.norm(u[i] - ex[i]) / ref) for i in range(1, len(t))]
-    return traj, {"displacement_l2": errs[-1], "displacement_l2_max": max(errs)}, {
-        "critical_dt": critical_dt(disc, stabilization=opts.get("stabilization"))}, {"t": t[1:], "err": np.array(errs)}
+    errors = {"displacement_l2": errs[-1], "displacement_l2_max": max(errs)}
+    quantities = {"critical_dt": critical_dt(disc, stabilization=opts.get("stabilization"))}
+    return traj, errors, quantities, {"t": t[1:], "err": np.array(errs)}
 
 
 def rod_frequencies(n=200, layout=None, jitter=0.0, seed=0, k=None, n_modes=5):
@@ -192,8 +204,7 @@ def rod_frequencies(n=200, layout=None, jitter=0.0, seed=0, k=None, n_modes=5):
 
 def run_dynamic_scene(scene: Scene, opts: dict) -> dict:
     t0 = time.perf_counter()
-    disc = discretize(scene.problem, k=opts.get("k"), weights=opts.get("weights", "kernel"),
-                      variant=opts.get("variant", "mfpm"))  # fmt: skip
+    disc = discretize(scene.problem, **discretize_kwargs(opts))
     t1 = time.perf_counter()
     traj, errors, quantities, series = scene.report(scene, disc, opts)
     jax.block_until_ready(traj.result)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import time
 from collections.abc import Callable
 
@@ -45,9 +46,25 @@ class Scene:
     report: Callable  # (scene, disc, result, options) -> (errors, quantities)
     dynamic: bool = False
 
+    def options(self, **overrides) -> dict:
+        """The scene's defaults with ``overrides`` applied (None values keep the default)."""
+        return {**self.defaults, **{k: v for k, v in overrides.items() if v is not None}}
+
+    def discretize(self, **overrides):
+        """The Discretization that :meth:`run` uses with the same options (k, weights, order...)."""
+        return discretize(self.problem, **discretize_kwargs(self.options(**overrides)))
+
     def run(self, **options) -> dict:
-        """Solve (or simulate) with the scene's defaults and return the report dict (API.md)."""
-        opts = {**self.defaults, **{k: v for k, v in options.items() if v is not None}}
+        """Solve (or simulate) with the scene's defaults and return the report dict (API.md).
+
+        Options: ``k``, ``weights``, ``variant``, ``solver`` and ``order`` (passed to
+        ``discretize``, ``order`` only when given); ``timing=False`` skips the second, warm
+        solve of a static scene (``timings["solve"]`` is then the first solve, compile
+        included, and ``timings["compile"]`` is None); dynamic scenes also take ``t_end``,
+        ``dt``, ``save_every``, ``stabilization``, ``progress`` and ``keep_frames`` (store
+        every frame's displacement, so that the last frame can be written out).
+        """
+        opts = self.options(**options)
 
         if self.dynamic:
             from ._dynamic import run_dynamic_scene
@@ -56,24 +73,39 @@ class Scene:
         return run_static_scene(self, opts)
 
 
+def discretize_kwargs(opts: dict) -> dict:
+    """``discretize`` arguments from a scene's options; ``order`` only when it is given."""
+    kw = {"k": opts.get("k"), "weights": opts.get("weights", "voronoi"),
+          "variant": opts.get("variant", "mfpm"), "solver": opts.get("solver", "auto")}  # fmt: skip
+    if opts.get("order") is not None:
+        if "order" not in inspect.signature(discretize).parameters:
+            raise ValueError(
+                f"`order` = {opts['order']!r}: this version of mf.discretize has no `order` "
+                f"argument (the Taylor fit is second order); leave order unset."
+            )
+        kw["order"] = opts["order"]
+    return kw
+
+
 def run_static_scene(scene: Scene, opts: dict) -> dict:
     t0 = time.perf_counter()
-    disc = discretize(scene.problem, k=opts.get("k"), weights=opts.get("weights", "voronoi"),
-                      variant=opts.get("variant", "mfpm"), solver=opts.get("solver", "auto"))  # fmt: skip
+    disc = discretize(scene.problem, **discretize_kwargs(opts))
     t1 = time.perf_counter()
     sol = solve_static(disc)
     jax.block_until_ready(sol.displacement)
     t2 = time.perf_counter()
-    # A second solve with fresh values times the warm path (no compile, no cached LU).
-    warm = solve_static(disc, material=dataclasses.replace(
-        scene.problem.material, E=scene.problem.material.E * (1 + 1e-12)))  # fmt: skip
-    jax.block_until_ready(warm.displacement)
-    t3 = time.perf_counter()
-    errors, quantities = scene.report(scene, disc, sol, opts)
     tim = dict(disc.timings)
-    solve_t = t3 - t2
-    tim.update({"solve": solve_t, "compile": max(t2 - t1 - solve_t, 0.0),
-                "total": (t1 - t0) + (t2 - t1)})  # fmt: skip
+    if opts.get("timing", True):
+        # A second solve with fresh values times the warm path (no compile, no cached LU).
+        warm = solve_static(disc, material=dataclasses.replace(
+            scene.problem.material, E=scene.problem.material.E * (1 + 1e-12)))  # fmt: skip
+        jax.block_until_ready(warm.displacement)
+        solve_t = time.perf_counter() - t2
+        tim.update({"solve": solve_t, "compile": max(t2 - t1 - solve_t, 0.0)})
+    else:
+        tim.update({"solve": t2 - t1, "compile": None})
+    tim["total"] = t2 - t0
+    errors, quantities = scene.report(scene, disc, sol, opts)
     return {
         "scene": scene.name, "dim": disc.dim, "n_particles": disc.n, "k": disc.k,
         "weights": opts["weights"], "errors": errors, "quantities": quantities,
@@ -90,6 +122,10 @@ def _cloud(points, tags, normals):
 # -- kirsch --------------------------------------------------------------------------------------
 
 KIRSCH = {"E": 1e5, "nu": 0.33, "sigma0": 100.0, "a": 0.2}
+# Defaults by measurement (issue 3 note): k = 21 with kernel weights on the radially refined
+# O-grid beat k = 13 / voronoi by 2.5-9x in SIF and 5-6x in displacement. order None is the
+# library's default.
+KIRSCH_DEFAULTS = {"k": 21, "weights": "kernel", "order": None}
 
 
 def kirsch(n=4000, layout=None, jitter=0.0, seed=0, *, plane="stress", grading=1.0) -> Scene:
@@ -104,13 +140,11 @@ def kirsch(n=4000, layout=None, jitter=0.0, seed=0, *, plane="stress", grading=1
     bcs = {1: Traction(0.0), 2: Symmetry(), 3: Symmetry(),
            4: Traction(face([1.0, 0.0])), 5: Traction(face([0.0, 1.0]))}  # fmt: skip
     problem = Problem(_cloud(p, tags, nrm), Material(E=E, nu=nu, rho=1.0, plane=plane), bcs)
-    # Defaults by measurement (issue 3 note): k = 21 with kernel weights on the radially
-    # refined O-grid beat k = 13 / voronoi by 2.5-9x in SIF and 5-6x in displacement.
     return Scene(
         "kirsch", problem,
         lambda x, t=0.0: _exact.kirsch_displacement(jnp.asarray(x), E, nu, s0, a, plane),
         lambda x, t=0.0: _exact.kirsch_stress(jnp.asarray(x), s0, a),
-        {"k": 21, "weights": "kernel"}, _kirsch_report,
+        dict(KIRSCH_DEFAULTS), _kirsch_report,
     )  # fmt: skip
 
 
@@ -127,6 +161,8 @@ def _kirsch_report(scene, disc, sol, opts):
 
 
 # -- lame_sphere ---------------------------------------------------------------------------------
+
+LAME_DEFAULTS = {"k": 60, "weights": "kernel", "order": None}  # see lame_sphere's docstring
 
 
 def lame_sphere(n=4000, layout=None, jitter=0.0, seed=0, *, radial_refinement=1.0) -> Scene:
@@ -165,7 +201,7 @@ def lame_sphere(n=4000, layout=None, jitter=0.0, seed=0, *, radial_refinement=1.
         "lame_sphere", problem,
         lambda x, t=0.0: _exact.lame_displacement(jnp.asarray(x), E, nu, pr),
         lambda x, t=0.0: _exact.lame_stress(jnp.asarray(x), pr),
-        {"k": 60, "weights": "kernel"}, _l2_report,
+        dict(LAME_DEFAULTS), _l2_report,
     )  # fmt: skip
 
 
@@ -178,6 +214,8 @@ def _l2_report(scene, disc, sol, opts):
 
 
 # -- rod_1d --------------------------------------------------------------------------------------
+
+ROD_DEFAULTS = {"k": None, "weights": "voronoi", "order": None}  # k None: the library's 1D k
 
 
 def rod_1d(n=200, layout=None, jitter=0.0, seed=0) -> Scene:
@@ -197,7 +235,7 @@ def rod_1d(n=200, layout=None, jitter=0.0, seed=0) -> Scene:
         "rod_1d", problem,
         lambda x, t=0.0: _exact.rod_displacement(jnp.asarray(x)),
         lambda x, t=0.0: _exact.rod_strain(jnp.asarray(x))[..., None],
-        {"k": None, "weights": "voronoi"}, _rod_report,
+        dict(ROD_DEFAULTS), _rod_report,
     )  # fmt: skip
 
 
