@@ -29,6 +29,7 @@ from ._dynamics import Trajectory as Trajectory
 from ._dynamics import critical_dt as critical_dt
 from ._dynamics import simulate as simulate
 from ._stabilize import Stabilization as Stabilization
+from ._cache import enable_compilation_cache as enable_compilation_cache
 from . import scenes as scenes
 from . import inverse as inverse
 from . import io as io

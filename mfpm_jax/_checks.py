@@ -116,3 +116,59 @@ def available_memory() -> float | None:
         return float(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
     except (ValueError, OSError, AttributeError):
         return None
+
+
+def check_finite_loads(disc, bcs, body_force, t: float = 0.0) -> None:
+    """Raise if a boundary or body-force value is NaN or inf, naming the tag and particles.
+
+    The values are evaluated at ``t`` (the statics' time, and a dynamic run's first step).
+    Traced values (inside ``jit``, ``grad`` or ``vmap``) cannot be checked on the host and are
+    skipped: there a non-finite value shows as a NaN result, or as ``result = 1`` of
+    ``simulate``.
+    """
+    from ._problem import Mixed, Symmetry, evaluate, evaluate_scalar
+
+    x = disc.points
+    if is_traced(x):
+        return
+    dim = disc.dim
+    tags = np.asarray(disc.problem.cloud.tags).reshape(disc.n, -1)
+    with eager():
+        for tag, bc in bcs.items():
+            if isinstance(bc, Symmetry):
+                continue
+            idx = np.flatnonzero((tags == tag).any(axis=1))
+            if isinstance(bc, Mixed):
+                parts = [(f"{kind} component {c}", evaluate_scalar(v, x[idx], t))
+                         for kind, table in (("displacement", bc.displacement),
+                                             ("traction", bc.traction))
+                         for c, v in table.items()]  # fmt: skip
+            else:
+                parts = [("value", evaluate(bc.value, x[idx], t, dim))]
+            for what, vals in parts:
+                _raise_if_not_finite(vals, idx, f"boundary tag {tag} ({type(bc).__name__} "
+                                                f"{what})")  # fmt: skip
+        if body_force is not None:
+            idx = np.asarray(disc.plan.interior)
+            _raise_if_not_finite(evaluate(body_force, x[idx], t, dim), idx, "`body_force`")
+
+
+def check_finite_initial(value, points, name: str) -> None:
+    """Raise if an initial field (``u0``/``v0``: ``[N, dim]`` or ``f(x)``) has NaN or inf."""
+    if value is None or is_traced(points):
+        return
+    with eager():
+        vals = value(points) if callable(value) else value
+        _raise_if_not_finite(vals, np.arange(len(points)), f"`{name}`")
+
+
+def _raise_if_not_finite(vals, idx, what: str) -> None:
+    if is_traced(vals):
+        return
+    v = np.asarray(vals, dtype=np.float64).reshape(len(idx), -1)
+    bad = ~np.isfinite(v).all(axis=1)
+    if bad.any():
+        raise ValueError(
+            f"{what} is NaN or inf at particle(s) {_head(np.asarray(idx)[bad])}; make the "
+            f"value (or the function at those points) finite."
+        )

@@ -36,6 +36,13 @@ class Material:
         nu: Poisson's ratio in (-1, 0.5); ignored in 1D.
         rho: mass density, > 0.
         plane: ``"strain"`` or ``"stress"`` (2D only; static).
+
+    Concrete values out of range raise ``ValueError`` here. Traced values (under ``jit``,
+    ``grad`` or ``vmap``) cannot be checked before the run: an ``E <= 0`` or a ``nu`` outside
+    (-1, 0.5) makes :meth:`lame` return NaN, so the result is NaN rather than a plausible
+    number. ``simulate`` then records ``result = 1`` (non-finite state) at the first step, and
+    a jitted ``solve_static`` either returns NaN or stops in its host solve, which refuses a
+    stiffness matrix with NaN entries (a ``JaxRuntimeError`` naming them).
     """
 
     E: float = 1.0
@@ -60,6 +67,12 @@ class Material:
         In 1D, ``lam = 0`` and ``mu = E / 2`` so that ``sigma = 2 mu u' = E u'``.
         """
         E, nu = jnp.asarray(self.E), jnp.asarray(self.nu)
+        if is_traced((E, nu)):
+            # out-of-range traced values give NaN, never a finite answer for another material
+            ok = (E > 0) & jnp.isfinite(E)
+            if dim > 1:
+                ok = ok & (nu > -1) & (nu < 0.5)
+            E = jnp.where(ok, E, jnp.nan)
         if dim == 1:
             return jnp.zeros_like(E), E / 2
         mu = E / (2 * (1 + nu))
@@ -87,7 +100,7 @@ def _value_leaf(value):
 @functools.partial(jax.tree_util.register_dataclass, data_fields=["value"], meta_fields=[])
 @dataclasses.dataclass(frozen=True)
 class Traction:
-    """Prescribed traction ``sigma . n = value``: a constant ``[dim]`` or ``f(x, t) -> [n, dim]``."""
+    """Prescribed traction ``sigma . n = value``: constant ``[dim]`` or ``f(x, t) -> [n, dim]``."""
 
     value: object = 0.0
 
@@ -144,7 +157,7 @@ BC_TYPES = (Traction, Displacement, Symmetry, Mixed)
 
 
 def evaluate(value, x, t, dim: int):
-    """Evaluate a BC value (constant ``[dim]`` or callable) at ``x`` ``[n, dim]`` -> ``[n, dim]``."""
+    """Evaluate a BC value (constant ``[dim]`` or callable) at ``x [n, dim]`` -> ``[n, dim]``."""
     if callable(value):
         out = jnp.asarray(value(x, t))
         if out.shape != (x.shape[0], dim):

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._assembly import matrix_values
+from ._checks import check_finite_loads
 from ._discretize import Discretization, Structure, discretize
 from ._linsolve import linear_solve
 from ._problem import Material, Mixed, Problem, check_bcs, evaluate, evaluate_scalar
@@ -70,6 +71,7 @@ def resolve(disc: Discretization, material=None, bcs=None, body_force=None):
                 )
     if body_force is None:
         body_force = prob.body_force
+    check_finite_loads(disc, bcs, body_force)  # NaN/inf values name their tag and particles
     return material, bcs, body_force
 
 

@@ -6,6 +6,8 @@ Needs the ``test`` extra (nbclient, nbformat, ipykernel, matplotlib).
 
 from __future__ import annotations
 
+import os
+import subprocess
 from pathlib import Path
 
 import ipykernel  # noqa: F401  (all in the test extra: a missing one fails, it never skips)
@@ -23,17 +25,31 @@ def test_notebooks_exist():
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
-def test_notebook_runs(path, monkeypatch):
-    # The kernel inherits this process's environment when it starts.
+def test_notebook_runs(path, monkeypatch, tmp_path):
+    # The kernel inherits this process's environment when it starts. It imports the mfpm_jax
+    # that this test imports (the checked-out tree, installed or not), and compiles into a
+    # cache of its own (the notebooks enable the persistent cache; the user's stays untouched).
     monkeypatch.setenv("MFPM_SMALL", "1")
     monkeypatch.setenv("MPLBACKEND", "Agg")
+    monkeypatch.setenv("MFPM_JAX_CACHE_DIR", str(tmp_path / "jax_cache"))
+    root = str(NOTEBOOKS_DIR.parent)
+    path_env = os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))
+    monkeypatch.setenv("PYTHONPATH", path_env)
     nb = nbformat.read(path, as_version=4)
     # timeout is per cell and generous: the CI machine is small and shared.
     # kernel "python3": jupyter_client launches a kernelspec whose argv[0] is "python" with
     # sys.executable, so the kernel runs in this interpreter's environment.
-    client = nbclient.NotebookClient(nb, kernel_name="python3", timeout=1800,
-                                     resources={"metadata": {"path": str(NOTEBOOKS_DIR)}})  # fmt: skip
-    try:
-        client.execute()
-    except nbclient.exceptions.CellExecutionError as err:
-        pytest.fail(f"{path.name}: a cell raised:\n{err}", pytrace=False)
+    client = nbclient.NotebookClient(
+        nb, kernel_name="python3", timeout=1800,
+        resources={"metadata": {"path": str(NOTEBOOKS_DIR)}},
+    )
+    # The kernel's own stderr goes to a file: at shutdown it is interrupted, and its
+    # KeyboardInterrupt traceback would otherwise print after the test summary. The file is
+    # shown when the notebook fails.
+    log = tmp_path / "kernel_stderr.txt"
+    with open(log, "w") as err_file:
+        try:
+            client.execute(stderr=err_file, stdout=subprocess.DEVNULL)
+        except nbclient.exceptions.CellExecutionError as err:
+            pytest.fail(f"{path.name}: a cell raised:\n{err}\nkernel stderr:\n{log.read_text()}",
+                        pytrace=False)
