@@ -19,8 +19,7 @@ import optax
 
 jax.config.update("jax_enable_x64", True)
 import mfpm_jax as mf  # noqa: E402
-from mfpm_jax.scenes import _exact  # noqa: E402
-from mfpm_jax.scenes._dynamic import BAR  # noqa: E402
+from mfpm_jax.scenes.exact import BAR, bar_load  # noqa: E402
 
 
 def run(n=400, t_end=2.0, noise=0.01, steps=12, start=(0.8, 1.2), seed=1):
@@ -37,7 +36,7 @@ def run(n=400, t_end=2.0, noise=0.01, steps=12, start=(0.8, 1.2), seed=1):
 
         def load(x, t):
             e0 = jnp.asarray([1.0, 0.0], x.dtype)
-            return jnp.broadcast_to(e0 * _exact.bar_load(t, s0, BAR["b"], BAR["t0"]), x.shape)
+            return jnp.broadcast_to(e0 * bar_load(t, s0, BAR["b"], BAR["t0"]), x.shape)
 
         bcs = {1: mf.Displacement(0.0), 2: mf.Traction(0.0), 3: mf.Traction(load)}
         mat = mf.Material(E=E, nu=0.0, rho=BAR["rho"], plane="strain")

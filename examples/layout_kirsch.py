@@ -18,7 +18,7 @@ import optax
 
 jax.config.update("jax_enable_x64", True)
 import mfpm_jax as mf  # noqa: E402
-from mfpm_jax.scenes._scene import KIRSCH, rel_l2  # noqa: E402
+from mfpm_jax.scenes.exact import KIRSCH, rel_l2  # noqa: E402
 
 
 def run(n=1000, steps=60, lr=0.05, reach=2.5, bound=0.3):

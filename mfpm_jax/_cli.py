@@ -12,7 +12,6 @@ import argparse
 import errno
 import importlib.util
 import inspect
-import json
 import math
 import os
 import sys
@@ -246,16 +245,16 @@ def _run(args) -> int:
         rep = scene.run(**opts)
     except ValueError as err:
         raise UserError(str(err)) from err
-    disc, sol, series = rep.pop("_disc"), rep.pop("_solution"), rep.pop("_series", None)
+    disc, sol, series = rep.disc, rep.solution, rep.series
     blowup = _blowup_message(sol) if dynamic else None
     # The numbers first: an interrupt or a failed figure later keeps them.
     if args.json == "-":
-        _print_stdout(json.dumps(rep))
+        _print_stdout(rep.to_json())
     else:
         if args.json is not None:
             from .io import write_json
 
-            _write("--json", args.json, lambda: write_json(args.json, rep))
+            _write("--json", args.json, lambda: write_json(args.json, rep.to_dict()))
         _print_stdout(_summary(rep))
     if args.vtk:
         from .io import write_vtu

@@ -34,12 +34,12 @@ def _one_line_error(capsys, phrase):
 
 
 def _fake_report(n=4):
+    from mfpm_jax.scenes._report import Report
+
     disc = types.SimpleNamespace(points=np.arange(2.0 * n).reshape(n, 2), dim=2, n=n)
     sol = types.SimpleNamespace(displacement=np.ones((n, 2)), stress=np.ones((n, 2, 2)))
-    return {"scene": "kirsch", "dim": 2, "n_particles": n, "k": 3, "weights": "kernel",
-            "errors": {"sif_error": 0.25}, "quantities": {"sif": 2.25},
-            "timings": {"solve": 0.1}, "dt": None, "n_steps": 0, "stable": True,
-            "growth_rate": None, "stencils": {"K": 3}, "_disc": disc, "_solution": sol}  # fmt: skip
+    return Report("kirsch", 2, n, 3, "kernel", {"sif_error": 0.25}, {"sif": 2.25},
+                  {"solve": 0.1}, None, 0, True, None, {"K": 3}, disc, sol)
 
 
 @pytest.fixture

@@ -1,9 +1,11 @@
 """Benchmark scenes with exact solutions (METHOD.md section 3)."""
 
+from . import exact as exact
 from ._dynamic import annulus as annulus
 from ._dynamic import impulse_bar as impulse_bar
 from ._dynamic import impulse_bar_3d as impulse_bar_3d
 from ._dynamic import rod_frequencies as rod_frequencies
+from ._report import Report as Report
 from ._scene import Scene as Scene
 from ._scene import kirsch as kirsch
 from ._scene import lame_sphere as lame_sphere

@@ -16,12 +16,12 @@ from .._operators import build_weights
 from .._problem import Displacement, Material, Problem, Symmetry, Traction
 from .._stabilize import DEFAULT_STABILIZATION
 from . import _exact, _layouts
+from ._report import Report
 from ._scene import Scene, _cloud, discretize_kwargs
+from .exact import BAR, bar_n_terms
 
 __all__ = ["impulse_bar", "impulse_bar_3d", "annulus", "rod_frequencies"]
 
-BAR = {"E": 100.0, "rho": 100.0, "nu": 0.0, "sigma0": -100.0, "b": 100.0, "t0": 0.3,
-       "L": 1.0, "H": 0.2}  # fmt: skip
 
 
 # Defaults by measurement (benchmarks/README.md, "Stability"), with the default Caughey
@@ -56,14 +56,15 @@ def _bar_scene(name, n, layout, jitter, seed, dim):
 
     def exact_u(x, t=0.0):
         x = jnp.asarray(x)
+        # n_terms=None: as many series terms as t needs (t concrete)
         ux = _exact.bar_displacement_x(x[:, 0], t, B["E"], B["L"], c, B["sigma0"], B["b"],
-                                       B["t0"], n_terms=8)  # fmt: skip
+                                       B["t0"], n_terms=None)  # fmt: skip
         return jnp.zeros_like(x).at[:, 0].set(ux)
 
     def exact_s(x, t=0.0):
         x = jnp.asarray(x)
         sxx = _exact.bar_stress_xx(x[:, 0], t, B["L"], c, B["sigma0"], B["b"], B["t0"],
-                                   n_terms=8)  # fmt: skip
+                                   n_terms=None)  # fmt: skip
         return jnp.zeros((len(x), dim, dim), x.dtype).at[:, 0, 0].set(sxx)
 
     k = (BAR_K_JITTERED if jitter else BAR_K)[dim]
@@ -125,8 +126,10 @@ def _bar_report(scene, disc, opts):
                     stabilization=opts.get("stabilization"))  # fmt: skip
     x = np.asarray(disc.points)[rows, 0]
     t = np.asarray(traj.times)
-    ex = np.asarray(_exact.bar_stress_xx(x[None, :], t[:, None], BAR["L"], 1.0, BAR["sigma0"],
-                                         BAR["b"], BAR["t0"], n_terms=8))  # fmt: skip
+    c = float(np.sqrt(BAR["E"] / BAR["rho"]))
+    ex = np.asarray(_exact.bar_stress_xx(x[None, :], t[:, None], BAR["L"], c, BAR["sigma0"],
+                                         BAR["b"], BAR["t0"],
+                                         n_terms=bar_n_terms(t[-1], BAR["L"], c)))  # fmt: skip
     if opts.get("keep_frames"):
         sigma_rows, frames = traj.observed
         traj = dataclasses.replace(traj, displacement=frames, observed=sigma_rows)
@@ -202,7 +205,7 @@ def rod_frequencies(n=200, layout=None, jitter=0.0, seed=0, k=None, n_modes=5):
     return omega, float(np.max(np.abs(omega - exact) / exact))
 
 
-def run_dynamic_scene(scene: Scene, opts: dict) -> dict:
+def run_dynamic_scene(scene: Scene, opts: dict) -> Report:
     t0 = time.perf_counter()
     disc = discretize(scene.problem, **discretize_kwargs(opts))
     t1 = time.perf_counter()
@@ -218,10 +221,6 @@ def run_dynamic_scene(scene: Scene, opts: dict) -> dict:
         growth = spectrum(disc, stabilization=opts.get("stabilization")).growth_rate
     crit = quantities.get("critical_dt")
     stable = int(traj.result) == 0 and (crit is None or traj.dt <= crit * (1 + 1e-9))
-    return {
-        "scene": scene.name, "dim": disc.dim, "n_particles": disc.n, "k": disc.k,
-        "weights": opts.get("weights", "kernel"), "errors": errors, "quantities": quantities,
-        "timings": tim, "dt": traj.dt, "n_steps": traj.n_steps, "stable": bool(stable),
-        "growth_rate": growth, "stencils": disc.stencil_quality(), "_disc": disc, "_solution": traj,
-        "_series": series,
-    }  # fmt: skip
+    return Report(scene.name, disc.dim, disc.n, disc.k, opts.get("weights", "kernel"), errors,
+                  quantities, tim, traj.dt, traj.n_steps, bool(stable), growth,
+                  disc.stencil_quality(), disc, traj, series)  # fmt: skip

@@ -16,14 +16,10 @@ from .._discretize import discretize
 from .._problem import Displacement, Material, Problem, Symmetry, Traction
 from .._solve import solve_static
 from . import _exact, _layouts
+from ._report import Report, rel_l2
+from .exact import KIRSCH
 
-__all__ = ["Scene", "kirsch", "lame_sphere", "rod_1d", "rel_l2"]
-
-
-def rel_l2(num, exact) -> float:
-    """``||num - exact||_2 / ||exact||_2`` over all particles and components."""
-    num, exact = np.asarray(num), np.asarray(exact)
-    return float(np.linalg.norm(num - exact) / np.linalg.norm(exact))
+__all__ = ["Scene", "kirsch", "lame_sphere", "rod_1d", "rel_l2", "KIRSCH"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -54,8 +50,8 @@ class Scene:
         """The Discretization that :meth:`run` uses with the same options (k, weights, order...)."""
         return discretize(self.problem, **discretize_kwargs(self.options(**overrides)))
 
-    def run(self, **options) -> dict:
-        """Solve (or simulate) with the scene's defaults and return the report dict (API.md).
+    def run(self, **options) -> Report:
+        """Solve (or simulate) with the scene's defaults and return a :class:`Report` (API.md).
 
         Options: ``k``, ``weights``, ``variant``, ``solver`` and ``order`` (passed to
         ``discretize``, ``order`` only when given); ``timing=False`` skips the second, warm
@@ -87,7 +83,7 @@ def discretize_kwargs(opts: dict) -> dict:
     return kw
 
 
-def run_static_scene(scene: Scene, opts: dict) -> dict:
+def run_static_scene(scene: Scene, opts: dict) -> Report:
     t0 = time.perf_counter()
     disc = discretize(scene.problem, **discretize_kwargs(opts))
     t1 = time.perf_counter()
@@ -106,13 +102,8 @@ def run_static_scene(scene: Scene, opts: dict) -> dict:
         tim.update({"solve": t2 - t1, "compile": None})
     tim["total"] = t2 - t0
     errors, quantities = scene.report(scene, disc, sol, opts)
-    return {
-        "scene": scene.name, "dim": disc.dim, "n_particles": disc.n, "k": disc.k,
-        "weights": opts["weights"], "errors": errors, "quantities": quantities,
-        "timings": tim, "dt": None, "n_steps": 0, "stable": True, "growth_rate": None,
-        "stencils": disc.stencil_quality(),
-        "_disc": disc, "_solution": sol,
-    }  # fmt: skip
+    return Report(scene.name, disc.dim, disc.n, disc.k, opts["weights"], errors, quantities,
+                  tim, None, 0, True, None, disc.stencil_quality(), disc, sol)
 
 
 def _cloud(points, tags, normals):
@@ -121,7 +112,6 @@ def _cloud(points, tags, normals):
 
 # -- kirsch --------------------------------------------------------------------------------------
 
-KIRSCH = {"E": 1e5, "nu": 0.33, "sigma0": 100.0, "a": 0.2}
 # Defaults by measurement (issue 3 note): k = 21 with kernel weights on the radially refined
 # O-grid beat k = 13 / voronoi by 2.5-9x in SIF and 5-6x in displacement. order None is the
 # library's default.
@@ -152,8 +142,15 @@ def _kirsch_report(scene, disc, sol, opts):
     x = np.asarray(disc.points)
     sxx = np.asarray(sol.stress[:, 0, 0])
     sif = float(sxx.max() / KIRSCH["sigma0"])
+    # hoop stress on the hole, t^T sigma t with t = (-sin, cos), against the exact one
+    hole = np.flatnonzero((np.asarray(scene.problem.cloud.tags).reshape(len(x), -1) == 1).any(1))
+    th = np.arctan2(x[hole, 1], x[hole, 0])
+    tv = np.stack([-np.sin(th), np.cos(th)], axis=1)
+    hoop = np.einsum("ni,nij,nj->n", tv, np.asarray(sol.stress)[hole], tv)
+    hoop_exact = np.einsum("ni,nij,nj->n", tv, np.asarray(scene.exact_stress(x[hole])), tv)
     errors = {
         "sif_error": abs(3.0 - sif) / 3.0,
+        "hole_stress_max": float(np.max(np.abs(hoop - hoop_exact)) / KIRSCH["sigma0"]),
         "displacement_l2": rel_l2(sol.displacement, scene.exact_displacement(x)),
         "stress_l2": rel_l2(sol.stress, scene.exact_stress(x)),
     }
