@@ -1,0 +1,132 @@
+"""The impulse bar in 2D and 3D: a quasi-impulsive end load against the d'Alembert series."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+
+from .._dynamics import critical_dt, simulate
+from .._operators import build_weights
+from .._problem import Displacement, Material, Problem, Traction
+from .._stabilize import DEFAULT_STABILIZATION
+from . import _exact, _layouts
+from ._base import Scene, cloud
+from .exact import BAR, bar_n_terms
+
+__all__ = ["impulse_bar", "impulse_bar_3d", "BAR_K", "BAR_K_JITTERED", "BAR_DEFAULTS"]
+
+# Defaults by measurement (benchmarks/README.md, "Stability"), with the default Caughey
+# damping: 2D grid k = 9 (the complete 8-neighbour shell; k = 13 is 2x less accurate on the
+# bar's sharp pulse), k = 13 once jittered (k = 9 then has growth 3-15 per unit time that no
+# damping of alpha <= 1 removes, or positive real eigenvalues with voronoi weights); 3D
+# k = 27 (k = 19 voronoi: positive real eigenvalues when jittered). Kernel weights
+# throughout: they cut the undamped growth 2-5x.
+BAR_K = {2: 9, 3: 27}
+BAR_K_JITTERED = {2: 13, 3: 27}
+BAR_DEFAULTS = {"weights": "kernel", "order": None, "t_end": 3.0, "dt": None,
+                "save_every": None, "stabilization": DEFAULT_STABILIZATION}  # fmt: skip
+
+def _bar_scene(name, n, layout, jitter, seed, dim):
+    B = BAR
+    p, tags, nrm = _layouts.bar_layout(n, dim, layout, jitter, seed, L=B["L"], H=B["H"])
+    e0 = np.eye(dim)[0]
+
+    def load(x, t):
+        s = _exact.bar_load(t, B["sigma0"], B["b"], B["t0"])
+        return jnp.broadcast_to(s * jnp.asarray(e0, x.dtype), x.shape)
+
+    bcs = {1: Displacement(0.0), 2: Traction(0.0), 3: Traction(load)}
+    mat = Material(E=B["E"], nu=B["nu"], rho=B["rho"], plane="strain")
+    problem = Problem(cloud(p, tags, nrm), mat, bcs)
+    c = float(np.sqrt(B["E"] / B["rho"]))
+
+    def exact_u(x, t=0.0):
+        x = jnp.asarray(x)
+        # n_terms=None: as many series terms as t needs (t concrete)
+        ux = _exact.bar_displacement_x(x[:, 0], t, B["E"], B["L"], c, B["sigma0"], B["b"],
+                                       B["t0"], n_terms=None)  # fmt: skip
+        return jnp.zeros_like(x).at[:, 0].set(ux)
+
+    def exact_s(x, t=0.0):
+        x = jnp.asarray(x)
+        sxx = _exact.bar_stress_xx(x[:, 0], t, B["L"], c, B["sigma0"], B["b"], B["t0"],
+                                   n_terms=None)  # fmt: skip
+        return jnp.zeros((len(x), dim, dim), x.dtype).at[:, 0, 0].set(sxx)
+
+    k = (BAR_K_JITTERED if jitter else BAR_K)[dim]
+    return Scene(name, problem, exact_u, exact_s, {"k": k, **BAR_DEFAULTS},
+                 _bar_report, dynamic=True)  # fmt: skip
+
+
+def impulse_bar(n=2000, layout=None, jitter=0.0, seed=0) -> Scene:
+    """2D bar under a quasi-impulsive end load (paper 4.2), plane strain, nu = 0, c = 1.
+
+    Tags: 1 x=0 (clamped), 2 y=0 and y=H (free), 3 x=L (sigma_xx = sigma(t)).
+    """
+    return _bar_scene("impulse_bar", n, layout, jitter, seed, 2)
+
+
+def impulse_bar_3d(n=20000, layout=None, jitter=0.0, seed=0) -> Scene:
+    """The impulse bar in 3D (L x H x H); with nu = 0 the exact solution is the 1D one."""
+    return _bar_scene("impulse_bar_3d", n, layout, jitter, seed, 3)
+
+
+def _axis(disc):
+    """Particles on the row nearest the bar's axis, sorted by x."""
+    x = np.asarray(disc.points)
+    mid = 0.5 * BAR["H"]
+    dist = np.linalg.norm(x[:, 1:] - mid, axis=1)
+    row = np.flatnonzero(dist <= dist.min() + 1e-9)
+    return row[np.argsort(x[row, 0])]
+
+
+def _sigma_xx_observer(disc, material, rows):
+    """``observe(t, u) -> sigma_xx [n_rows]`` using first-derivative weights at ``rows`` only."""
+    s = disc.structure
+    names = ("x", "y", "z")[: disc.dim]
+    x = disc.points
+    w = jnp.asarray(s.proj_weights[rows], x.dtype)
+    D, _, _ = build_weights(x[rows], x[s.neighbours[rows]], w, names=names, variant=s.variant,
+                            kernel=s.weights == "kernel")  # fmt: skip
+    nbr = s.neighbours[rows]
+    lam, mu = material.lame(disc.dim)
+
+    def observe(t, u):
+        g = u[nbr]  # [r, K, dim]
+        div = sum(jnp.sum(D[a] * g[..., i], axis=1) for i, a in enumerate(names))
+        return lam * div + 2 * mu * jnp.sum(D["x"] * g[..., 0], axis=1)
+
+    return observe
+
+
+def _bar_report(scene, disc, opts):
+    rows = _axis(disc)
+    mat = scene.problem.material
+    observe = _sigma_xx_observer(disc, mat, rows)
+    if opts.get("keep_frames"):  # the frames too, for a field output of the last one
+        sigma = observe
+        observe = lambda t, u: (sigma(t, u), u)
+    traj = simulate(disc, opts["t_end"], dt=opts.get("dt"), save_every=opts.get("save_every") or 1,
+                    observe=observe, throw=False,
+                    progress=opts.get("progress", False),
+                    stabilization=opts.get("stabilization"))  # fmt: skip
+    x = np.asarray(disc.points)[rows, 0]
+    t = np.asarray(traj.times)
+    c = float(np.sqrt(BAR["E"] / BAR["rho"]))
+    ex = np.asarray(_exact.bar_stress_xx(x[None, :], t[:, None], BAR["L"], c, BAR["sigma0"],
+                                         BAR["b"], BAR["t0"],
+                                         n_terms=bar_n_terms(t[-1], BAR["L"], c)))  # fmt: skip
+    if opts.get("keep_frames"):
+        sigma_rows, frames = traj.observed
+        traj = dataclasses.replace(traj, displacement=frames, observed=sigma_rows)
+    num = np.asarray(traj.observed)
+    s0 = abs(BAR["sigma0"])
+    errors = {"stress_l2": float(np.sqrt(np.mean((num - ex) ** 2)) / s0),
+              "stress_max": float(np.max(np.abs(num - ex)) / s0)}  # fmt: skip
+    crit = critical_dt(disc, stabilization=opts.get("stabilization"))
+    return traj, errors, {"critical_dt": crit}, {"x": x, "t": t, "num": num,
+                                                               "exact": ex}  # fmt: skip
+
+

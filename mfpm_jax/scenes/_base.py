@@ -1,0 +1,127 @@
+"""What every scene shares: the Scene container, its run() for static and dynamic scenes."""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import time
+from collections.abc import Callable
+
+import jax
+
+from .._cloud import Cloud
+from .._condense import blocks
+from .._discretize import discretize
+from .._problem import Problem
+from .._solve import solve_static
+from ._report import Report
+
+__all__ = ["Scene", "discretize_kwargs", "cloud"]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Scene:
+    """A benchmark problem with its exact solution.
+
+    Attributes:
+        name: the scene's name (``"kirsch"``, ...).
+        problem: the :class:`mfpm_jax.Problem`.
+        exact_displacement: ``f(x, t=0.0) -> [n, dim]``.
+        exact_stress: ``f(x, t=0.0) -> [n, dim, dim]``.
+        defaults: default options of :meth:`run` (k, weights, t_end, ...).
+    """
+
+    name: str
+    problem: Problem
+    exact_displacement: Callable
+    exact_stress: Callable
+    defaults: dict
+    report: Callable  # (scene, disc, result, options) -> (errors, quantities)
+    dynamic: bool = False
+
+    def options(self, **overrides) -> dict:
+        """The scene's defaults with ``overrides`` applied (None values keep the default)."""
+        return {**self.defaults, **{k: v for k, v in overrides.items() if v is not None}}
+
+    def discretize(self, **overrides):
+        """The Discretization that :meth:`run` uses with the same options (k, weights, order...)."""
+        return discretize(self.problem, **discretize_kwargs(self.options(**overrides)))
+
+    def run(self, **options) -> Report:
+        """Solve (or simulate) with the scene's defaults and return a :class:`Report` (API.md).
+
+        Options: ``k``, ``weights``, ``variant``, ``solver`` and ``order`` (passed to
+        ``discretize``, ``order`` only when given); ``timing=False`` skips the second, warm
+        solve of a static scene (``timings["solve"]`` is then the first solve, compile
+        included, and ``timings["compile"]`` is None); dynamic scenes also take ``t_end``,
+        ``dt``, ``save_every``, ``stabilization``, ``progress`` and ``keep_frames`` (store
+        every frame's displacement, so that the last frame can be written out).
+        """
+        opts = self.options(**options)
+
+        if self.dynamic:
+            return run_dynamic_scene(self, opts)
+        return run_static_scene(self, opts)
+
+
+def discretize_kwargs(opts: dict) -> dict:
+    """``discretize`` arguments from a scene's options; ``order`` only when it is given."""
+    kw = {"k": opts.get("k"), "weights": opts.get("weights", "voronoi"),
+          "variant": opts.get("variant", "mfpm"), "solver": opts.get("solver", "auto")}  # fmt: skip
+    if opts.get("order") is not None:
+        if "order" not in inspect.signature(discretize).parameters:
+            raise ValueError(
+                f"`order` = {opts['order']!r}: this version of mf.discretize has no `order` "
+                f"argument (the Taylor fit is second order); leave order unset."
+            )
+        kw["order"] = opts["order"]
+    return kw
+
+
+def run_static_scene(scene: Scene, opts: dict) -> Report:
+    t0 = time.perf_counter()
+    disc = discretize(scene.problem, **discretize_kwargs(opts))
+    t1 = time.perf_counter()
+    sol = solve_static(disc)
+    jax.block_until_ready(sol.displacement)
+    t2 = time.perf_counter()
+    tim = dict(disc.timings)
+    if opts.get("timing", True):
+        # A second solve with fresh values times the warm path (no compile, no cached LU).
+        warm = solve_static(disc, material=dataclasses.replace(
+            scene.problem.material, E=scene.problem.material.E * (1 + 1e-12)))  # fmt: skip
+        jax.block_until_ready(warm.displacement)
+        solve_t = time.perf_counter() - t2
+        tim.update({"solve": solve_t, "compile": max(t2 - t1 - solve_t, 0.0)})
+    else:
+        tim.update({"solve": t2 - t1, "compile": None})
+    tim["total"] = t2 - t0
+    errors, quantities = scene.report(scene, disc, sol, opts)
+    return Report(scene.name, disc.dim, disc.n, disc.k, opts["weights"], errors, quantities,
+                  tim, None, 0, True, None, disc.stencil_quality(), disc, sol)
+
+
+def cloud(points, tags, normals):
+    return Cloud(points, tags=tags, normals=normals)
+
+
+
+def run_dynamic_scene(scene: Scene, opts: dict) -> Report:
+    t0 = time.perf_counter()
+    disc = discretize(scene.problem, **discretize_kwargs(opts))
+    t1 = time.perf_counter()
+    traj, errors, quantities, series = scene.report(scene, disc, opts)
+    jax.block_until_ready(traj.result)
+    t2 = time.perf_counter()
+    tim = dict(disc.timings)
+    tim.update({"solve": t2 - t1, "compile": 0.0, "total": t2 - t0})
+    growth = None
+    if len(blocks(disc.structure).I) <= opts.get("spectrum_max", 0):  # opt-in: dense eigvals
+        from ..stability import spectrum
+
+        growth = spectrum(disc, stabilization=opts.get("stabilization")).growth_rate
+    crit = quantities.get("critical_dt")
+    stable = int(traj.result) == 0 and (crit is None or traj.dt <= crit * (1 + 1e-9))
+    return Report(scene.name, disc.dim, disc.n, disc.k, opts.get("weights", "kernel"), errors,
+                  quantities, tim, traj.dt, traj.n_steps, bool(stable), growth,
+                  disc.stencil_quality(), disc, traj, series)  # fmt: skip

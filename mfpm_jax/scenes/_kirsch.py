@@ -1,0 +1,61 @@
+"""The Kirsch plate: a quarter plate with a hole under remote tension (paper 4.1)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from .._problem import Material, Problem, Symmetry, Traction
+from . import _exact, _layouts
+from ._base import Scene, cloud
+from ._report import rel_l2
+from .exact import KIRSCH
+
+__all__ = ["kirsch", "KIRSCH_DEFAULTS"]
+
+
+# Defaults by measurement (issue 3 note): k = 21 with kernel weights on the radially refined
+# O-grid beat k = 13 / voronoi by 2.5-9x in SIF and 5-6x in displacement. order None is the
+# library's default.
+KIRSCH_DEFAULTS = {"k": 21, "weights": "kernel", "order": None}
+
+
+def kirsch(n=4000, layout=None, jitter=0.0, seed=0, *, plane="stress", grading=1.0) -> Scene:
+    """Quarter plate with a hole under remote tension (paper 4.1), plane stress by default.
+
+    Tags: 1 hole (traction-free), 2 x=0 and 3 y=0 (symmetry), 4 x=1 and 5 y=1 (exact
+    traction). The default layout is the graded O-grid (``_layouts.kirsch_layout``).
+    """
+    E, nu, s0, a = KIRSCH["E"], KIRSCH["nu"], KIRSCH["sigma0"], KIRSCH["a"]
+    p, tags, nrm = _layouts.kirsch_layout(n, layout, jitter, seed, a=a, grading=grading)
+    face = lambda n_: (lambda x, t: _exact.kirsch_stress(x, s0, a) @ jnp.asarray(n_, x.dtype))
+    bcs = {1: Traction(0.0), 2: Symmetry(), 3: Symmetry(),
+           4: Traction(face([1.0, 0.0])), 5: Traction(face([0.0, 1.0]))}  # fmt: skip
+    problem = Problem(cloud(p, tags, nrm), Material(E=E, nu=nu, rho=1.0, plane=plane), bcs)
+    return Scene(
+        "kirsch", problem,
+        lambda x, t=0.0: _exact.kirsch_displacement(jnp.asarray(x), E, nu, s0, a, plane),
+        lambda x, t=0.0: _exact.kirsch_stress(jnp.asarray(x), s0, a),
+        dict(KIRSCH_DEFAULTS), _kirsch_report,
+    )  # fmt: skip
+
+
+def _kirsch_report(scene, disc, sol, opts):
+    x = np.asarray(disc.points)
+    sxx = np.asarray(sol.stress[:, 0, 0])
+    sif = float(sxx.max() / KIRSCH["sigma0"])
+    # hoop stress on the hole, t^T sigma t with t = (-sin, cos), against the exact one
+    hole = np.flatnonzero((np.asarray(scene.problem.cloud.tags).reshape(len(x), -1) == 1).any(1))
+    th = np.arctan2(x[hole, 1], x[hole, 0])
+    tv = np.stack([-np.sin(th), np.cos(th)], axis=1)
+    hoop = np.einsum("ni,nij,nj->n", tv, np.asarray(sol.stress)[hole], tv)
+    hoop_exact = np.einsum("ni,nij,nj->n", tv, np.asarray(scene.exact_stress(x[hole])), tv)
+    errors = {
+        "sif_error": abs(3.0 - sif) / 3.0,
+        "hole_stress_max": float(np.max(np.abs(hoop - hoop_exact)) / KIRSCH["sigma0"]),
+        "displacement_l2": rel_l2(sol.displacement, scene.exact_displacement(x)),
+        "stress_l2": rel_l2(sol.stress, scene.exact_stress(x)),
+    }
+    return errors, {"sif": sif}
+
+
