@@ -33,12 +33,14 @@ def test_inverse_kirsch_recovers_E_from_a_50_percent_off_start():
     assert out["losses"][-1] < 1e-2 * out["losses"][0]
 
 
+@pytest.mark.slow  # gradients through a whole simulation: compile-heavy (README, tests)
 def test_inverse_bar_recovers_E_from_a_20_percent_off_start():
     out = _load("inverse_bar").run(n=60, t_end=1.2, steps=3)
     # the start is 20 % off in E and sigma0; three L-BFGS steps bring E within 5 %
     assert abs(out["E_error"]) < 0.05, out["E_error"]
 
 
+@pytest.mark.slow  # gradients with respect to every moved particle: compile-heavy
 def test_layout_kirsch_lowers_the_hole_loss():
     out = _load("layout_kirsch").run(n=200, steps=3)
     assert out["losses"][-1] < 0.9 * out["losses"][0], out["losses"]

@@ -28,7 +28,12 @@ class Scene:
         problem: the :class:`mfpm_jax.Problem`.
         exact_displacement: ``f(x, t=0.0) -> [n, dim]``.
         exact_stress: ``f(x, t=0.0) -> [n, dim, dim]``.
-        defaults: default options of :meth:`run` (k, weights, t_end, ...).
+        defaults: default options of :meth:`run` (k, weights, order, t_end, ...), a copy of
+            the scene module's ``*_DEFAULTS`` dict.
+        report: static scenes ``(scene, disc, solution, options) -> (errors, quantities)``;
+            dynamic scenes ``(scene, disc, options) -> (trajectory, errors, quantities,
+            series)``, since they run the simulation themselves.
+        dynamic: whether :meth:`run` simulates.
     """
 
     name: str
@@ -36,7 +41,7 @@ class Scene:
     exact_displacement: Callable
     exact_stress: Callable
     defaults: dict
-    report: Callable  # (scene, disc, result, options) -> (errors, quantities)
+    report: Callable
     dynamic: bool = False
 
     def options(self, **overrides) -> dict:
