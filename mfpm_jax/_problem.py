@@ -38,11 +38,14 @@ class Material:
         plane: ``"strain"`` or ``"stress"`` (2D only; static).
 
     Concrete values out of range raise ``ValueError`` here. Traced values (under ``jit``,
-    ``grad`` or ``vmap``) cannot be checked before the run: an ``E <= 0`` or a ``nu`` outside
-    (-1, 0.5) makes :meth:`lame` return NaN, so the result is NaN rather than a plausible
-    number. ``simulate`` then records ``result = 1`` (non-finite state) at the first step, and
-    a jitted ``solve_static`` either returns NaN or stops in its host solve, which refuses a
-    stiffness matrix with NaN entries (a ``JaxRuntimeError`` naming them).
+    ``grad`` or ``vmap``) cannot be checked before the run, and :meth:`lame` evaluates its
+    formulas as they stand: ``E <= 0`` or ``nu`` outside (-1, 0.5) is an unphysical but finite
+    material (an optimiser's line search that strays there gets a large misfit and backs off),
+    while ``nu = 0.5`` exactly (or a non-finite value) makes lambda infinite. A jitted
+    ``solve_static`` then stops in its host solve, which refuses a stiffness matrix with NaN or
+    inf entries (a ``JaxRuntimeError`` whose message says so), and ``simulate`` records a
+    non-finite state (``result = 1``) or stops the same way. Keep traced values in range by
+    parametrising them (e.g. ``nu = 0.5 * tanh(theta)``).
     """
 
     E: float = 1.0
@@ -67,12 +70,6 @@ class Material:
         In 1D, ``lam = 0`` and ``mu = E / 2`` so that ``sigma = 2 mu u' = E u'``.
         """
         E, nu = jnp.asarray(self.E), jnp.asarray(self.nu)
-        if is_traced((E, nu)):
-            # out-of-range traced values give NaN, never a finite answer for another material
-            ok = (E > 0) & jnp.isfinite(E)
-            if dim > 1:
-                ok = ok & (nu > -1) & (nu < 0.5)
-            E = jnp.where(ok, E, jnp.nan)
         if dim == 1:
             return jnp.zeros_like(E), E / 2
         mu = E / (2 * (1 + nu))

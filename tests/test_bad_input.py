@@ -86,7 +86,7 @@ CASES = {
     # initial values (the check simulate's u0 / v0 go through)
     "NaN u0": (lambda: check_finite_initial(np.full((4, 2), np.nan), np.zeros((4, 2)), "u0"),
                "`u0` is NaN or inf at particle(s) 0, 1, 2, 3"),
-    "inf v0 fn": (lambda: check_finite_initial(lambda x: 1 / (x - x), np.eye(2), "v0"),
+    "inf v0 fn": (lambda: check_finite_initial(lambda x: x + jnp.inf, np.eye(2), "v0"),
                   "`v0` is NaN or inf at particle(s) 0, 1"),
     # output
     "vtu field rows": (lambda: mf.io.write_vtu("never.vtu", _grid_points(), {"u": np.zeros(3)}),
@@ -108,17 +108,16 @@ def test_finite_values_pass_the_checks():
     check_finite_initial(lambda x: x, np.eye(2), "u0")
 
 
-def test_traced_out_of_range_material_gives_nan_not_a_wrong_number():
-    # Under jit the values cannot be checked before the run: lame() returns NaN for them
-    # (documented on mf.Material), so nothing finite comes out.
+def test_traced_material_values_have_the_documented_outcome():
+    # Under jit the values cannot be checked before the run (documented on mf.Material):
+    # out-of-range values pass through the formulas (line searches rely on a finite misfit
+    # there), nu = 0.5 makes lambda infinite, and simulate records a non-finite state.
     lame = jax.jit(lambda E, nu: mf.Material(E=E, nu=nu).lame(2))
-    assert np.isfinite(lame(1.0, 0.3)).all()
-    for E, nu in ((1.0, 0.5), (1.0, -1.0), (-1.0, 0.3), (0.0, 0.3), (1.0, jnp.nan)):
-        assert np.isnan(np.asarray(lame(E, nu))).all(), (E, nu)
-    grad = jax.grad(lambda E: mf.Material(E=E, nu=0.3).lame(2)[1])(2.0)
-    assert grad == pytest.approx(1 / 2.6)
+    lam, mu = lame(1.0, 0.6)
+    assert float(lam) == pytest.approx(0.6 / (1.6 * -0.2)) and float(mu) == pytest.approx(1 / 3.2)
+    assert np.isinf(float(lame(1.0, 0.5)[0]))
     disc = mf.discretize(mf.scenes.impulse_bar(n=60).problem, k=9)
     run = jax.jit(lambda nu: mf.simulate(disc, 0.2, material=mf.Material(
         E=100.0, nu=nu, rho=100.0), save_every=1000).result)  # fmt: skip
     assert int(run(0.0)) == 0
-    assert int(run(0.5)) == 1  # non-finite state at the first step
+    assert int(run(0.5)) == 1  # non-finite state, recorded instead of a traceback
