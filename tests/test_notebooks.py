@@ -27,8 +27,9 @@ def test_notebooks_exist():
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_runs(path, monkeypatch, tmp_path):
     # The kernel inherits this process's environment when it starts. It imports the mfpm_jax
-    # that this test imports (the checked-out tree, installed or not), and compiles into a
-    # cache of its own (the notebooks enable the persistent cache; the user's stays untouched).
+    # that this test imports (the checked-out tree, installed or not). The notebooks enable the
+    # persistent compilation cache; conftest turns it off for the tests, and should it be on
+    # (MFPM_JAX_NO_CACHE=0), the kernel writes to a cache of its own, never the user's.
     monkeypatch.setenv("MFPM_SMALL", "1")
     monkeypatch.setenv("MPLBACKEND", "Agg")
     monkeypatch.setenv("MFPM_JAX_CACHE_DIR", str(tmp_path / "jax_cache"))
