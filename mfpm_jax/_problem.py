@@ -36,6 +36,16 @@ class Material:
         nu: Poisson's ratio in (-1, 0.5); ignored in 1D.
         rho: mass density, > 0.
         plane: ``"strain"`` or ``"stress"`` (2D only; static).
+
+    Concrete values out of range raise ``ValueError`` here. Traced values (under ``jit``,
+    ``grad`` or ``vmap``) cannot be checked before the run, and :meth:`lame` evaluates its
+    formulas as they stand: ``E <= 0`` or ``nu`` outside (-1, 0.5) is an unphysical but finite
+    material (an optimiser's line search that strays there gets a large misfit and backs off),
+    while ``nu = 0.5`` exactly (or a non-finite value) makes lambda infinite. A jitted
+    ``solve_static`` then stops in its host solve, which refuses a stiffness matrix with NaN or
+    inf entries (a ``JaxRuntimeError`` whose message says so), and ``simulate`` records a
+    non-finite state (``result = 1``) or stops the same way. Keep traced values in range by
+    parametrising them (e.g. ``nu = 0.5 * tanh(theta)``).
     """
 
     E: float = 1.0
@@ -87,7 +97,7 @@ def _value_leaf(value):
 @functools.partial(jax.tree_util.register_dataclass, data_fields=["value"], meta_fields=[])
 @dataclasses.dataclass(frozen=True)
 class Traction:
-    """Prescribed traction ``sigma . n = value``: a constant ``[dim]`` or ``f(x, t) -> [n, dim]``."""
+    """Prescribed traction ``sigma . n = value``: constant ``[dim]`` or ``f(x, t) -> [n, dim]``."""
 
     value: object = 0.0
 
@@ -144,7 +154,7 @@ BC_TYPES = (Traction, Displacement, Symmetry, Mixed)
 
 
 def evaluate(value, x, t, dim: int):
-    """Evaluate a BC value (constant ``[dim]`` or callable) at ``x`` ``[n, dim]`` -> ``[n, dim]``."""
+    """Evaluate a BC value (constant ``[dim]`` or callable) at ``x [n, dim]`` -> ``[n, dim]``."""
     if callable(value):
         out = jnp.asarray(value(x, t))
         if out.shape != (x.shape[0], dim):
