@@ -45,7 +45,8 @@ def test_kirsch_hole_stress_max_is_the_hoop_error_on_the_hole(kirsch_report):
 def test_scene_discretize_is_the_discretisation_run_uses(kirsch_report):
     scene = mf.scenes.kirsch(n=300)
     disc = scene.discretize()
-    assert disc.k == kirsch_report.k == scene.defaults["k"]
+    assert disc.k == kirsch_report.k and disc.order == kirsch_report.disc.order == 4
+    assert scene.discretize(order=2).k == 21  # the scene's measured k at order 2
     assert disc.structure.weights == kirsch_report.weights == "kernel"
     np.testing.assert_array_equal(disc.neighbours, kirsch_report.disc.neighbours)
     assert scene.discretize(k=13).k == 13

@@ -75,7 +75,7 @@ def test_patch_3d_every_condition_kind():
 def test_kirsch_second_order_in_sif_and_displacement():
     ns, sif, disp = [], [], []
     for n in (1000, 2000, 4000, 8000):
-        rep = mf.scenes.kirsch(n=n).run()
+        rep = mf.scenes.kirsch(n=n).run(order=2, timing=False)
         ns.append(rep["n_particles"])
         sif.append(rep["errors"]["sif_error"])
         disp.append(rep["errors"]["displacement_l2"])
@@ -84,14 +84,15 @@ def test_kirsch_second_order_in_sif_and_displacement():
 
 
 def test_kirsch_sif_error_at_16k_particles():
-    rep = mf.scenes.kirsch(n=16000).run()
+    rep = mf.scenes.kirsch(n=16000).run(order=2, timing=False)
     assert 14000 <= rep["n_particles"] <= 18000
     assert rep["errors"]["sif_error"] <= 1e-3, rep["errors"]
 
 
 @pytest.mark.parametrize("seed", range(5))
 def test_kirsch_jittered_still_converges(seed):
-    errs = [mf.scenes.kirsch(n=n, jitter=0.2, seed=seed).run()["errors"] for n in (1000, 4000)]
+    errs = [mf.scenes.kirsch(n=n, jitter=0.2, seed=seed).run(order=2, timing=False)["errors"]
+            for n in (1000, 4000)]  # fmt: skip
     assert errs[1]["displacement_l2"] < 0.6 * errs[0]["displacement_l2"], errs
     assert errs[1]["stress_l2"] < 0.6 * errs[0]["stress_l2"], errs
 
@@ -115,8 +116,7 @@ def test_lame_sphere_converges_at_order_1_5():
     ns, disp, strs = [], [], []
     for n in (1183, 1736, 2439, 3310):
         scene = mf.scenes.lame_sphere(n=n)
-        disc = mf.discretize(scene.problem, k=scene.defaults["k"],
-                             weights=scene.defaults["weights"])  # fmt: skip
+        disc = scene.discretize()
         sol = mf.solve_static(disc)
         x = np.asarray(disc.points)
         ns.append(disc.n)

@@ -24,4 +24,13 @@ def default_k(name: str, jitter: float = 0.0):
     if name not in table:
         raise ValueError(f"default_k: unknown scene {name!r}; choose from {sorted(table)} or "
                          f"impulse_bar, impulse_bar_3d.")  # fmt: skip
-    return table[name]["k"]
+    from .._stencils import STENCIL_K
+    from ._base import resolve_k
+
+    opts = table[name]
+    k = resolve_k(opts)
+    order = opts.get("order") or 2
+    if k is None and order > 2:  # the larger boundary stencils bound the memory
+        dim = {"kirsch": 2, "lame_sphere": 3, "rod_1d": 1, "annulus": 2}[name]
+        k = STENCIL_K[dim, order][1]
+    return k

@@ -89,7 +89,7 @@ def _sigma_xx_observer(disc, material, rows):
     x = disc.points
     w = jnp.asarray(s.proj_weights[rows], x.dtype)
     D, _, _ = build_weights(x[rows], x[s.neighbours[rows]], w, names=names, variant=s.variant,
-                            kernel=s.weights == "kernel")  # fmt: skip
+                            kernel=s.weights == "kernel", order=s.order)  # fmt: skip
     nbr = s.neighbours[rows]
     lam, mu = material.lame(disc.dim)
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import inspect
 import time
 from collections.abc import Callable
 
@@ -70,17 +69,25 @@ class Scene:
 
 
 def discretize_kwargs(opts: dict) -> dict:
-    """``discretize`` arguments from a scene's options; ``order`` only when it is given."""
-    kw = {"k": opts.get("k"), "weights": opts.get("weights", "voronoi"),
+    """``discretize`` arguments from a scene's options.
+
+    A scene's default ``k`` may be a dict from Taylor order to k (the Kirsch plate's 21 is
+    measured for order 2 only); an order missing from it takes the library's default
+    stencils for that order.
+    """
+    kw = {"k": resolve_k(opts), "weights": opts.get("weights", "voronoi"),
           "variant": opts.get("variant", "mfpm"), "solver": opts.get("solver", "auto")}  # fmt: skip
     if opts.get("order") is not None:
-        if "order" not in inspect.signature(discretize).parameters:
-            raise ValueError(
-                f"`order` = {opts['order']!r}: this version of mf.discretize has no `order` "
-                f"argument (the Taylor fit is second order); leave order unset."
-            )
         kw["order"] = opts["order"]
     return kw
+
+
+def resolve_k(opts: dict):
+    """The k of a scene's options at its order (None: the library's default)."""
+    k = opts.get("k")
+    if isinstance(k, dict):
+        return k.get(opts.get("order") or 2)
+    return k
 
 
 def run_static_scene(scene: Scene, opts: dict) -> Report:

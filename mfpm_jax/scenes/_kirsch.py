@@ -14,10 +14,11 @@ from .exact import KIRSCH
 __all__ = ["kirsch", "KIRSCH_DEFAULTS"]
 
 
-# Defaults by measurement (issue 3 note): k = 21 with kernel weights on the radially refined
-# O-grid beat k = 13 / voronoi by 2.5-9x in SIF and 5-6x in displacement. order None is the
-# library's default.
-KIRSCH_DEFAULTS = {"k": 21, "weights": "kernel", "order": None}
+# Defaults by measurement (benchmarks/README.md, Statics): the Taylor order 4 operators with
+# their own stencils (mfpm_jax/_stencils.py) reach a given SIF and hole-edge stress error with
+# far fewer unknowns than order 2, in less time. At order 2, k = 21 with kernel weights on the
+# radially refined O-grid beat k = 13 / voronoi.
+KIRSCH_DEFAULTS = {"k": {2: 21}, "weights": "kernel", "order": 4}
 
 
 def kirsch(n=4000, layout=None, jitter=0.0, seed=0, *, plane="stress", grading=1.0) -> Scene:

@@ -13,7 +13,7 @@ from ._report import rel_l2
 __all__ = ["lame_sphere", "LAME_DEFAULTS"]
 
 
-LAME_DEFAULTS = {"k": 60, "weights": "kernel", "order": None}  # see lame_sphere's docstring
+LAME_DEFAULTS = {"k": {2: 60}, "weights": "kernel", "order": None}  # see lame_sphere's docstring
 
 
 def lame_sphere(n=4000, layout=None, jitter=0.0, seed=0, *, radial_refinement=1.0) -> Scene:
