@@ -50,11 +50,13 @@ from ._checks import eager
 
 __all__ = ["Stabilization", "STABILIZATIONS", "as_stabilization", "damped_critical_dt"]
 
-# Caughey p = 2 strength (benchmarks/README.md, "Stability"): the smallest alpha of (0.001,
-# 0.003, 0.01, 0.03, 0.1, 0.3, 1) that removed every growing mode (max Re mu <= 1e-6) was at
-# most 0.03 on the 2D bar (k = 9 kernel structured, k = 13 kernel), the annulus (k = 13 kernel)
-# and the 3D bar (k = 27 kernel), structured and 0.2-jittered, over two or three resolutions
-# each; 0.06 leaves a 2x margin.
+# Caughey p = 2 strength, chosen by measurement (benchmarks/README.md, "Stability" and "Stable
+# defaults"): the smallest alpha of (0.003, 0.01, 0.03, 0.06, 0.1, ...) that removes every
+# growing mode (max Re mu <= 1e-6) is 0.01-0.03 on the 2D scenes, the 3D bar and most user-built
+# grids at kernel weights, k = 13 (2D) / 27 (3D), and 0.06 on a symmetry + clamp + traction
+# square; the coarsest jittered cube grids (6^3) can need 0.1-0.15. A larger default would
+# shorten every run's step (the damped critical step is ~0.70 of the plain one in 2D and ~0.53
+# in 3D at 0.06, ~0.38 in 3D at 0.1) and damp resolved waves more (the loss grows like alpha).
 CAUGHEY_ALPHA = 0.06
 DEFAULT_STABILIZATION = "caughey"
 
@@ -71,7 +73,8 @@ class Stabilization:
     """A damping term for :func:`mfpm_jax.simulate` and :func:`mfpm_jax.stability.spectrum`.
 
     Attributes:
-        kind: ``"none"``, ``"rayleigh"`` or ``"hyperviscosity"``.
+        kind: ``"none"``, ``"rayleigh"``, ``"caughey"`` (simulate's default) or
+            ``"hyperviscosity"``.
         alpha: dimensionless strength (None: ``DEFAULT_ALPHA[kind]``). Rayleigh:
             ``beta = alpha h / c``; Caughey: ``beta = alpha (h / c)^(2p - 1)``;
             hyperviscosity: ``gamma = alpha c / h``.
