@@ -46,6 +46,19 @@ def box_problem(n, dim, mix, jitter=0.0, seed=0):
     return mf.Problem(cloud, mf.Material(E=1.0, nu=0.3, rho=1.0, plane="strain"), bcs)
 
 
+def rod_problem(n, jitter=0.0, seed=0):
+    """1D rod on [0, 1], clamped at x = 0, traction-free at x = 1."""
+    x = np.linspace(0.0, 1.0, n)
+    x[1:-1] += jitter / (n - 1) * np.random.default_rng(seed).uniform(-1.0, 1.0, n - 2)
+    tags = np.zeros(n, int)
+    tags[0], tags[-1] = 1, 2
+    normals = np.zeros((n, 1))
+    normals[0], normals[-1] = -1.0, 1.0
+    cloud = mf.Cloud(x[:, None], tags=tags, normals=normals)
+    return mf.Problem(cloud, mf.Material(E=1.0, nu=0.0, rho=1.0),
+                      {1: mf.Displacement(0.0), 2: mf.Traction(0.0)})  # fmt: skip
+
+
 # (id, problem factory). DTDT is the issue's square (x = 0 and y = 0 fixed, tractions on the
 # other two); STST a symmetry quarter with two traction sides; SDTT a symmetry/clamp/traction
 # mix; DTDTDT the unit-cube analogue of the issue's square; the annulus has a curved boundary,
@@ -64,10 +77,18 @@ CASES = [
 
 @pytest.mark.parametrize("make", [c[1] for c in CASES], ids=[c[0] for c in CASES])
 def test_library_defaults_have_no_growing_mode(make):
-    # needs discretize's defaults weights="kernel", DEFAULT_K = {2: 13, 3: 27} (issue 17)
+    # needs discretize's default weights="kernel" with DEFAULT_K 13 (2D) and 27 (3D)
     disc = mf.discretize(make())
     damped = mf.stability.spectrum(disc, stabilization=DEFAULT_STABILIZATION)
     assert damped.dense
     assert damped.growth_rate <= 1e-6, damped.growth_rate
     # the case needs the damping: the undamped operator of the same defaults grows
     assert mf.stability.spectrum(disc, stabilization=None).growth_rate > 1e-3
+
+
+@pytest.mark.parametrize("jitter", [0.0, 0.2])
+def test_library_defaults_have_no_growing_mode_1d(jitter):
+    # needs the default weights="kernel": at DEFAULT_K[1] = 5, voronoi weights keep a growth of
+    # 4-17 per unit time under the default damping (README "Stable defaults")
+    disc = mf.discretize(rod_problem(60, jitter))
+    assert mf.stability.spectrum(disc, stabilization=DEFAULT_STABILIZATION).growth_rate <= 1e-6
