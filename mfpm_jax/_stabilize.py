@@ -54,9 +54,10 @@ __all__ = ["Stabilization", "STABILIZATIONS", "as_stabilization", "damped_critic
 # defaults"): the smallest alpha of (0.003, 0.01, 0.03, 0.06, 0.1, ...) that removes every
 # growing mode (max Re mu <= 1e-6) is 0.01-0.03 on the 2D scenes, the 3D bar and most user-built
 # grids at kernel weights, k = 13 (2D) / 27 (3D), and 0.06 on a symmetry + clamp + traction
-# square; the coarsest jittered cube grids (6^3) can need 0.1-0.15. A larger default would
-# shorten every run's step (the damped critical step is ~0.70 of the plain one in 2D and ~0.53
-# in 3D at 0.06, ~0.38 in 3D at 0.1) and damp resolved waves more (the loss grows like alpha).
+# square and on 0.2-jittered 7^3 cubes; the coarsest jittered cubes (6^3) can need 0.1-0.15.
+# A larger default would shorten every run's step (the damped critical step is ~0.70 of the
+# plain one in 2D and ~0.53 in 3D at 0.06, ~0.38 in 3D at 0.1) and damp resolved waves more
+# (the loss grows like alpha).
 CAUGHEY_ALPHA = 0.06
 DEFAULT_STABILIZATION = "caughey"
 

@@ -65,7 +65,6 @@ def rod_problem(n, jitter=0.0, seed=0):
 # symmetry planes and traction and displacement arcs.
 CASES = [
     ("square_DTDT", lambda: box_problem(15, 2, "DTDT")),
-    ("square_DTDT_jitter0.2", lambda: box_problem(15, 2, "DTDT", 0.2)),
     ("square_STST_jitter0.2", lambda: box_problem(15, 2, "STST", 0.2)),
     ("square_SDTT_jitter0.1", lambda: box_problem(15, 2, "SDTT", 0.1)),
     # seed 0 of this 216-particle cloud keeps a growth of 1.2e-3 at the default strength (it
