@@ -81,10 +81,12 @@ class Discretization:
             at orders 3 and 4, and larger still where a stencil was grown).
         d2: second-derivative weights ``{name: [nI, K]}`` at the interior particles.
         d1: first-derivative weights ``{name: [nU, K]}`` at the particles with traction rows.
+        pivot: ``[N]`` pivots of the moment matrices (``build_weights``; about 1/cond).
         ops: the full :class:`Operators` (all derivatives at all particles; built on demand).
     """
 
-    def __init__(self, problem: Problem, structure: Structure, points, d2, d1, pivot=None):
+    def __init__(self, problem: Problem, structure: Structure, points, d2, d1, pivot=None,
+                 d1_all=None):
         self.problem = problem
         self.structure = structure
         self.points = points
@@ -93,6 +95,7 @@ class Discretization:
         self.pivot = pivot
         self.timings: dict = {}
         self._cache: dict = {}
+        self._d1_all = d1_all
 
     # -- API.md attributes --
     neighbours = property(lambda self: self.structure.neighbours)
@@ -130,6 +133,9 @@ class Discretization:
     @property
     def first_derivatives(self):
         """``[N, K, dim]`` first-derivative weights at every particle (for stresses)."""
+        if self._d1_all is not None:
+            return self._d1_all
+
         def build():
             names = first_names(self.dim)
             w, _, _ = _weights(self.structure, self.points, np.arange(self.n), names)
@@ -151,8 +157,8 @@ class Discretization:
             raise ValueError(
                 f"with_points: `new_points` has shape {q.shape}; expected {(self.n, self.dim)}."
             )
-        d2, d1, pivot = _interior_and_traction_weights(self.structure, q)
-        return Discretization(self.problem, self.structure, q, d2, d1, pivot)
+        weights = _operator_weights(self.structure, q)
+        return Discretization(self.problem, self.structure, q, *weights)
 
     def stencil_quality(self) -> dict:
         """Diagnostics: padded width, pivot ratios (~1/cond) and stencil asymmetry.
@@ -197,25 +203,30 @@ def _weights(structure: Structure, points, rows, names):
     return out, h, pivot
 
 
-def _interior_and_traction_weights(structure: Structure, points):
-    """Only what the rows need: second derivatives inside, first at traction rows."""
+def _operator_weights(structure: Structure, points):
+    """What the rows and the stresses need, from one kernel call over every particle.
+
+    Interior rows need second derivatives, traction rows and stresses first derivatives at
+    every particle. One call for all of them compiles the kernel once, which at orders 3 and 4
+    costs more than the second derivatives computed at boundary particles that do not use them.
+
+    Returns:
+        ``(d2, d1, pivot, d1_all)``: ``{name: [nI, K]}`` at the interior particles,
+        ``{name: [nU, K]}`` at the traction particles, ``[N]`` pivots, ``[N, K, dim]``.
+    """
     dim, plan = structure.dim, structure.plan
-    d2, d1, piv = {}, {}, []
-    if len(plan.interior):
-        d2, _, p2 = _weights(structure, points, plan.interior, second_names(dim))
-        piv.append(p2)
+    first, second = first_names(dim), second_names(dim)
+    w, _, pivot = _weights(structure, points, np.arange(structure.n), first + second)
+    d2 = {r: w[r][plan.interior] for r in second} if len(plan.interior) else {}
     tp = plan.traction_particles
-    if len(tp):
-        d1, _, p1 = _weights(structure, points, tp, first_names(dim))
-        piv.append(p1)
-    pivot = jnp.concatenate(piv) if piv else None
-    return d2, d1, pivot
+    d1 = {r: w[r][tp] for r in first} if len(tp) else {}
+    return d2, d1, pivot, jnp.stack([w[a] for a in first], axis=-1)
 
 
 def discretize(
     problem: Problem,
     k: int | None = None,
-    weights: str = "voronoi",
+    weights: str = "kernel",
     variant: str = "mfpm",
     tie_rtol: float = 1e-6,
     *,
@@ -231,8 +242,10 @@ def discretize(
             and order: ``DEFAULT_K[dim]`` (5, 13, 27 in 1D, 2D, 3D) at order 2, and
             ``STENCIL_K[dim, order]`` at orders 3 and 4 (2D: 21 and 30; see
             ``mfpm_jax/_stencils.py``).
-        weights: projection weights: ``"voronoi"`` (bounded Voronoi volumes, the paper),
-            ``"unit"``, or ``"kernel"`` (``exp(-(|d|/h_i)^2)``, no volumes needed).
+        weights: projection weights: ``"kernel"`` (``exp(-(|d|/h_i)^2)``, no volumes needed;
+            the default, since it is the one whose damped dynamics has no growing mode on
+            user-built clouds, see benchmarks/README.md "Stable defaults"), ``"voronoi"``
+            (bounded Voronoi volumes, the paper's choice) or ``"unit"``.
         variant: ``"mfpm"`` (u_i is not an unknown) or ``"msph"`` (it is).
         tie_rtol: points within ``(1 + tie_rtol) r_k`` count as tied with the k-th and are kept.
         order: degree of the Taylor fit: 2 (the paper), 3 or 4. The same first and second
@@ -300,23 +313,23 @@ def discretize(
     plan = classify(cloud, problem.bcs)
     points = jnp.asarray(cloud.points, dtype=jnp.result_type(float))
     structure = _structure(cloud, st, int(k_in), weights, variant, volumes, plan, order)
-    d2, d1, pivot = jax.block_until_ready(_interior_and_traction_weights(structure, points))
-    rows = np.concatenate([plan.interior, plan.traction_particles])
+    weights_ = jax.block_until_ready(_operator_weights(structure, points))
     if order > 2:
-        grown = _grow(tree, cloud.points, st, structure, rows, pivot, tie_rtol)
+        grown = _grow(tree, cloud.points, st, structure, weights_[2], tie_rtol)
         if grown is not st:
             st = grown
             structure = _structure(cloud, st, int(k_in), weights, variant, volumes, plan, order)
-            d2, d1, pivot = jax.block_until_ready(
-                _interior_and_traction_weights(structure, points))
+            weights_ = jax.block_until_ready(_operator_weights(structure, points))
     timings["operators"] = lap()
-    if pivot is not None:
-        _check(cloud.points, st.neighbours, st.mask, rows, np.asarray(pivot), variant, order)
+    # The rows' own stencils must be regular; a value row's stencil only serves its stress.
+    rows = np.concatenate([plan.interior, plan.traction_particles])
+    pivot = np.asarray(weights_[2])[rows]
+    _check(cloud.points, st.neighbours, st.mask, rows, pivot, variant, order)
     pattern = build_pattern(st.neighbours.astype(np.int64), st.mask, plan, dim)
     host = HostSolver(pattern, solver, dim, points=cloud.points)
     structure = dataclasses.replace(structure, pattern=pattern, solver=host)
     timings["assemble"] = lap()
-    disc = Discretization(problem, structure, points, d2, d1, pivot)
+    disc = Discretization(problem, structure, points, *weights_)
     disc.timings = timings
     return disc
 
@@ -328,14 +341,11 @@ def _structure(cloud, st: Stencils, k, weights, variant, volumes, plan, order) -
                      st.grown)  # fmt: skip
 
 
-def _grow(tree, points, st: Stencils, structure: Structure, rows, pivot, tie_rtol) -> Stencils:
-    """Grow the ill-conditioned stencils: the rows with operators, screened by their pivot
-    (``cond > COND_MAX`` implies ``pivot < m / COND_MAX``, see ``build_weights``), and the
-    value-row particles, which have no operator rows but whose stresses use their stencils."""
+def _grow(tree, points, st: Stencils, structure: Structure, pivot, tie_rtol) -> Stencils:
+    """Grow the ill-conditioned stencils, screened by their pivot (``cond > COND_MAX``
+    implies ``pivot < m / COND_MAX``, see ``build_weights``) and checked exactly on the host."""
     m = len(unknowns(structure.dim, structure.variant, structure.order))
-    screened = rows[np.asarray(pivot) < m / COND_MAX] if pivot is not None else rows[:0]
-    others = np.setdiff1d(np.arange(structure.n), rows)
-    check = np.union1d(screened, others)
+    check = np.flatnonzero(np.asarray(pivot) < m / COND_MAX)
     if not check.size:
         return st
     grown = grow(tree, points, st, check,
