@@ -172,9 +172,10 @@ def _monomials(d, alphas):
 # temporaries stay in cache (4096 rows at K = 12, 2048 at K = 30). Up to _DIRECT_ENTRIES
 # neighbour entries in all, one block without the loop is faster.
 _BLOCK_ENTRIES = 49152
-# Moment systems up to this size (2D order 4) are solved by the entry-unrolled Cholesky;
-# larger ones (3D orders 3 and 4) by batched LAPACK, whose program does not grow like m^3.
-_UNROLL_MAX = 14
+# Order 2 solves its moment systems (2, 5, 9 terms) by the entry-unrolled Cholesky. Orders 3
+# and 4 (3-34 terms) use batched LAPACK: the unrolled program grows like m^3, and at 2D order 4
+# it compiled 5x slower for a 20 % faster run (benchmarks/README.md, High-order operators).
+_UNROLL_MAX_ORDER = 2
 _DIRECT_ENTRIES = 1 << 18
 
 
@@ -227,8 +228,7 @@ def build_weights_on_table(x, nbr, w, *, names, variant="mfpm", kernel=False, or
 
 def _blocked(fetch, rows, k, dim, *, names, variant, kernel, order):
     """Run the row kernel on ``fetch(cut)`` (the inputs of a row slice ``cut``) by blocks."""
-    small = len(unknowns(dim, variant, order)) <= _UNROLL_MAX
-    kern = _build_block if small else _build_block_dense
+    kern = _build_block if order <= _UNROLL_MAX_ORDER else _build_block_dense
     block = functools.partial(kern, names=names, variant=variant, kernel=kernel, order=order)
     c = _block_rows(k)
     if rows <= c or rows * k <= _DIRECT_ENTRIES:
@@ -332,11 +332,11 @@ def _build_block(centres, nbr_points, w, *, names, variant, kernel, order=2):
 
 
 def _build_block_dense(centres, nbr_points, w, *, names, variant, kernel, order):
-    """:func:`_build_block` for the large moment systems of 3D orders 3 and 4 (19, 34 terms).
+    """:func:`_build_block` for the larger moment systems of orders 3 and 4 (3 to 34 terms).
 
     Unrolling the Cholesky factorisation entry by entry, as :func:`_build_block` does, grows
-    the program like m^3, and its compile time with it: past about 14 terms that costs more
-    than it saves. Here the ``[R, m, m]`` moment matrices are Jacobi-scaled,
+    the program like m^3, and its compile time with it. Here the ``[R, m, m]`` moment
+    matrices are Jacobi-scaled,
     ``S = D^-1/2 M D^-1/2``, and factorised by batched LAPACK calls. With ``X = L^-1``
     (``S = L L^T``) the requested rows of ``M^-1`` are ``D^-1/2 (X^T X)_r D^-1/2``.
     The pivot is ``1 / trace(S^-1) = 1 / |X|_F^2``, as in :func:`_build_block` at orders 3, 4.
