@@ -40,12 +40,15 @@ sys.path.insert(0, HERE)
 RESULTS = os.path.join(HERE, "results")
 CSV_PATH = os.path.join(RESULTS, "statics.csv")
 
-FIELDS = ["method", "scene", "n", "n_dofs", "sif_error", "displacement_l2", "stress_l2",
+FIELDS = ["method", "scene", "n", "n_dofs", "sif_error", "hole_stress_max", "displacement_l2",
+          "stress_l2",
           "t_cold", "t_warm", "t_neighbours", "t_volumes", "t_assemble", "t_operators_cold",
           "t_operators_warm", "t_solve", "t_compile", "t_fem_assemble", "t_fem_solve"]  # fmt: skip
 
 KIRSCH_N = [1000, 2000, 4000, 8000, 16000, 32000, 64000, 128000, 200000]
 KIRSCH_N_QUICK = [1000, 2000]
+KIRSCH_ORDERS = [2, 3, 4]
+MFPM_METHODS = ["mfpm", "mfpm_o3", "mfpm_o4"]
 LAME_N = [1700, 3300, 5600, 10000, 20000, 30000, 100000]
 LAME_N_QUICK = [1000]
 FEM_DOFS = [1000, 3000, 10000, 30000, 60000, 100000, 200000]
@@ -89,9 +92,15 @@ def upsert(rows, row):
 # -- runs ----------------------------------------------------------------------------------------
 
 
-def _mfpm_row(scene_name, scene, dim):
+def _method(order):
+    """CSV method name of an MFPM row: order 2 keeps the historical "mfpm"."""
+    return "mfpm" if order in (None, 2) else f"mfpm_o{order}"
+
+
+def _mfpm_row(scene_name, scene, dim, order=None):
     t0 = time.perf_counter()
-    rep = scene.run()
+    opts = {} if order is None else {"order": order}
+    rep = scene.run(**opts)
     t1, e = rep["timings"], rep["errors"]
     rep["_disc"].structure.solver.clear()  # free the factors before the next discretisation
     n = int(rep["n_particles"])
@@ -101,15 +110,17 @@ def _mfpm_row(scene_name, scene, dim):
         # warm solve, and the operators' time includes their JIT, so "warm" is an upper bound.
         t2 = dict(t1)
     else:
-        rep2 = scene.run()
+        rep2 = scene.run(**opts)
         t2 = rep2["timings"]
         rep2["_disc"].structure.solver.clear()
         del rep2
     warm = t2["neighbours"] + t2["volumes"] + t2["assemble"] + t2["operators"] + t2["solve"]
     nan = float("nan")
     row = {
-        "method": "mfpm", "scene": scene_name, "n": float(n), "n_dofs": float(dim * n),
-        "sif_error": float(e.get("sif_error", nan)), "displacement_l2": float(e["displacement_l2"]),
+        "method": _method(order), "scene": scene_name, "n": float(n), "n_dofs": float(dim * n),
+        "sif_error": float(e.get("sif_error", nan)),
+        "hole_stress_max": float(e.get("hole_stress_max", nan)),
+        "displacement_l2": float(e["displacement_l2"]),
         "stress_l2": float(e["stress_l2"]), "t_cold": float(t1["total"]), "t_warm": float(warm),
         "t_neighbours": float(t2["neighbours"]), "t_volumes": float(t2["volumes"]),
         "t_assemble": float(t2["assemble"]), "t_operators_cold": float(t1["operators"]),
@@ -125,15 +136,15 @@ def _fmt_row(r):
             f"s_l2={r['stress_l2']:.3e} cold={r['t_cold']:.2f}s warm={r['t_warm']:.2f}s")  # fmt: skip
 
 
-def sweep_kirsch(rows, sizes, deadline):
+def sweep_kirsch(rows, sizes, deadline, order=2):
     import mfpm_jax as mf
 
-    print("== Kirsch MFPM (k=21, kernel weights, O-grid)", flush=True)
+    print(f"== Kirsch MFPM order {order} (kernel weights, O-grid)", flush=True)
     for n in sizes:
         if time.time() > deadline:
             print(f"  deadline reached, skipping N >= {n}", flush=True)
             break
-        row, wall = _mfpm_row("kirsch", mf.scenes.kirsch(n=n), 2)
+        row, wall = _mfpm_row("kirsch", mf.scenes.kirsch(n=n), 2, order)
         upsert(rows, row)
         print(_fmt_row(row) + f"  (size wall {wall:.1f}s)", flush=True)
         if wall > SIZE_CAP_S:
@@ -216,10 +227,31 @@ def time_to_error(times, errs, target):
     return float("nan")  # never reached
 
 
+def _sif_ratios(mf_c, p2g, method):
+    print(f"\n== {method}: time to reach a SIF error (log-log interpolation along each curve)")
+    ratios = {}
+    for target in (1e-3, 1e-4):
+        tw = time_to_error([r["t_warm"] for r in mf_c], [r["sif_error"] for r in mf_c], target)
+        tc = time_to_error([r["t_cold"] for r in mf_c], [r["sif_error"] for r in mf_c], target)
+        tf = time_to_error([r["t_cold"] for r in p2g], [r["sif_error"] for r in p2g], target)
+        d_m = time_to_error([r["n_dofs"] for r in mf_c], [r["sif_error"] for r in mf_c], target)
+        d_f = time_to_error([r["n_dofs"] for r in p2g], [r["sif_error"] for r in p2g], target)
+        if not math.isfinite(tf) and p2g and p2g[0]["sif_error"] < target:
+            tf_note = f"< {p2g[0]['t_cold']:.3g} (already at the smallest mesh)"
+        else:
+            tf_note = f"{tf:.3g}"
+        ratios[target] = (tw, tc, tf, d_m, d_f, tf_note)
+        print(f"  SIF {target:.0e}: {method} warm {tw:.3g}s, cold {tc:.3g}s, dofs {d_m:.3g} | "
+              f"FEM P2 graded {tf_note}s, dofs {d_f:.3g} | warm/P2 = {tw / tf:.3g}, "
+              f"cold/P2 = {tc / tf:.3g}")
+
+    return ratios
+
+
 def analyse(rows):
     print("\n== Convergence orders (slope of log error vs log h; h ~ N^(-1/2) 2D, N^(-1/3) 3D)")
     orders = {}
-    for method in ["mfpm"] + [m for m, _, _ in FEM_METHODS]:
+    for method in MFPM_METHODS + [m for m, _, _ in FEM_METHODS]:
         c = curve(rows, method, "kirsch")
         if len(c) < 2:
             continue
@@ -243,28 +275,27 @@ def analyse(rows):
               f"{o_t['displacement_l2']:5.2f})  stress_l2 {o['stress_l2']:5.2f} (error<1 only: "
               f"{o_t['stress_l2']:5.2f})")
 
-    print("\n== Time to reach a SIF error (log-log interpolation along each curve)")
-    mf_c = curve(rows, "mfpm", "kirsch")
+    print("\n== Time to reach a hole-edge stress error (MFPM warm; FEM has no such column)")
+    for method in MFPM_METHODS:
+        c = curve(rows, method, "kirsch")
+        if c and all(math.isfinite(r["hole_stress_max"]) for r in c):
+            e = [r["hole_stress_max"] for r in c]
+            for target in (1e-3, 3e-4):
+                tw = time_to_error([r["t_warm"] for r in c], e, target)
+                d = time_to_error([r["n_dofs"] for r in c], e, target)
+                print(f"  {method:9s} hole_stress_max {target:.0e}: warm {tw:.3g}s, dofs {d:.3g}")
+
     p2g = curve(rows, "fem_p2_graded", "kirsch")
     ratios = {}
-    for target in (1e-3, 1e-4):
-        tw = time_to_error([r["t_warm"] for r in mf_c], [r["sif_error"] for r in mf_c], target)
-        tc = time_to_error([r["t_cold"] for r in mf_c], [r["sif_error"] for r in mf_c], target)
-        tf = time_to_error([r["t_cold"] for r in p2g], [r["sif_error"] for r in p2g], target)
-        d_m = time_to_error([r["n_dofs"] for r in mf_c], [r["sif_error"] for r in mf_c], target)
-        d_f = time_to_error([r["n_dofs"] for r in p2g], [r["sif_error"] for r in p2g], target)
-        if not math.isfinite(tf) and p2g and p2g[0]["sif_error"] < target:
-            tf_note = f"< {p2g[0]['t_cold']:.3g} (already at the smallest mesh)"
-        else:
-            tf_note = f"{tf:.3g}"
-        ratios[target] = (tw, tc, tf, d_m, d_f, tf_note)
-        print(f"  SIF {target:.0e}: MFPM warm {tw:.3g}s, cold {tc:.3g}s, dofs {d_m:.3g} | "
-              f"FEM P2 graded {tf_note}s, dofs {d_f:.3g} | warm/P2 = {tw / tf:.3g}, "
-              f"cold/P2 = {tc / tf:.3g}")
-
-    if mf_c:
+    for method in MFPM_METHODS:
+        if curve(rows, method, "kirsch"):
+            ratios[method] = _sif_ratios(curve(rows, method, "kirsch"), p2g, method)
+    for method in MFPM_METHODS:
+        mf_c = curve(rows, method, "kirsch")
+        if not mf_c:
+            continue
         r = mf_c[-1]
-        print(f"\n== MFPM stage breakdown at the largest Kirsch N = {int(r['n'])} (warm run)")
+        print(f"\n== {method} stage breakdown at the largest Kirsch N = {int(r['n'])} (warm run)")
         for k in ("t_neighbours", "t_volumes", "t_assemble", "t_operators_warm", "t_solve"):
             print(f"  {k[2:]:15s} {r[k]:8.3f}s  ({100 * r[k] / r['t_warm']:5.1f}%)")
         print(f"  warm total      {r['t_warm']:8.3f}s;  cold total {r['t_cold']:.3f}s "
@@ -285,15 +316,21 @@ def plot_kirsch(rows, path):
     styles = {"fem_p2_graded": ("C0", "s", "FEM P2 graded"),
               "fem_p2_uniform": ("C1", "^", "FEM P2 uniform"),
               "fem_p1_graded": ("C2", "v", "FEM P1 graded")}  # fmt: skip
-    mf_c = curve(rows, "mfpm", "kirsch")
+    mf_styles = {"mfpm": ("k", "MFPM order 2 (k=21)"), "mfpm_o3": ("C3", "MFPM order 3"),
+                 "mfpm_o4": ("C4", "MFPM order 4")}  # fmt: skip
     for row_i, q in enumerate(("sif_error", "displacement_l2")):
         a0, a1 = ax[row_i]
-        if mf_c:
+        for m, (col, lab) in mf_styles.items():
+            mf_c = curve(rows, m, "kirsch")
+            if not mf_c:
+                continue
             d = [r["n_dofs"] for r in mf_c]
             e = [r[q] for r in mf_c]
-            a0.loglog(d, e, "k-o", label="MFPM (k=21, kernel)")
-            a1.loglog([r["t_warm"] for r in mf_c], e, "k-o", label="MFPM warm")
-            a1.loglog([r["t_cold"] for r in mf_c], e, "k--o", mfc="none", label="MFPM cold")
+            a0.loglog(d, e, "-o", color=col, label=lab)
+            a1.loglog([r["t_warm"] for r in mf_c], e, "-o", color=col, label=f"{lab} warm")
+            if q == "sif_error" and all(math.isfinite(r["hole_stress_max"]) for r in mf_c):
+                a0.loglog(d, [r["hole_stress_max"] for r in mf_c], ":x", color=col,
+                          label=f"{lab}: hole_stress_max")  # fmt: skip
         for m, (col, mk, lab) in styles.items():
             c = curve(rows, m, "kirsch")
             if not c:
@@ -357,6 +394,7 @@ def main(argv=None):
                     help="wall budget for the whole sweep (sizes not started after it are skipped)")
     ap.add_argument("--kirsch-n", default=None, help="comma list overriding the Kirsch MFPM sizes")
     ap.add_argument("--lame-n", default=None, help="comma list overriding the Lame sizes")
+    ap.add_argument("--kirsch-orders", default="2,3,4", help="Taylor orders of the Kirsch sweep")
     ap.add_argument("--single-run", action="store_true",
                     help="one run per MFPM size, warm = its second solve (Lame 1e5: two runs "
                          "needed more than 22 GB)")  # fmt: skip
@@ -379,7 +417,8 @@ def main(argv=None):
         if "fem" in parts:
             sweep_fem(rows, FEM_DOFS_QUICK if args.quick else FEM_DOFS, deadline)
         if "kirsch" in parts:
-            sweep_kirsch(rows, KIRSCH_N_QUICK if args.quick else KIRSCH_N, deadline)
+            for order in [int(v) for v in args.kirsch_orders.split(",")]:
+                sweep_kirsch(rows, KIRSCH_N_QUICK if args.quick else KIRSCH_N, deadline, order)
         if "lame" in parts:
             sweep_lame(rows, LAME_N_QUICK if args.quick else LAME_N, deadline)
     analyse(rows)
