@@ -29,6 +29,9 @@ from ._dynamics import Trajectory as Trajectory
 from ._dynamics import critical_dt as critical_dt
 from ._dynamics import simulate as simulate
 from ._stabilize import Stabilization as Stabilization
+from ._shard import Sharded as Sharded
+from ._shard import shard as shard
+from ._shard_run import simulate_sharded as simulate_sharded
 from . import scenes as scenes
 from . import inverse as inverse
 from . import io as io

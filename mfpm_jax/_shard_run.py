@@ -1,0 +1,285 @@
+"""Driver of the sharded dynamics: :func:`simulate_sharded`, :func:`mfpm_jax.simulate` on a mesh.
+
+Host work runs once per call (critical step, damping coefficients, growth bound, partition);
+the chunks are jitted once per (partition, loads, dt, save_every, damping) and take every
+array as an argument, so the same code runs on one process or under ``jax.distributed``.
+
+Statics on a mesh are not offered: ``solve_static`` factorises K on one host (SuperLU or
+block-Jacobi GMRES), and a sharded static solve is a different algorithm (a distributed
+Krylov method with a domain-decomposition preconditioner). Pass the discretisation without a
+mesh for statics.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from ._checks import is_traced
+from ._problem import evaluate
+from ._shard import Sharded, shard
+from ._shard_step import operator_values, program
+from ._solve import as_discretization, body_force_at, boundary_rhs, resolve
+from ._stabilize import DEFAULT_STABILIZATION, as_stabilization, resolve_stabilization
+
+__all__ = ["simulate_sharded"]
+
+PROGRAM_CACHE = 8  # compiled programs kept per partition (least recently used dropped)
+
+
+def _initial(value, x, dim):
+    if value is None:
+        return jnp.zeros_like(x)
+    if callable(value):
+        return evaluate(lambda y, t: value(y), x, 0.0, dim)
+    v = jnp.asarray(value, x.dtype)
+    if v.shape != x.shape:
+        raise ValueError(f"simulate_sharded: an initial condition has shape {v.shape}; "
+                         f"expected [N, dim] = {x.shape}.")
+    return v
+
+
+def _displacement_scale(disc, material, bcs, body_force, t_end, U0, V0):
+    """A characteristic displacement for the growth bound (host), or None when traced.
+
+    The same measure as the single-device step: load peaks sampled over [0, t_end], the
+    initial displacement, and the initial velocity times L / c.
+    """
+    try:
+        x = disc.points
+        L = float(np.max(np.ptp(np.asarray(x), axis=0)))
+        E, c = float(material.E), float(material.wave_speed(disc.dim))
+
+        def peaks(t):
+            gT, gV = boundary_rhs(disc, bcs, t)
+            out = [jnp.max(jnp.abs(gV), initial=0.0), jnp.max(jnp.abs(gT), initial=0.0) * L / E]
+            if body_force is not None:
+                out.append(jnp.max(jnp.abs(body_force_at(disc, body_force, t))) * L * L / E)
+            return jnp.max(jnp.stack(out))
+
+        ts = np.linspace(0.0, float(t_end), 257)
+        try:
+            scale = float(jax.jit(lambda t: jnp.max(jax.vmap(peaks)(t)))(ts))
+        except (jax.errors.ConcretizationTypeError, TypeError, ValueError):
+            scale = max(float(peaks(float(t))) for t in ts[::8])
+        scale = max(scale, float(jnp.max(jnp.abs(U0))), float(jnp.max(jnp.abs(V0))) * L / c)
+        return scale if scale > 0 else 1.0
+    except (jax.errors.ConcretizationTypeError, TypeError):
+        return None
+
+
+def _particle_order(sh: Sharded) -> np.ndarray:
+    """``[N]`` position of each particle in ``concatenate([frames_I, frames_B], axis=1)``."""
+    T, disc = sh.tables, sh.disc
+    interior = disc.plan.interior
+    bparts = np.setdiff1d(np.arange(disc.n), interior)
+    perm = np.empty(disc.n, np.int64)
+    for q in range(sh.P):
+        ni, nb = sh.n_interior[q], sh.n_boundary[q]
+        perm[interior[T["I_rows"][q, :ni]]] = q * sh.nI + np.arange(ni)
+        perm[bparts[T["B_rows"][q, :nb]]] = sh.P * sh.nI + q * sh.nB + np.arange(nb)
+    return perm
+
+
+def _device_data(sh: Sharded) -> dict:
+    """The tables on the mesh and the operator inputs replicated on it (built once)."""
+    cache = sh.disc._cache.setdefault("shard_device", {})
+    key = id(sh)
+    if key not in cache or cache[key][0] is not sh:
+        disc = sh.disc
+        host = lambda t: jax.tree_util.tree_map(np.asarray, t)
+        data = {"T": sh.put(sh.tables),
+                "d": sh.replicate((host(disc.d2), host(disc.d1), np.asarray(disc.points)))}
+        cache.clear()  # one partition at a time: the device copies are operator-sized
+        cache[key] = (sh, data)
+    return cache[key][1]
+
+
+def simulate_sharded(
+    disc_or_sharded,
+    t_end,
+    dt=None,
+    mesh: Mesh | None = None,
+    save_every: int = 1,
+    material=None,
+    bcs=None,
+    body_force=None,
+    u0=None,
+    v0=None,
+    observe=None,
+    throw: bool = True,
+    stabilization=DEFAULT_STABILIZATION,
+    *,
+    chunk: int | None = None,
+):
+    """:func:`mfpm_jax.simulate` with the particles partitioned over a device mesh.
+
+    The same central-difference scheme on the condensed system, undamped or with Rayleigh /
+    Caughey damping (the default), run as a ``shard_map`` over the mesh's particle axis with
+    ``ppermute`` halo exchange (``_shard_step.py``). It agrees with the single-device run to
+    round-off, and gradients flow as there (material values, load values, ``u0``, ``v0``).
+    Frames come back in the cloud's particle order, replicated on every process.
+
+    Args:
+        disc_or_sharded: a problem, a discretisation (partitioned by :func:`mfpm_jax.shard`
+            over ``mesh``) or the result of :func:`mfpm_jax.shard`.
+        t_end, dt, save_every, material, bcs, body_force, u0, v0, throw, stabilization: as
+            :func:`mfpm_jax.simulate` (``stabilization="hyperviscosity"`` is not offered).
+        mesh: a one-axis ``jax.sharding.Mesh``; needed unless a :class:`Sharded` is given.
+        observe: optional ``f(t, u) -> pytree``, applied to each saved frame after it is
+            gathered in particle order.
+        chunk: saved frames per jitted chunk (the blow-up check runs once per chunk).
+
+    Returns:
+        :class:`mfpm_jax.Trajectory`. ``mf.solve_static`` has no mesh form: statics run on
+        one host (module docstring).
+    """
+    from ._dynamics import GROWTH_BOUND, SAFETY, Trajectory, critical_dt
+
+    if isinstance(disc_or_sharded, Sharded):
+        sh = disc_or_sharded
+        if mesh is not None and mesh != sh.mesh:
+            raise ValueError("simulate_sharded: `mesh` differs from the mesh the Sharded "
+                             "partition was built on; pass one of them.")
+    else:
+        disc = as_discretization(disc_or_sharded)
+        if mesh is None:
+            raise ValueError("simulate_sharded: pass `mesh=jax.sharding.Mesh(devices, ('p',))` "
+                             "or a partition from mf.shard(disc, mesh).")
+        cache = disc._cache.setdefault("shard", {})
+        if mesh not in cache:
+            cache[mesh] = shard(disc, mesh)
+        sh = cache[mesh]
+    disc = sh.disc
+    material, bcs, body_force = resolve(disc, material, bcs, body_force)
+    t_end = float(t_end)
+    if not (t_end > 0 and math.isfinite(t_end)):
+        raise ValueError(f"simulate_sharded: `t_end` = {t_end}; use a finite time > 0.")
+    if isinstance(save_every, bool) or int(save_every) != save_every or save_every < 1:
+        raise ValueError(f"simulate_sharded: `save_every` = {save_every!r}; use an int >= 1.")
+    save_every = int(save_every)
+    stab = as_stabilization(stabilization)
+    base = disc.problem.material
+    res = resolve_stabilization(disc, base, stab)
+    if res.kind == "hyperviscosity":
+        raise ValueError("simulate_sharded: stabilization='hyperviscosity' is not offered on a "
+                         "mesh; use the default 'caughey', 'rayleigh' or None.")
+    dt_crit = critical_dt(disc, base, stab)
+    dt = SAFETY * dt_crit if dt is None else float(dt)
+    if not dt > 0:
+        raise ValueError(f"simulate_sharded: `dt` = {dt}; use dt > 0 or dt=None.")
+    if dt > dt_crit * (1 + 1e-9):
+        raise ValueError(f"simulate_sharded: `dt` = {dt:.4g} exceeds the critical step "
+                         f"{dt_crit:.4g} with stabilization={res.kind!r}; use dt <= "
+                         f"{dt_crit:.4g} or dt=None.")
+    n_steps = max(1, math.ceil(t_end / dt - 1e-9))
+    dt = t_end / n_steps
+    n_saves, rest = divmod(n_steps, save_every)
+
+    x, dim = disc.points, disc.dim
+    interior = disc.plan.interior
+    U0 = _initial(u0, x, dim)[interior]
+    V0 = _initial(v0, x, dim)[interior]
+    scale = _displacement_scale(disc, material, bcs, body_force, t_end, U0, V0)
+    bound = jnp.inf if scale is None else GROWTH_BOUND * scale
+    lam, mu = material.lame(dim)
+    dtype = x.dtype
+    params = (jnp.asarray(lam, dtype), jnp.asarray(mu, dtype), jnp.asarray(material.rho, dtype),
+              jnp.asarray(bound, dtype))  # fmt: skip
+    traced = is_traced((U0, V0, params))
+    start, run_chunk = program(sh, res, dt, save_every, bcs, body_force)
+    perm = _particle_order(sh)
+
+    def local_state(T, U):
+        U = jnp.where(T["I_valid"][:, :, None], U[T["I_rows"]], 0.0)
+        return U.reshape(-1, dim)
+
+    def start_fn(d, T, p, U0, V0):
+        d2, d1, pts = d
+        V = operator_values(sh, T, d2, d1, p[0], p[1])
+        R = {"points": pts, "rho": p[2], "bound": p[3]}
+        return start(V, T, R, local_state(T, U0), local_state(T, V0))
+
+    def chunk_fn(d, T, p, c, m, n_last):
+        d2, d1, pts = d
+        V = operator_values(sh, T, d2, d1, p[0], p[1])
+        R = {"points": pts, "rho": p[2], "bound": p[3]}
+        return run_chunk(V, T, R, c, m, n_last)
+
+    def frames_fn(fI, fB):
+        return jnp.concatenate([fI, fB], axis=1)[:, perm]
+
+    if traced:
+        # under grad / jit there is no host between chunks: one chunk holds the whole run
+        T = sh.tables
+        d = (disc.d2, disc.d1, x)
+        c, fI, fB = start_fn(d, T, params, U0, V0)
+        c, gI, gB, status, failed = chunk_fn(d, T, params, c, n_saves, rest)
+        frames = frames_fn(jnp.concatenate([fI, gI]), jnp.concatenate([fB, gB]))
+        n_frames = 1 + n_saves + (1 if rest else 0)
+        times = np.concatenate([np.arange(n_saves + 1) * save_every * dt,
+                                [n_steps * dt] if rest else []])[:n_frames]  # fmt: skip
+        return _trajectory(Trajectory, disc, material, dt, n_steps, times, frames, observe,
+                           status[0], failed[0])  # fmt: skip
+
+    dev = _device_data(sh)
+    key = (id(bcs), id(body_force), dt, save_every, res.key)
+    progs = disc._cache.setdefault("shard_programs", {})
+    if key not in progs or progs[key][0] is not sh:
+        rep = NamedSharding(sh.mesh, P())
+        progs[key] = (sh, bcs, body_force, jax.jit(start_fn),
+                      jax.jit(chunk_fn, static_argnums=(4, 5)),
+                      jax.jit(frames_fn, out_shardings=rep))  # fmt: skip
+        while len(progs) > PROGRAM_CACHE:
+            progs.pop(next(iter(progs)))
+    _, _, _, start_j, chunk_j, frames_j = progs[key]
+    host = lambda a: np.asarray(frames_j(*a))
+    U0r, V0r = sh.replicate((np.asarray(U0), np.asarray(V0)))
+    c, fI, fB = start_j(dev["d"], dev["T"], params, U0r, V0r)
+    frames, times = [host((fI, fB))], [np.zeros(1)]
+    chunk = chunk or max(1, min(n_saves, 200))
+    done, status, failed = 0, 0, -1
+    while True:
+        m = min(chunk, n_saves - done)
+        n_last = rest if done + m == n_saves else 0
+        if m == 0 and n_last == 0:
+            break
+        c, fI, fB, st, fl = chunk_j(dev["d"], dev["T"], params, c, m, n_last)
+        frames.append(host((fI, fB)))
+        times.append((done + 1 + np.arange(m)) * save_every * dt)
+        if n_last:
+            times.append(np.array([n_steps * dt]))
+        done += m
+        status, failed = int(np.asarray(st)[0]), int(np.asarray(fl)[0])
+        if status != 0 or n_last or done == n_saves:
+            break
+    frames, times = np.concatenate(frames), np.concatenate(times)
+    if status != 0:  # keep the frames saved before the failing step (all finite)
+        keep = max(int(np.searchsorted(times, (failed - 0.5) * dt)), 1)
+        frames, times = frames[:keep], times[:keep]
+    traj = _trajectory(Trajectory, disc, material, dt, n_steps, times, jnp.asarray(frames),
+                       observe, jnp.int32(status), jnp.int32(failed))  # fmt: skip
+    if status != 0 and throw:
+        what = "a non-finite state" if status == 1 else (
+            f"the displacement grew past {GROWTH_BOUND:.0e} x its scale {scale:.3g}")
+        err = RuntimeError(
+            f"simulate_sharded: {what} at step {failed} (t = {failed * dt:.4g}) with dt = "
+            f"{dt:.4g}; the critical step is {dt_crit:.4g}. The semi-discrete operator may "
+            f"have growing modes (mf.stability.spectrum); frames so far are in err.trajectory.")
+        err.trajectory = traj
+        raise err
+    return traj
+
+
+def _trajectory(cls, disc, material, dt, n_steps, times, frames, observe, status, failed):
+    times = jnp.asarray(times)
+    if observe is None:
+        return cls(times, frames, None, status, failed, disc, material, dt, n_steps)
+    observed = jax.vmap(observe)(times, frames)
+    return cls(times, None, observed, status, failed, disc, material, dt, n_steps)
+
