@@ -129,9 +129,12 @@ class Sharded:
     def replicate(self, tree):
         """A pytree of numpy arrays -> global arrays replicated on every device of the mesh."""
         spec = NamedSharding(self.mesh, P())
-        return jax.tree_util.tree_map(
-            lambda v: jax.make_array_from_callback(np.shape(v), spec, lambda i, v=v: np.asarray(v)[i]),
-            tree)  # fmt: skip
+
+        def put(v):
+            v = np.asarray(v)
+            return jax.make_array_from_callback(v.shape, spec, lambda i: v[i])
+
+        return jax.tree_util.tree_map(put, tree)
 
 
 def shard(problem_or_disc, mesh: Mesh, owner=None) -> Sharded:
@@ -268,7 +271,6 @@ def shard(problem_or_disc, mesh: Mesh, owner=None) -> Sharded:
             raise RuntimeError("internal: a K_BI column has no halo slot")
         BI[q, : len(dofs)] = cols
     tables.update(I_rows=I_rows, B_rows=B_rows, I_valid=I_valid, B_valid=B_valid, nav=nav, BI=BI)
-    return Sharded(disc, mesh, axis, owner,
-                   np.array([len(a) for a in I_s]), np.array([len(a) for a in B_s]), tables,
-                   rounds["I"], rounds["B"],
-                   np.array([len(a) for a in need_I]), np.array([len(a) for a in need_B]))  # fmt: skip
+    count = lambda lists: np.array([len(a) for a in lists])
+    return Sharded(disc, mesh, axis, owner, count(I_s), count(B_s), tables, rounds["I"],
+                   rounds["B"], count(need_I), count(need_B))  # fmt: skip

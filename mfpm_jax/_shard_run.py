@@ -63,9 +63,15 @@ def _displacement_scale(disc, material, bcs, body_force, t_end, U0, V0):
             return jnp.max(jnp.stack(out))
 
         ts = np.linspace(0.0, float(t_end), 257)
+        cache = disc._cache.setdefault("shard_scale", {})
+        key = (id(bcs), id(body_force), L / E)
         try:
-            scale = float(jax.jit(lambda t: jnp.max(jax.vmap(peaks)(t)))(ts))
+            if key not in cache:  # the entry keeps bcs and body_force alive: ids stay unique
+                cache.clear()
+                cache[key] = (bcs, body_force, jax.jit(lambda t: jnp.max(jax.vmap(peaks)(t))))
+            scale = float(cache[key][2](ts))
         except (jax.errors.ConcretizationTypeError, TypeError, ValueError):
+            cache.pop(key, None)
             scale = max(float(peaks(float(t))) for t in ts[::8])
         scale = max(scale, float(jnp.max(jnp.abs(U0))), float(jnp.max(jnp.abs(V0))) * L / c)
         return scale if scale > 0 else 1.0
@@ -192,40 +198,25 @@ def simulate_sharded(
     params = (jnp.asarray(lam, dtype), jnp.asarray(mu, dtype), jnp.asarray(material.rho, dtype),
               jnp.asarray(bound, dtype))  # fmt: skip
     traced = is_traced((U0, V0, params))
-    start, run_chunk = program(sh, res, dt, save_every, bcs, body_force)
-    perm = _particle_order(sh)
-
-    def local_state(T, U):
-        U = jnp.where(T["I_valid"][:, :, None], U[T["I_rows"]], 0.0)
-        return U.reshape(-1, dim)
-
-    def start_fn(d, T, p, U0, V0):
-        d2, d1, pts = d
-        V = operator_values(sh, T, d2, d1, p[0], p[1])
-        R = {"points": pts, "rho": p[2], "bound": p[3]}
-        return start(V, T, R, local_state(T, U0), local_state(T, V0))
-
-    def chunk_fn(d, T, p, c, m, n_last):
-        d2, d1, pts = d
-        V = operator_values(sh, T, d2, d1, p[0], p[1])
-        R = {"points": pts, "rho": p[2], "bound": p[3]}
-        return run_chunk(V, T, R, c, m, n_last)
-
-    def frames_fn(fI, fB):
-        return jnp.concatenate([fI, fB], axis=1)[:, perm]
+    start_fn, chunk_fn, frames_fn = _functions(sh, res, dt, save_every, bcs, body_force)
 
     if traced:
-        # under grad / jit there is no host between chunks: one chunk holds the whole run
-        T = sh.tables
-        d = (disc.d2, disc.d1, x)
-        c, fI, fB = start_fn(d, T, params, U0, V0)
-        c, gI, gB, status, failed = chunk_fn(d, T, params, c, n_saves, rest)
-        frames = frames_fn(jnp.concatenate([fI, gI]), jnp.concatenate([fB, gB]))
-        n_frames = 1 + n_saves + (1 if rest else 0)
+        # Under grad / jit there is no host between chunks: one chunk holds the whole run,
+        # inside one jit (eager shard_map would dispatch per primitive and per device). It is
+        # not cached: its closure may hold the caller's tracers (load values).
+        def run(params, U0, V0):
+            T, d = sh.tables, (disc.d2, disc.d1, x)
+            V = operator_values(sh, disc.d2, disc.d1, params[0], params[1])
+            c, fI, fB = start_fn(V, d, T, params, U0, V0)
+            c, gI, gB, status, failed = chunk_fn(V, d, T, params, c, n_saves, rest)
+            frames = frames_fn(jnp.concatenate([fI, gI]), jnp.concatenate([fB, gB]))
+            return frames, status[0], failed[0]
+
+        frames, status, failed = jax.jit(run)(params, U0, V0)
         times = np.concatenate([np.arange(n_saves + 1) * save_every * dt,
-                                [n_steps * dt] if rest else []])[:n_frames]  # fmt: skip
+                                [n_steps * dt] if rest else []])  # fmt: skip
         return _trajectory(Trajectory, disc, material, dt, n_steps, times, frames, observe,
-                           status[0], failed[0])  # fmt: skip
+                           status, failed)  # fmt: skip
 
     dev = _device_data(sh)
     key = (id(bcs), id(body_force), dt, save_every, res.key)
@@ -233,14 +224,17 @@ def simulate_sharded(
     if key not in progs or progs[key][0] is not sh:
         rep = NamedSharding(sh.mesh, P())
         progs[key] = (sh, bcs, body_force, jax.jit(start_fn),
-                      jax.jit(chunk_fn, static_argnums=(4, 5)),
+                      jax.jit(chunk_fn, static_argnums=(5, 6)),
                       jax.jit(frames_fn, out_shardings=rep))  # fmt: skip
         while len(progs) > PROGRAM_CACHE:
             progs.pop(next(iter(progs)))
     _, _, _, start_j, chunk_j, frames_j = progs[key]
     host = lambda a: np.asarray(frames_j(*a))
     U0r, V0r = sh.replicate((np.asarray(U0), np.asarray(V0)))
-    c, fI, fB = start_j(dev["d"], dev["T"], params, U0r, V0r)
+    # the values on the host, from the single-device build (compiled once per structure)
+    # (lam, mu as material.lame gives them, as critical_dt passed them: no new compile)
+    V = sh.put(operator_values(sh, disc.d2, disc.d1, lam, mu, xp=np))
+    c, fI, fB = start_j(V, dev["d"], dev["T"], params, U0r, V0r)
     frames, times = [host((fI, fB))], [np.zeros(1)]
     chunk = chunk or max(1, min(n_saves, 200))
     done, status, failed = 0, 0, -1
@@ -249,7 +243,7 @@ def simulate_sharded(
         n_last = rest if done + m == n_saves else 0
         if m == 0 and n_last == 0:
             break
-        c, fI, fB, st, fl = chunk_j(dev["d"], dev["T"], params, c, m, n_last)
+        c, fI, fB, st, fl = chunk_j(V, dev["d"], dev["T"], params, c, m, n_last)
         frames.append(host((fI, fB)))
         times.append((done + 1 + np.arange(m)) * save_every * dt)
         if n_last:
@@ -274,6 +268,51 @@ def simulate_sharded(
         err.trajectory = traj
         raise err
     return traj
+
+
+def _functions(sh, res, dt, save_every, bcs, body_force):
+    """``(start_fn, chunk_fn, frames_fn)``: the program on global arrays (jit each)."""
+    start, run_chunk = program(sh, res, dt, save_every, bcs, body_force)
+    perm = _particle_order(sh)
+    dim = sh.disc.dim
+
+    def local_state(T, U):
+        U = jnp.where(T["I_valid"][:, :, None], U[T["I_rows"]], 0.0)
+        return U.reshape(-1, dim)
+
+    def start_fn(V, d, T, p, U0, V0):
+        R = {"points": d[2], "rho": p[2], "bound": p[3]}
+        return start(V, T, R, local_state(T, U0), local_state(T, V0))
+
+    def chunk_fn(V, d, T, p, c, m, n_last):
+        R = {"points": d[2], "rho": p[2], "bound": p[3]}
+        return run_chunk(V, T, R, c, m, n_last)
+
+    def frames_fn(fI, fB):
+        return jnp.concatenate([fI, fB], axis=1)[:, perm]
+
+    return start_fn, chunk_fn, frames_fn
+
+
+def compiled_chunk(sh: Sharded, dt: float, stabilization=DEFAULT_STABILIZATION,
+                   save_every: int = 1, m: int = 1):
+    """``(compiled, args)``: the jitted chunk of ``m`` saved groups on the problem's own
+    material and loads, compiled, and arguments to call it with (for HLO checks and
+    per-step timing; single process)."""
+    disc = sh.disc
+    material, bcs, body_force = resolve(disc, None, None, None)
+    res = resolve_stabilization(disc, material, as_stabilization(stabilization))
+    start_fn, chunk_fn, _ = _functions(sh, res, float(dt), save_every, bcs, body_force)
+    lam, mu = material.lame(disc.dim)
+    dev = _device_data(sh)
+    V = sh.put(operator_values(sh, disc.d2, disc.d1, lam, mu, xp=np))
+    x = disc.points
+    params = tuple(jnp.asarray(v, x.dtype) for v in (lam, mu, material.rho, jnp.inf))
+    U0 = sh.replicate(np.zeros((len(disc.plan.interior), disc.dim)))
+    c, _, _ = jax.jit(start_fn)(V, dev["d"], dev["T"], params, U0, U0)
+    args = (V, dev["d"], dev["T"], params, c)
+    compiled = jax.jit(chunk_fn, static_argnums=(5, 6)).lower(*args, m, 0).compile()
+    return compiled, args
 
 
 def _trajectory(cls, disc, material, dt, n_steps, times, frames, observe, status, failed):

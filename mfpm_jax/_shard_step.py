@@ -64,38 +64,45 @@ class State(NamedTuple):
     step: jax.Array
 
 
-def operator_values(sh, tables, d2, d1, lam, mu):
-    """Per-shard operator values ``[P, ...]`` from the material (JAX, traceable).
+def operator_values(sh, d2, d1, lam, mu, xp=jnp):
+    """Per-shard operator values ``[P, ...]`` from the material.
 
     The global condensed blocks (``_condense._builder``, the single-device step's own build)
-    are gathered into the shards' slots with the host tables.
+    are gathered into the shards' slots with the host tables. With ``xp=numpy`` the gather
+    runs on the host (concrete values: nothing more to compile), with ``jax.numpy`` it is
+    traced (gradients flow to the material).
     """
-    disc = sh.disc
+    disc, T = sh.disc, sh.tables
     s, dim = disc.structure, disc.dim
     bl = blocks(s)
     arr = _builder(s)(d2, d1, lam, mu)
+    if xp is np:
+        arr = jax.tree_util.tree_map(np.asarray, arr)
     nB_dofs = len(bl.B)
-    Pn, nI, nB = sh.P, sh.nI, sh.nB
-    own = (tables["B_rows"][:, :, None] * dim + jnp.arange(dim)).reshape(Pn, nB * dim)
-    bvalid = jnp.repeat(tables["B_valid"], dim, axis=1)
-    nav = jnp.where(tables["I_valid"][:, :, None, None], arr["nav"][tables["I_rows"]], 0.0)
-    BI = jnp.where(bvalid[:, :, None], arr["BI"][own], 0.0)
-    scale = jnp.where(bvalid, arr["scale"][own], 1.0)
+    Pn, nB = sh.P, sh.nB
+    own = (T["B_rows"][:, :, None] * dim + np.arange(dim)).reshape(Pn, nB * dim)
+    bvalid = np.repeat(T["B_valid"], dim, axis=1)
+    nav = xp.where(T["I_valid"][:, :, None, None], arr["nav"][T["I_rows"]], 0.0)
+    BI = xp.where(bvalid[:, :, None], arr["BI"][own], 0.0)
+    scale = xp.where(bvalid, arr["scale"][own], 1.0)
     out = {"nav": nav, "BI": BI, "scale": scale}
     if bl.block_local:
-        eye = jnp.eye(dim, dtype=nav.dtype)
-        out["bb"] = jnp.where(tables["B_valid"][:, :, None, None], arr["bb"][tables["B_rows"]],
-                              eye)  # fmt: skip
+        eye = np.eye(dim)
+        out["bb"] = xp.where(T["B_valid"][:, :, None, None], arr["bb"][T["B_rows"]], eye)
     else:
         if bl.bb_solver is None:
             inv = arr["bb"]  # the dense inverse the single-device step uses
+        elif xp is np:
+            K = np.zeros((nB_dofs, nB_dofs))
+            np.add.at(K, (bl.rows["BB"], bl.cols["BB"]), arr["bb"])
+            inv = np.linalg.inv(K)
         else:
             K = jnp.zeros((nB_dofs, nB_dofs), nav.dtype)
             inv = jnp.linalg.inv(K.at[bl.rows["BB"], bl.cols["BB"]].add(arr["bb"]))
         # columns in the all-gathered order (shard-major slots); padding columns are zero
-        gathered = jnp.where(bvalid, own, nB_dofs).reshape(-1)
-        inv = jnp.concatenate([inv, jnp.zeros((nB_dofs, 1), inv.dtype)], axis=1)
-        out["kbb"] = jnp.where(bvalid[:, :, None], inv[own][:, :, gathered], 0.0)
+        gathered = np.where(bvalid, own, nB_dofs).reshape(-1)
+        inv = xp.concatenate([inv, xp.zeros((nB_dofs, 1), inv.dtype)], axis=1)
+        out["kbb"] = xp.where(bvalid[:, :, None], inv[own][:, :, gathered], 0.0)
     return out
 
 

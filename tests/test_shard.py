@@ -1,0 +1,252 @@
+"""Sharded dynamics (mf.shard, mf.simulate_sharded) against the single-device mf.simulate.
+
+JAX reads the forced host device count once, at start-up, so every body runs in a fresh
+Python process with ``XLA_FLAGS=--xla_force_host_platform_device_count=4`` and reports its
+measurements as one JSON line; the assertions are made here.
+"""
+
+import json
+import os
+import pathlib
+import socket
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+PRELUDE = """
+import json
+import jax
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh
+import mfpm_jax as mf
+
+def mesh(n):
+    return Mesh(np.array(jax.devices()[:n]), ("p",))
+
+def rel(a, b):
+    a, b = np.asarray(a), np.asarray(b)
+    return float(np.abs(a - b).max() / np.abs(b).max())
+
+def traction_bar():
+    return mf.discretize(mf.scenes.impulse_bar(n=150).problem, k=9, weights="kernel")
+
+def displacement_bar():
+    p = mf.scenes.impulse_bar(n=150).problem
+    pull = lambda x, t: jnp.zeros_like(x).at[:, 0].set(0.01 * jnp.sin(4.0 * t))
+    bcs = {1: mf.Displacement(0.0), 2: mf.Displacement(0.0), 3: mf.Displacement(pull)}
+    return mf.discretize(mf.Problem(p.cloud, p.material, bcs), k=9, weights="kernel")
+
+def bar_u0(x):
+    return jnp.stack([0.01 * jnp.sin(np.pi * x[:, 0]) * x[:, 1], 0 * x[:, 0]], axis=1)
+
+def annulus():
+    return mf.discretize(mf.scenes.annulus(n=300).problem, k=13, weights="kernel")
+
+def annulus_v0(x):
+    from mfpm_jax.scenes import _exact
+    return _exact.annulus_velocity(x, 0.0)
+
+def uneven(disc, n_parts):
+    # blocks of very different sizes: cuts at x-quantiles 0.1, 0.35, 0.55 (P = 4)
+    x = np.asarray(disc.points)[:, 0]
+    cuts = np.quantile(x, [0.1, 0.35, 0.55][: n_parts - 1])
+    return np.searchsorted(cuts, x, side="right")
+"""
+
+
+def run_body(body: str, devices: int = 4, timeout: int = 600, env_extra=None) -> dict:
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+               PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")  # fmt: skip
+    env.update(env_extra or {})
+    code = PRELUDE + textwrap.dedent(body)
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=timeout)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-4000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+# Each scene runs undamped and with the default Caughey damping; the device counts rotate so
+# that P = 2, 3 and 4 each meet traction and displacement boundaries, and one run uses a
+# partition with blocks of very different sizes.
+CASES = {
+    "traction_bar": ("traction_bar()", "None", "{'u0': bar_u0}", [(3, "rcb"), (4, "uneven")]),
+    "displacement_bar": ("displacement_bar()", "None", "{'u0': bar_u0}", [(4, "rcb"), (2, "rcb")]),
+    "annulus": ("annulus()", "None", "{'v0': annulus_v0}", [(2, "rcb"), (3, "uneven")]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_sharded_equals_single_device(case):
+    make, _, kwargs, runs = CASES[case]
+    out = run_body(f"""
+        disc = {make}
+        kw = {kwargs}
+        res = {{}}
+        for stab, (n_parts, part) in zip((None, "caughey"), {runs!r}):
+            dt = 0.9 * mf.critical_dt(disc, stabilization=stab)
+            ref = mf.simulate(disc, 100 * dt, dt=dt, save_every=7, stabilization=stab, **kw)
+            owner = uneven(disc, n_parts) if part == "uneven" else None
+            sh = mf.shard(disc, mesh(n_parts), owner=owner)
+            tr = mf.simulate_sharded(sh, 100 * dt, dt=dt, save_every=7, stabilization=stab, **kw)
+            res[str(stab)] = {{"P": n_parts, "rel": rel(tr.displacement, ref.displacement),
+                              "times": rel(tr.times[1:], ref.times[1:]),
+                              "n_frames": [len(tr.times), len(ref.times)],
+                              "n_steps": tr.n_steps, "sizes": sh.n_interior.tolist(),
+                              "moved": float(np.abs(np.asarray(ref.displacement[-1])).max()),
+                              "result": int(tr.result)}}
+        print(json.dumps(res))
+    """)
+    assert set(out) == {"None", "caughey"}
+    for stab, r in out.items():
+        assert r["n_steps"] >= 100 and r["n_frames"][0] == r["n_frames"][1] == 16, r
+        assert r["result"] == 0 and r["moved"] > 1e-4, r  # the run did something
+        assert r["rel"] <= 1e-12, (stab, r)
+        assert r["times"] <= 1e-14, (stab, r)
+    sizes = [r["sizes"] for r in out.values()]
+    if any(p == "uneven" for _, p in CASES[case][3]):
+        assert any(max(s) > 1.5 * min(s) for s in sizes), sizes
+
+
+def test_gradients_through_sharded_rollout_match_single_device():
+    out = run_body("""
+        disc = traction_bar()
+        dt = 0.9 * mf.critical_dt(disc)
+        x = disc.points
+        u0 = bar_u0(x)
+
+        def loss(simulate, E, u0):
+            mat = mf.Material(E=E, nu=0.0, rho=100.0)
+            tr = simulate(disc, 40 * dt, dt=dt, save_every=10, material=mat, u0=u0)
+            return jnp.sum(tr.displacement ** 2)
+
+        sharded = lambda d, *a, **k: mf.simulate_sharded(d, *a, mesh=mesh(3), **k)
+        g1 = jax.grad(lambda E, u: loss(mf.simulate, E, u), argnums=(0, 1))(100.0, u0)
+        g3 = jax.grad(lambda E, u: loss(sharded, E, u), argnums=(0, 1))(100.0, u0)
+        interior = disc.plan.interior
+        print(json.dumps({"E": rel(g3[0], g1[0]), "gE": float(g1[0]),
+                          "u0": rel(g3[1][interior], g1[1][interior]),
+                          "gu0": float(np.abs(np.asarray(g1[1])).max())}))
+    """)
+    assert abs(out["gE"]) > 0 and out["gu0"] > 0, out
+    assert out["E"] <= 1e-10 and out["u0"] <= 1e-10, out
+
+
+def test_compiled_step_gathers_no_state_sized_array():
+    out = run_body("""
+        import re
+        from mfpm_jax._shard_run import compiled_chunk
+        pat = re.compile(r"= (\\w+)\\[([0-9,]*)\\][^=]* (all-gather|collective-permute|"
+                         r"all-reduce|all-to-all|reduce-scatter)(-start)?\\(")
+        res = {}
+        for name, disc in (("traction", traction_bar()), ("displacement", displacement_bar())):
+            sh = mf.shard(disc, mesh(4))
+            comp, _ = compiled_chunk(sh, 0.9 * mf.critical_dt(disc), stabilization="caughey")
+            ops = []
+            for line in comp.as_text().splitlines():
+                m = pat.search(line)
+                if m:
+                    n = int(np.prod([int(v) for v in m.group(2).split(",") if v]))
+                    ops.append([m.group(3), n])
+            res[name] = {"ops": ops, "state": sh.P * sh.nI * disc.dim,
+                         "boundary": sh.P * sh.nB * disc.dim, "block": sh.nI * disc.dim}
+        print(json.dumps(res))
+    """)
+    for name, r in out.items():
+        kinds = {op for op, _ in r["ops"]}
+        assert "collective-permute" in kinds, r  # the halo exchange is there
+        for op, n in r["ops"]:
+            if op == "all-gather":  # only the boundary residual of a traction K_BB solve
+                assert name == "traction" and n == r["boundary"] < r["state"], r
+            elif op == "collective-permute":
+                assert n < r["block"] / 2, r  # a halo, not a block
+            else:
+                assert n == 1, r  # the once-per-chunk blow-up flags
+    assert any(op == "all-gather" for op, _ in out["traction"]["ops"])
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+DISTRIBUTED = """
+import os
+process_id, port = int(os.environ["MFPM_PROCESS"]), int(os.environ["MFPM_PORT"])
+if process_id >= 0:
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processes=2,
+                               process_id=process_id, initialization_timeout=60)
+disc = traction_bar()
+dt = 0.9 * mf.critical_dt(disc)
+devices = jax.devices()
+tr = mf.simulate_sharded(disc, 100 * dt, dt=dt, save_every=25, mesh=Mesh(np.array(devices), ("p",)),
+                         u0=bar_u0)
+np.save(os.environ["MFPM_OUT"], np.asarray(tr.displacement))
+print(json.dumps({"processes": jax.process_count(), "devices": len(devices),
+                  "local": len(jax.local_devices())}))
+if process_id >= 0:
+    jax.distributed.shutdown()
+"""
+
+
+def test_two_processes_equal_one_process(tmp_path):
+    port = _free_port()
+    env = lambda pid, devices, name: dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu",
+        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", MFPM_PROCESS=str(pid),
+        MFPM_PORT=str(port), MFPM_OUT=str(tmp_path / name))  # fmt: skip
+    code = PRELUDE + DISTRIBUTED
+    procs = [subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env(i, 2, f"p{i}.npy"),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i in range(2)]  # fmt: skip
+    one = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env(-1, 4, "one.npy"),
+                         capture_output=True, text=True, timeout=300)  # fmt: skip
+    outs = []
+    for p in procs:
+        try:
+            o, e = p.communicate(timeout=300)
+        finally:
+            p.kill()
+        assert p.returncode == 0, e[-4000:]
+        outs.append(json.loads(o.strip().splitlines()[-1]))
+    assert one.returncode == 0, one.stderr[-4000:]
+    assert all(o == {"processes": 2, "devices": 4, "local": 2} for o in outs), outs
+    import numpy as np
+
+    ref = np.load(tmp_path / "one.npy")
+    assert np.abs(ref[-1]).max() > 1e-4
+    for i in range(2):
+        u = np.load(tmp_path / f"p{i}.npy")
+        assert u.shape == ref.shape
+        assert np.abs(u - ref).max() <= 1e-12 * np.abs(ref).max()
+
+
+def test_bad_mesh_and_owner_name_the_argument():
+    out = run_body("""
+        disc = traction_bar()
+        msgs = {}
+        two = Mesh(np.array(jax.devices()[:4]).reshape(2, 2), ("a", "b"))
+        for name, call in (("axes", lambda: mf.shard(disc, two)),
+                           ("owner", lambda: mf.shard(disc, mesh(2), owner=np.zeros(3, int))),
+                           ("empty", lambda: mf.shard(disc, mesh(3), owner=np.zeros(disc.n, int))),
+                           ("mesh", lambda: mf.simulate_sharded(disc, 1.0)),
+                           ("hyper", lambda: mf.simulate_sharded(disc, 1.0, mesh=mesh(2),
+                                                                 stabilization="hyperviscosity"))):
+            try:
+                call()
+                msgs[name] = None
+            except ValueError as e:
+                msgs[name] = str(e)
+        print(json.dumps(msgs))
+    """)
+    assert "exactly one axis" in out["axes"]
+    assert "`owner`" in out["owner"] and "shape" in out["owner"]
+    assert "own no particle" in out["empty"]
+    assert "`mesh=" in out["mesh"]
+    assert "hyperviscosity" in out["hyper"]
