@@ -11,7 +11,7 @@ For each device count P, undamped and with the default Caughey damping:
    = n_steps, one saved frame, median of 3 warm calls divided by the steps; the single-device
    ``mf.simulate`` per step is timed in the same run (marginal cost between two step counts);
 3. bytes a device moves per step through collectives against the copy bandwidth of a large
-   numpy array measured in the same run.
+   numpy array measured in the same run (an all-gather is counted at its full output size).
 
 Forced host devices share the machine's cores, so time per step does not fall with P here:
 the rows show the overhead of the exchange, not a speed-up (no GPU or second host was
@@ -71,11 +71,11 @@ def copy_bandwidth():
 
 
 def step_collectives(hlo):
-    """Collectives inside the inner (per-step) loop: op name with two nested loop bodies."""
+    """Collectives inside the step loop (a chunk of one saved group: the only loop left)."""
     out = {"collective-permute": [0, 0], "all-gather": [0, 0], "all-reduce": [0, 0]}
     for line in hlo.splitlines():
         m = _COLL.search(line)
-        if m and m.group(5).count("while/body") >= 2:
+        if m and "while/body" in m.group(5):
             n = int(np.prod([int(v) for v in m.group(2).split(",") if v]))
             out[m.group(3)][0] += 1
             out[m.group(3)][1] += n * _ITEM[m.group(1)]
@@ -120,8 +120,7 @@ def main():
                 row = {"bc": bc, "damping": str(damping), "n": disc.n, "P": P,
                        "own_interior_max": sh.nI, "halo_exact_B_max": max(hb["exact_per_shard"]),
                        "halo_padded_B": hb["padded_per_shard"],
-                       "exchanges_step": (coll["collective-permute"][0]
-                                          // max(len(sh.rounds_I) + len(sh.rounds_B), 1)),
+                       "exchanges_step": 2 if damping is None else 5,  # _shard_step.py
                        "ppermute_step": coll["collective-permute"][0],
                        "allgather_step": coll["all-gather"][0],
                        "allgather_B": coll["all-gather"][1], "bytes_step": moved,

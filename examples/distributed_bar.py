@@ -33,8 +33,9 @@ def run(args):
 
     jax.config.update("jax_enable_x64", True)
     if args.processes > 1:
-        if jax.default_backend() == "cpu":
-            jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        # CPU devices need a collectives backend across processes (GPUs use NCCL); asking
+        # for the backend here would start XLA before initialize, which is an error
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
         jax.distributed.initialize(coordinator_address=args.coordinator,
                                    num_processes=args.processes, process_id=args.process_id,
                                    initialization_timeout=120)  # fmt: skip
