@@ -50,7 +50,7 @@ FIELDS = ["bc", "damping", "n", "P", "own_interior_max", "halo_exact_B_max", "ha
           "exchanges_step", "ppermute_step", "allgather_step", "allgather_B", "bytes_step",
           "t_step_ms", "t_single_ms", "ratio_single", "copy_bw_GBs", "t_copy_ms", "load"]
 _COLL = re.compile(r"= (\w+)\[([0-9,]*)\][^=]* (all-gather|collective-permute|all-reduce)"
-                   r"(-start)?\(.*op_name=\"([^\"]*)\"")
+                   r"(-start)?\(")
 _ITEM = {"f64": 8, "f32": 4, "s32": 4, "pred": 1}
 
 
@@ -71,14 +71,26 @@ def copy_bandwidth():
 
 
 def step_collectives(hlo):
-    """Collectives inside the step loop (a chunk of one saved group: the only loop left)."""
-    out = {"collective-permute": [0, 0], "all-gather": [0, 0], "all-reduce": [0, 0]}
+    """Collectives in the body of the step loop (a chunk of one saved group has one loop;
+    the saved frame's boundary recovery sits outside it)."""
+    comps, name = {}, None
     for line in hlo.splitlines():
-        m = _COLL.search(line)
-        if m and "while/body" in m.group(5):
-            n = int(np.prod([int(v) for v in m.group(2).split(",") if v]))
-            out[m.group(3)][0] += 1
-            out[m.group(3)][1] += n * _ITEM[m.group(1)]
+        head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
+        if head:
+            name = head.group(1)
+            comps[name] = []
+        elif name is not None:
+            comps[name].append(line)
+    bodies = {m.group(1) for lines in comps.values() for line in lines
+              for m in [re.search(r"body=%?([\w.\-]+)", line)] if m and " while(" in line}
+    out = {"collective-permute": [0, 0], "all-gather": [0, 0], "all-reduce": [0, 0]}
+    for body in bodies:
+        for line in comps.get(body, []):
+            m = _COLL.search(line)
+            if m:
+                n = int(np.prod([int(v) for v in m.group(2).split(",") if v]))
+                out[m.group(3)][0] += 1
+                out[m.group(3)][1] += n * _ITEM[m.group(1)]
     return out
 
 
