@@ -23,11 +23,11 @@ from jax.sharding import PartitionSpec as P
 from ._checks import is_traced
 from ._problem import evaluate
 from ._shard import Sharded, shard
-from ._shard_step import operator_values, program
+from ._shard_step import State, operator_values, program
 from ._solve import as_discretization, body_force_at, boundary_rhs, resolve
 from ._stabilize import DEFAULT_STABILIZATION, as_stabilization, resolve_stabilization
 
-__all__ = ["simulate_sharded"]
+__all__ = ["simulate_sharded", "state_to_particles", "state_from_particles"]
 
 PROGRAM_CACHE = 8  # compiled programs kept per partition (least recently used dropped)
 
@@ -322,3 +322,71 @@ def _trajectory(cls, disc, material, dt, n_steps, times, frames, observe, status
     observed = jax.vmap(observe)(times, frames)
     return cls(times, None, observed, status, failed, disc, material, dt, n_steps)
 
+
+
+def _host(x):
+    """A global array on the host, gathered from every process if needed."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)
+
+
+def state_to_particles(sh: Sharded, state: State) -> dict:
+    """A sharded :class:`State` in the cloud's order, independent of the partition (host).
+
+    Returns:
+        ``{"s_prev", "s_cur": [nI_particles, dim]`` in ``disc.plan.interior`` order,
+        ``"sB_prev": [nB_particles, dim]`` (boundary particles ascending) or None undamped,
+        ``"status", "failed", "step": int}`` (status and failed reduced over the shards).
+        :func:`state_from_particles` places it on any partition, so a saved state restores
+        on another device count.
+    """
+    T = sh.tables
+    rows_I = np.concatenate([q * sh.nI + np.arange(sh.n_interior[q]) for q in range(sh.P)])
+    order_I = np.concatenate([T["I_rows"][q, : sh.n_interior[q]] for q in range(sh.P)])
+    rows_B = np.concatenate([q * sh.nB + np.arange(sh.n_boundary[q]) for q in range(sh.P)])
+    order_B = np.concatenate([T["B_rows"][q, : sh.n_boundary[q]] for q in range(sh.P)])
+    out = {}
+    for name in ("s_prev", "s_cur"):
+        v = _host(getattr(state, name))
+        out[name] = np.empty((len(order_I), v.shape[1]), v.dtype)
+        out[name][order_I] = v[rows_I]
+    sB = _host(state.sB_prev)
+    out["sB_prev"] = None
+    if sB.shape[0]:
+        out["sB_prev"] = np.empty((len(order_B), sB.shape[1]), sB.dtype)
+        out["sB_prev"][order_B] = sB[rows_B]
+    failed = _host(state.failed)
+    out["status"] = int(_host(state.status).max())
+    out["failed"] = int(failed[failed >= 0].min()) if np.any(failed >= 0) else -1
+    out["step"] = int(_host(state.step)[0])
+    return out
+
+
+def state_from_particles(sh: Sharded, saved: dict) -> State:
+    """:func:`state_to_particles`'s dict -> a :class:`State` sharded over ``sh``'s mesh."""
+    T, dim = sh.tables, sh.disc.dim
+    spec = NamedSharding(sh.mesh, P(sh.axis))
+
+    def place(values, rows, valid, width):
+        v = np.where(valid[:, :, None], np.asarray(values)[rows], 0.0).reshape(-1, width)
+        return jax.make_array_from_callback(v.shape, spec, lambda i: v[i])
+
+    n_int = len(sh.disc.plan.interior)
+    for name in ("s_prev", "s_cur"):
+        if np.shape(saved[name]) != (n_int, dim):
+            raise ValueError(f"state_from_particles: `{name}` has shape "
+                             f"{np.shape(saved[name])}; expected ({n_int}, {dim}).")
+    s_prev = place(saved["s_prev"], T["I_rows"], T["I_valid"], dim)
+    s_cur = place(saved["s_cur"], T["I_rows"], T["I_valid"], dim)
+    if saved.get("sB_prev") is None:
+        sB = np.zeros((0, dim))
+        sB_prev = jax.make_array_from_callback(sB.shape, spec, lambda i: sB[i])
+    else:
+        sB_prev = place(saved["sB_prev"], T["B_rows"], T["B_valid"], dim)
+    ints = {k: np.full(sh.P, saved[k], np.int32) for k in ("status", "failed", "step")}
+    ints = {k: jax.make_array_from_callback(v.shape, spec, lambda i, v=v: v[i])
+            for k, v in ints.items()}  # fmt: skip
+    return State(s_prev, s_cur, sB_prev, ints["status"], ints["failed"], ints["step"])

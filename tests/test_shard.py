@@ -250,3 +250,31 @@ def test_bad_mesh_and_owner_name_the_argument():
     assert "own no particle" in out["empty"]
     assert "`mesh=" in out["mesh"]
     assert "hyperviscosity" in out["hyper"]
+
+
+def test_state_round_trips_through_particle_order_across_device_counts():
+    out = run_body("""
+        from mfpm_jax._shard_run import state_from_particles, state_to_particles
+        disc = traction_bar()
+        rng = np.random.default_rng(0)
+        nI, nB = len(disc.plan.interior), disc.n - len(disc.plan.interior)
+        saved = {"s_prev": rng.standard_normal((nI, 2)), "s_cur": rng.standard_normal((nI, 2)),
+                 "sB_prev": rng.standard_normal((nB, 2)), "status": 0, "failed": -1, "step": 37}
+        sh4 = mf.shard(disc, mesh(4))
+        sh2 = mf.shard(disc, mesh(2), owner=uneven(disc, 2))
+        st4 = state_from_particles(sh4, saved)
+        mid = state_to_particles(sh4, st4)
+        st2 = state_from_particles(sh2, mid)
+        back = state_to_particles(sh2, st2)
+        err = max(float(np.abs(b[k] - saved[k]).max()) for b in (mid, back)
+                  for k in ("s_prev", "s_cur", "sB_prev"))
+        pad = np.asarray(st4.s_cur).reshape(4, sh4.nI, 2)[~sh4.tables["I_valid"]]
+        print(json.dumps({"err": err, "ints": [back[k] for k in ("status", "failed", "step")],
+                          "devices": len(st4.s_cur.sharding.device_set),
+                          "shape4": list(st4.s_cur.shape), "shape2": list(st2.s_cur.shape),
+                          "pad": float(np.abs(pad).max(initial=0.0)),
+                          "n_pad": int(pad.shape[0])}))
+    """)
+    assert out["err"] == 0.0 and out["ints"] == [0, -1, 37], out
+    assert out["devices"] == 4 and out["shape4"] != out["shape2"], out
+    assert out["pad"] == 0.0, out
