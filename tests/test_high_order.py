@@ -125,9 +125,9 @@ def test_order_two_is_the_default_and_order_validated():
         np.testing.assert_array_equal(np.asarray(a.d2[r]), np.asarray(b.d2[r]))
     with pytest.raises(ValueError, match="`order` = 5; use 2"):
         mf.discretize(sc.problem, order=5)
-    with pytest.raises(ValueError, match="`order` = 3.0"):
+    with pytest.raises(ValueError, match="`order` = 2.5"):
         mf.operators(np.linspace(0, 1, 10)[:, None], mf.knn(np.linspace(0, 1, 10)[:, None], 5),
-                     order=3.0)
+                     order=2.5)
     with pytest.raises(ValueError, match="k_boundary` applies at orders 3 and 4"):
         mf.discretize(sc.problem, k_boundary=9)
     with pytest.raises(ValueError, match=r"`k` = 4 is below the 5 neighbours"):
