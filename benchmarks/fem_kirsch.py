@@ -26,8 +26,12 @@ Discretisation
 * BCs: roller on x = 0 (u_x = 0) and y = 0 (u_y = 0) as Dirichlet on the normal component
   only (tangential traction zero, natural); exact traction on x = 1 and y = 1 as a facet linear
   form with sigma_exact(x_q) . n at the facet quadrature points; hole natural (free).
-* Solve: ``scipy.sparse.linalg.spsolve`` on the condensed system (plain; SuperLU unless
-  scikit-umfpack is installed).
+* Solve: the fastest SPD solver that installs, on the condensed (SPD) system: PARDISO's
+  Cholesky (``mtype = 2``) through the project's MKL binding (``mfpm_jax/_linsolve/_pardiso.py``,
+  loaded by file so that no JAX is imported) where ``libmkl_rt`` loads, else SuperLU through
+  ``spsolve(..., use_umfpack=False)`` (plain ``spsolve`` switches to UMFPACK silently when
+  scikit-umfpack is importable, so its timings would depend on the environment). The
+  ``solver`` field of each result names the one used; ``--solver superlu`` forces SuperLU.
 * SIF: sigma_xx at the vertex (0, a), from the FE gradient evaluated *at that vertex* in every
   element adjacent to it, then averaged (unweighted). For P1 that is the average of the
   constant element stresses of the adjacent elements (nodal averaging); for P2 it is the
@@ -174,7 +178,7 @@ def _sizes(n_target, order, graded):
 
 
 def solve_kirsch_fem(n_target, order=2, graded=False, a=0.2, E=E_DEFAULT, nu=NU_DEFAULT,
-                     sigma0=SIGMA0_DEFAULT, curved=True) -> dict:
+                     sigma0=SIGMA0_DEFAULT, curved=True, solver="auto") -> dict:
     """Solve the Kirsch plate with scikit-fem P1/P2 on an O-grid of ~``n_target`` dofs.
 
     Args:
@@ -185,14 +189,25 @@ def solve_kirsch_fem(n_target, order=2, graded=False, a=0.2, E=E_DEFAULT, nu=NU_
         a: hole radius.
         E, nu, sigma0: material and load (plane stress).
         curved: for P2, put the hole mid-edge nodes on the arc (``MeshTri2``).
+        solver: ``"auto"`` (PARDISO Cholesky where it loads, else SuperLU), ``"pardiso"`` or
+            ``"superlu"`` (see :func:`spd_solve`).
 
     Returns:
         dict with method, graded, n_dofs, n_nodes, sif, sif_error, displacement_l2, timings
         (mesh, assemble, solve, post, total; seconds), and n_theta, n_s, n_elements.
     """
     import skfem
-    from skfem import (Basis, ElementTriP1, ElementTriP2, ElementVector, FacetBasis, LinearForm,
-                       MeshTri1, MeshTri2, asm)
+    from skfem import (
+        Basis,
+        ElementTriP1,
+        ElementTriP2,
+        ElementVector,
+        FacetBasis,
+        LinearForm,
+        MeshTri1,
+        MeshTri2,
+        asm,
+    )
     from skfem.helpers import dot
     from skfem.models.elasticity import lame_parameters, linear_elasticity
 
@@ -255,7 +270,7 @@ def solve_kirsch_fem(n_target, order=2, graded=False, a=0.2, E=E_DEFAULT, nu=NU_
     u = np.zeros(basis.N)
     I = basis.complement_dofs(D)
     Kc = K[I][:, I].tocsc()
-    u[I] = spla.spsolve(Kc, f[I])
+    u[I], solver_name = spd_solve(Kc, f[I], solver)
     t_solve = time.perf_counter() - t0
 
     # ---- post --------------------------------------------------------------------------
@@ -300,9 +315,36 @@ def solve_kirsch_fem(n_target, order=2, graded=False, a=0.2, E=E_DEFAULT, nu=NU_
         "n_s": n_s,
         "n_elements": int(mesh.t.shape[1]),
         "curved_hole": bool(order == 2 and curved),
-        "solver": "scipy.sparse.linalg.spsolve",
+        "solver": solver_name,
         "skfem_version": getattr(skfem, "__version__", "?"),
     }
+
+
+def _pardiso_module():
+    """``mfpm_jax/_linsolve/_pardiso.py`` loaded by path (it imports numpy and scipy only)."""
+    import importlib.util
+
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                        "mfpm_jax", "_linsolve", "_pardiso.py")  # fmt: skip
+    spec = importlib.util.spec_from_file_location("_mfpm_fem_pardiso", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def spd_solve(K, f, solver="auto"):
+    """Solve the SPD system ``K u = f``; returns ``(u, name of the solver used)``."""
+    if solver in ("auto", "pardiso"):
+        pardiso = _pardiso_module()
+        if pardiso.available():
+            fac = pardiso.PardisoFactor(K, spd=True)
+            try:
+                return fac.solve(f), "PARDISO Cholesky (MKL, mtype 2)"
+            finally:
+                fac.close()
+        if solver == "pardiso":
+            raise ValueError(f"--solver pardiso: {pardiso.load_error()}")
+    return spla.spsolve(K.tocsc(), f, use_umfpack=False), "SuperLU (scipy spsolve)"
 
 
 # --------------------------------------------------------------------------------------------
@@ -320,8 +362,19 @@ P1_TIME_CAP_S = 30.0
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes only, no CSV unless --csv")
-    ap.add_argument("--csv", default=None, help="CSV path (default benchmarks/results/fem_kirsch.csv)")
+    ap.add_argument("--csv", default=None,
+                    help="CSV path (default benchmarks/results/fem_kirsch.csv)")
+    ap.add_argument("--solver", default="auto", choices=("auto", "pardiso", "superlu"))
+    ap.add_argument("--compare", type=int, default=None, metavar="DOFS",
+                    help="only time P2 graded at ~DOFS with PARDISO and SuperLU (3 runs each)")
     args = ap.parse_args(argv)
+    if args.compare:
+        for _ in range(3):
+            for s in ("pardiso", "superlu"):
+                r = solve_kirsch_fem(args.compare, order=2, graded=True, solver=s)
+                print(f"P2 graded {r['n_dofs']} dofs, {r['solver']}: solve "
+                      f"{r['timings']['solve']:.3f} s, sif_error {r['sif_error']:.3e}", flush=True)
+        return []
     targets = QUICK_TARGETS if args.quick else FULL_TARGETS
     rows = []
     hdr = (f"{'method':7s} {'graded':6s} {'n_dofs':>8s} {'n_th':>5s} {'n_s':>5s} {'sif':>10s} "
@@ -336,7 +389,7 @@ def main(argv=None):
                 if order == 1 and prev is not None and \
                         prev["timings"]["total"] * (n / prev["n_dofs"]) ** 1.5 > P1_TIME_CAP_S:
                     break
-                r = prev = solve_kirsch_fem(n, order=order, graded=graded)
+                r = prev = solve_kirsch_fem(n, order=order, graded=graded, solver=args.solver)
                 rows.append(r)
                 tm = r["timings"]
                 print(f"{r['method']:7s} {str(r['graded']):6s} {r['n_dofs']:8d} "

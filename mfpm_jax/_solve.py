@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import weakref
 
 import jax
 import jax.numpy as jnp
@@ -182,6 +183,73 @@ def stress(disc: Discretization, u, material: Material | None = None):
     return _stress_kernel(disc.structure)(disc.first_derivatives, u, lam, mu)
 
 
+# Rigid-body check per structure: None (all motions pinned) or the ValueError's message.
+_RIGID_CHECKED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+RIGID_TOL = 1e-8  # |K r| / |r| below this (row-equilibrated K): rigid motion r is free
+
+
+def _rigid_modes(points):
+    """``[N dim, m]`` rigid motions (translations, then rotations) with unit max-norm, and
+    their names."""
+    x = np.asarray(points, np.float64)
+    n, dim = x.shape
+    c = x - x.mean(axis=0)
+    c = c / max(np.abs(c).max(), 1e-300)
+    modes, names = [], []
+    for a in range(dim):
+        r = np.zeros((n, dim))
+        r[:, a] = 1.0
+        modes.append(r), names.append(f"translation along {'xyz'[a]}")
+    planes = [(0, 1)] if dim == 2 else [(1, 2), (2, 0), (0, 1)] if dim == 3 else []
+    for a, b in planes:
+        r = np.zeros((n, dim))
+        r[:, a], r[:, b] = -c[:, b], c[:, a]
+        axis = "z" if dim == 2 else "xyz"[3 - a - b]
+        modes.append(r / np.abs(r).max()), names.append(f"rotation about {axis}")
+    return np.stack([m.ravel() for m in modes], axis=1), names
+
+
+def check_rigid_motions(disc: Discretization):
+    """Raise ``ValueError`` if the boundary conditions leave a rigid motion free.
+
+    Translations and rotations are exact null vectors of the Navier and traction rows (the
+    operators reproduce linear fields), so ``K`` is singular exactly when the value rows
+    (Displacement, Symmetry normals, Mixed displacement components) do not pin every one of
+    them; such a system factorises without complaint and gives displacements of ~1e12. The
+    check applies ``K`` (Lame parameters 1, rows equilibrated) to the rigid motions and looks
+    for combinations it maps to ~0: the null space does not depend on the material or on the
+    BC values, so it runs once per structure. Skipped when the weights are traced.
+    """
+    st = disc.structure
+    if isinstance(disc.d2, jax.core.Tracer) or any(
+        isinstance(v, jax.core.Tracer) for v in (*disc.d2.values(), *disc.d1.values())):
+        return
+    if st not in _RIGID_CHECKED:
+        import scipy.sparse as sp
+
+        p = st.pattern
+        data = np.asarray(matrix_values(p, st.plan, disc.d2, disc.d1, 1.0, 1.0, st.dim))
+        A = sp.csr_matrix((data, p.indices, p.indptr), shape=p.shape)
+        row = np.maximum(abs(A).max(axis=1).toarray().ravel(), 1e-300)
+        R, names = _rigid_modes(np.asarray(disc.points))
+        C = (A @ R) / row[:, None]
+        _, s, vt = np.linalg.svd(C, full_matrices=False)
+        free = vt[s <= RIGID_TOL * np.sqrt(R.shape[0])]
+        msg = None
+        if len(free):
+            weight = np.sum(free**2, axis=0)  # share of each basis motion in the null space
+            named = [nm for nm, w in zip(names, weight, strict=True) if w > 0.5]
+            which = ", ".join(named) if named else "a combination of " + ", ".join(names)
+            msg = (f"solve_static: the boundary conditions leave {len(free)} rigid-body "
+                   f"motion(s) free ({which}), so the system is singular. Add a Displacement "
+                   f"(or Symmetry, or a Mixed displacement component) on boundary sets that "
+                   f"pin them, e.g. mf.Displacement on one edge or Symmetry on two "
+                   f"non-parallel edges.")  # fmt: skip
+        _RIGID_CHECKED[st] = msg
+    if _RIGID_CHECKED[st] is not None:
+        raise ValueError(_RIGID_CHECKED[st])
+
+
 def solve_static(problem_or_disc, material=None, bcs=None, body_force=None) -> StaticSolution:
     """Solve the collocated static system ``K s = f`` (paper eq. 11).
 
@@ -197,12 +265,16 @@ def solve_static(problem_or_disc, material=None, bcs=None, body_force=None) -> S
     Returns:
         :class:`StaticSolution` with ``displacement`` ``[N, dim]`` and ``stress`` ``[N, dim, dim]``.
 
+    Raises:
+        ValueError: the boundary conditions leave a rigid-body motion free (named).
+
     Example:
         >>> sol = mf.solve_static(mf.discretize(problem))
         >>> g = jax.grad(lambda E: sol_loss(mf.solve_static(disc, material=mf.Material(E=E))))(1.0)
     """
     disc = as_discretization(problem_or_disc)
     material, bcs, body_force = resolve(disc, material, bcs, body_force)
+    check_rigid_motions(disc)
     lam, mu = material.lame(disc.dim)
     f = assemble_rhs(disc, bcs, body_force, 0.0)
     dtype = disc.points.dtype

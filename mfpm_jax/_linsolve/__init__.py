@@ -1,0 +1,51 @@
+"""Differentiable sparse solves of K(theta) x = f(theta) with host factorisations.
+
+The solve is a ``lax.custom_linear_solve`` (:func:`linear_solve`) whose matvec is the JAX CSR
+product and whose ``solve`` / ``transpose_solve`` run on the host through ``pure_callback``.
+JAX differentiates it by the implicit-function theorem: tangents cost one more solve with the
+same factorisation, cotangents one transposed solve, and the two compose (Hessian-vector
+products work). One :class:`FactorCache` keeps the factorisations of every solver by their
+matrix values, under one byte bound, and makes and frees them on a thread of its own.
+
+Solvers (``solver=`` of ``discretize``; factor classes, one module each, with
+``.solve(b, transpose=False)`` and ``.nbytes``):
+
+- ``"pardiso"``: MKL PARDISO through a ctypes binding (``_pardiso.py``), the default direct
+  solver where ``libmkl_rt`` loads (the ``mkl`` wheel, x86-64 Linux). Its ordering is computed
+  once per pattern; a factor with perturbed pivots or a backward error above 1e-10 is redone
+  by SuperLU.
+- ``"superlu"``: ``scipy.sparse.linalg.splu`` (``_superlu.py``), everywhere.
+- ``"ilu_gmres"``: GMRES with SuperLU's incomplete LU (``_ilu.py``).
+- ``"block_jacobi"``: GMRES with exact factors (PARDISO, else SuperLU) of the diagonal blocks
+  of ~1250-particle groups cut by recursive coordinate bisection (``_block_jacobi.py``).
+- ``"amg"``: GMRES with pyamg's nonsymmetric smoothed aggregation (``_amg.py``; needs pyamg).
+- Aliases: ``"direct"`` (PARDISO where it loads, else SuperLU), ``"iterative"`` (ILU-GMRES).
+- ``"auto"`` (:func:`choose`): 2D direct up to ``DIRECT_MAX_DOFS`` unknowns (ILU-GMRES
+  beyond); 3D direct up to ``PARDISO_MAX_DOFS_3D`` with PARDISO or ``DIRECT_MAX_DOFS_3D`` with
+  SuperLU, block-Jacobi GMRES beyond.
+
+``MFPM_JAX_SOLVER=superlu`` in the environment hides PARDISO (CI runs the solver tests both
+ways). The crossovers and the solver table: ``benchmarks/solvers.py`` and the "Linear solvers"
+section of ``benchmarks/README.md``.
+"""
+
+from ._cache import CACHE_BYTES, FactorCache
+from ._host import (
+    ALIASES,
+    BLOCK_PARTICLES,
+    CACHE,
+    DIRECT_MAX_DOFS,
+    DIRECT_MAX_DOFS_3D,
+    ENV,
+    PARDISO_MAX_DOFS_3D,
+    SOLVERS,
+    HostSolver,
+    available,
+    choose,
+)
+from ._jax import linear_solve
+from ._krylov import ConvergenceError
+
+__all__ = ["HostSolver", "linear_solve", "FactorCache", "ConvergenceError", "choose",
+           "available", "SOLVERS", "ALIASES", "CACHE", "CACHE_BYTES", "ENV", "DIRECT_MAX_DOFS",
+           "DIRECT_MAX_DOFS_3D", "PARDISO_MAX_DOFS_3D", "BLOCK_PARTICLES"]  # fmt: skip

@@ -1,0 +1,176 @@
+"""The solver of one sparsity pattern: method choice, factor construction, host solves."""
+
+from __future__ import annotations
+
+import functools
+import os
+import sys
+
+import numpy as np
+import scipy.sparse as sp
+
+from . import _amg, _pardiso
+from ._amg import AmgFactor
+from ._block_jacobi import BlockJacobiFactor, groups_of
+from ._cache import FactorCache
+from ._ilu import IluGmresFactor
+from ._superlu import SuperLUFactor
+
+__all__ = ["HostSolver", "SOLVERS", "ALIASES", "choose", "available", "CACHE", "ENV"]
+
+SOLVERS = ("superlu", "pardiso", "ilu_gmres", "block_jacobi", "amg")
+# Older names: "direct" is the default direct solver (PARDISO where it loads, else SuperLU),
+# "iterative" is ILU-GMRES.
+ALIASES = {"direct": None, "iterative": "ilu_gmres"}
+ENV = "MFPM_JAX_SOLVER"  # "superlu" forces the fallback (PARDISO treated as absent)
+
+# The automatic choice (``choose``). 2D: direct up to DIRECT_MAX_DOFS unknowns, ILU-GMRES
+# beyond. 3D: direct up to DIRECT_MAX_DOFS_3D (SuperLU) or PARDISO_MAX_DOFS_3D (PARDISO),
+# block-Jacobi GMRES beyond; the figures behind them are in the package docstring.
+DIRECT_MAX_DOFS = 600_000
+DIRECT_MAX_DOFS_3D = 6_000
+PARDISO_MAX_DOFS_3D = 30_000
+BLOCK_PARTICLES = 1250  # particles per block-Jacobi group (fastest of 1.2k / 2.5k at Lame 30k)
+
+CACHE = FactorCache()  # the process's factor cache (all solvers)
+
+
+@functools.cache
+def _notice():
+    print(f"mfpm_jax: PARDISO unavailable ({_pardiso.load_error()}); using SuperLU, "
+          f"which is several times slower. On x86-64 Linux: pip install mkl.",
+          file=sys.stderr)  # fmt: skip
+
+
+def available(name: str) -> bool:
+    """Whether solver ``name`` can run here (``MFPM_JAX_SOLVER=superlu`` hides PARDISO)."""
+    if name == "pardiso":
+        return os.environ.get(ENV, "").lower() != "superlu" and _pardiso.available()
+    if name == "amg":
+        return _amg.available()
+    return name in SOLVERS
+
+
+def default_direct() -> str:
+    if available("pardiso"):
+        return "pardiso"
+    if os.environ.get(ENV, "").lower() != "superlu":
+        _notice()
+    return "superlu"
+
+
+def choose(name: str, dim: int, ndof: int) -> str:
+    """The solver that ``name`` (a solver, an alias or ``"auto"``) resolves to."""
+    names = ("auto", *SOLVERS, *ALIASES)
+    if name not in names:
+        raise ValueError(f"solver: {name!r} is not a solver; use one of {names}.")
+    if name in ALIASES:
+        name = ALIASES[name] or default_direct()
+    if name == "auto":
+        direct = default_direct()
+        if dim < 3:
+            return direct if ndof <= DIRECT_MAX_DOFS else "ilu_gmres"
+        limit = PARDISO_MAX_DOFS_3D if direct == "pardiso" else DIRECT_MAX_DOFS_3D
+        return direct if ndof <= limit else "block_jacobi"
+    if not available(name):
+        why = (_pardiso.load_error() or f"{ENV} = {os.environ.get(ENV)!r}"
+               if name == "pardiso" else "pyamg is not installed (pip install pyamg)")  # fmt: skip
+        raise ValueError(f"solver: {name!r} is not available here: {why}; use 'auto'.")
+    return name
+
+
+class HostSolver:
+    """Factorises CSR matrices of one pattern, through a :class:`FactorCache`.
+
+    Args:
+        pattern: the fixed sparsity (``shape``, ``indptr``, ``indices``).
+        method: a solver of ``SOLVERS``, an alias of ``ALIASES`` or ``"auto"`` (``choose``).
+        dim: spatial dimension (for the automatic choice, the block-Jacobi groups and the
+            AMG near-null space: unknowns are interleaved, dof = particle * dim + component).
+        rtol: GMRES relative tolerance.
+        cache_size: factorisations kept for this solver. A vmapped batch of distinct matrices
+            needs one entry per member, or every step refactorises.
+        points: ``[N, dim]`` positions, for the block-Jacobi groups (None: consecutive
+            particles).
+        cache: the :class:`FactorCache` (default: the process's ``CACHE``).
+
+    Attributes:
+        method: the resolved solver name (``method`` as asked, with aliases and ``"auto"``
+            resolved).
+    """
+
+    def __init__(self, pattern, method: str = "auto", dim: int = 2, rtol=1e-12,
+                 cache_size: int = 4, points=None, cache: FactorCache | None = None):  # fmt: skip
+        self.pattern, self.dim, self.rtol = pattern, dim, rtol
+        self.method = choose(method, dim, pattern.shape[0])
+        self.restart, self.maxiter = 200, 50  # GMRES: Krylov size, restarts
+        self.groups = None
+        if self.method == "block_jacobi":
+            self.groups = groups_of(points, pattern.shape[0] // dim, dim, BLOCK_PARTICLES)
+        self.cache = CACHE if cache is None else cache
+        self.cache.register(self, cache_size)
+        self._ordering = _pardiso.Ordering()
+        self._block_orderings = None
+
+    @property
+    def n_factorisations(self) -> int:
+        return self.cache.made(self)
+
+    def matrix(self, data) -> sp.csr_matrix:
+        p = self.pattern
+        return sp.csr_matrix((np.asarray(data, np.float64), p.indices, p.indptr), shape=p.shape)
+
+    def _make(self, data):
+        if not np.all(np.isfinite(data)):
+            raise FloatingPointError("the stiffness matrix has NaN or inf entries")
+        A = self.matrix(np.array(data))  # a copy: JAX's buffers are read-only, pyamg writes
+        m = self.method
+        if m == "superlu":
+            return _singular_hint(SuperLUFactor, A)
+        if m == "pardiso":
+            return _singular_hint(_pardiso.checked_factor, A, self._ordering)
+        kw = {"rtol": self.rtol, "restart": self.restart, "maxiter": self.maxiter}
+        if m == "ilu_gmres":
+            return IluGmresFactor(A, **kw)
+        if m == "amg":
+            return AmgFactor(A, self.dim, **kw)
+        if available("pardiso"):
+            if self._block_orderings is None:
+                self._block_orderings = [_pardiso.Ordering() for _ in self.groups]
+            it = iter(self._block_orderings)
+
+            def block(Ab):
+                return _pardiso.checked_factor(Ab, next(it))
+        else:
+            block = SuperLUFactor
+        return BlockJacobiFactor(A, self.groups, block, **kw)
+
+    def factor(self, data):
+        """The factor of the matrix with CSR values ``data`` (kept in the cache)."""
+        return self.cache.get(self, data, self._make)
+
+    def clear(self) -> None:
+        """Free this solver's factors now (on the cache's thread).
+
+        The discretisation keeps its solver, and jitted kernels keep the discretisation, so
+        a script that moves on to another large problem calls this to release the old factors
+        before the next one is built (the byte bound only evicts when a new factor is made).
+        """
+        self.cache.clear(self)
+
+    def solve(self, data, b, trans: bool = False) -> np.ndarray:
+        """Solve ``K x = b`` (or ``K^T x = b``) on the host; ``b``: ``[ndof]`` or ``[ndof, r]``."""
+        fac = self.factor(data)
+        if hasattr(fac, "rtol"):  # iterative: this solver's current settings
+            fac.rtol, fac.restart, fac.maxiter = self.rtol, self.restart, self.maxiter
+        return fac.solve(b, trans)
+
+
+def _singular_hint(make, *args):
+    try:
+        return make(*args)
+    except np.linalg.LinAlgError as err:
+        raise np.linalg.LinAlgError(
+            f"the collocation matrix is singular ({err}); check that every boundary set has "
+            f"a condition that pins rigid motions (a Displacement or Symmetry)."
+        ) from err

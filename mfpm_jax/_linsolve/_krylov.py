@@ -1,0 +1,66 @@
+"""Restarted GMRES around a preconditioner, shared by the iterative factor classes."""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse.linalg as spla
+
+__all__ = ["ConvergenceError", "KrylovFactor"]
+
+
+class ConvergenceError(RuntimeError):
+    """An iterative solve stopped above its tolerance."""
+
+
+class KrylovFactor:
+    """Base of the preconditioned-GMRES "factors": ``A`` kept, ``precondition(v, transpose)``.
+
+    Attributes:
+        rtol, restart, maxiter: GMRES relative tolerance, Krylov size and restarts.
+        iterations: inner iterations of the latest solve (all columns together).
+    """
+
+    name = "krylov"
+
+    def __init__(self, A, rtol=1e-12, restart=200, maxiter=50):
+        self.A = A.tocsr()
+        self._AT = None
+        self.rtol, self.restart, self.maxiter = rtol, restart, maxiter
+        self.iterations = 0
+
+    def precondition(self, v, transpose):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def solve(self, b, transpose: bool = False) -> np.ndarray:
+        if transpose and self._AT is None:
+            self._AT = self.A.T.tocsr()
+        op = self._AT if transpose else self.A
+        b64 = np.asarray(b, np.float64)
+        M = spla.LinearOperator(op.shape, lambda v: self.precondition(v, transpose),
+                                dtype=np.float64)  # fmt: skip
+        cols = b64.reshape(b64.shape[0], -1)
+        out = np.empty_like(cols)
+        self.iterations = 0
+        for j in range(cols.shape[1]):
+            count = [0]
+
+            def step(_, count=count):
+                count[0] += 1
+
+            x, info = spla.gmres(op, cols[:, j], M=M, rtol=self.rtol, atol=0.0,
+                                 restart=self.restart, maxiter=self.maxiter,
+                                 callback=step, callback_type="pr_norm")  # fmt: skip
+            self.iterations += count[0]
+            if info != 0:
+                res = np.linalg.norm(op @ x - cols[:, j]) / max(np.linalg.norm(cols[:, j]), 1e-300)
+                raise ConvergenceError(
+                    f"GMRES ({self.name}{', transposed' if transpose else ''}) did not converge: "
+                    f"{count[0]} iterations (restart {self.restart}, at most {self.maxiter} "
+                    f"cycles), relative residual {res:.1e} > rtol {self.rtol:.0e}; use "
+                    f"solver='direct', another iterative solver, or a larger k."
+                )
+            out[:, j] = x
+        return out.reshape(b64.shape)
+
+    def close(self) -> None:
+        pass

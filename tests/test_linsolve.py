@@ -1,0 +1,401 @@
+"""The solver layer: every solver against SuperLU, gradients, the automatic choice, GMRES
+failures, PARDISO's transposed solves and fallback, and the factor cache through its own API.
+
+CI runs this file twice: as is, and with ``MFPM_JAX_SOLVER=superlu`` (PARDISO hidden), which
+``test_the_file_passes_with_the_superlu_fallback`` does in a subprocess.
+"""
+
+import os
+import subprocess
+import sys
+import threading
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+import mfpm_jax as mf
+from mfpm_jax import _linsolve
+from mfpm_jax._linsolve import FactorCache, HostSolver, _host, _pardiso, _superlu
+from mfpm_jax.scenes import _layouts
+
+HAVE_PARDISO = _linsolve.available("pardiso")
+needs_pardiso = pytest.mark.skipif(not HAVE_PARDISO, reason="PARDISO (mkl) not loadable here")
+SOLVERS = [s for s in _linsolve.SOLVERS if _linsolve.available(s)]
+
+
+def cantilever_problem(nx=41, ny=11):
+    """Beam [0, 4] x [0, 1]: clamped at x = 0, shear load at x = 4, free top and bottom."""
+    xs, ys = np.linspace(0, 4, nx), np.linspace(0, 1, ny)
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    p = np.stack([X.ravel(), Y.ravel()], 1)
+    tags = np.zeros(len(p), int)
+    nrm = np.zeros_like(p)
+    for t, sel, n in ((3, p[:, 1] == 1, (0, 1)), (4, p[:, 1] == 0, (0, -1)),
+                      (1, p[:, 0] == 0, (-1, 0)), (2, p[:, 0] == 4, (1, 0))):  # fmt: skip
+        tags[sel], nrm[sel] = t, n
+    bcs = {1: mf.Displacement([0.0, 0.0]), 2: mf.Traction([0.0, -1.0]),
+           3: mf.Traction([0.0, 0.0]), 4: mf.Traction([0.0, 0.0])}  # fmt: skip
+    return mf.Problem(mf.Cloud(p, tags=tags, normals=nrm), mf.Material(E=100.0, nu=0.3), bcs)
+
+
+def _system(name):
+    """Row-equilibrated CSR values (as solve_static passes them), the pattern and the points."""
+    from mfpm_jax._assembly import matrix_values
+
+    if name == "kirsch":
+        disc = mf.discretize(mf.scenes.kirsch(n=900).problem, k=21, weights="kernel")
+    elif name == "lame":
+        disc = mf.discretize(mf.scenes.lame_sphere(n=700).problem, k=60, weights="kernel")
+    else:
+        disc = mf.discretize(cantilever_problem())
+    st = disc.structure
+    lam, mu = disc.problem.material.lame(disc.dim)
+    data = np.asarray(matrix_values(st.pattern, st.plan, disc.d2, disc.d1, lam, mu, disc.dim))
+    row = np.zeros(st.pattern.shape[0])
+    np.maximum.at(row, st.pattern.row_ids, np.abs(data))
+    return disc, data / row[st.pattern.row_ids]
+
+
+@pytest.fixture(scope="module", params=["kirsch", "lame", "cantilever"])
+def system(request):
+    return _system(request.param)
+
+
+def test_every_solver_agrees_with_superlu_plain_and_transposed(system):
+    disc, data = system
+    cache = FactorCache()
+    pts = np.asarray(disc.points)
+    ref = HostSolver(disc.structure.pattern, "superlu", disc.dim, cache=cache)
+    b = np.random.default_rng(1).standard_normal((ref.pattern.shape[0], 2))
+    x_ref, xt_ref = ref.solve(data, b), ref.solve(data, b, trans=True)
+    A = ref.matrix(data)
+    assert np.abs(A @ x_ref - b).max() < 1e-10 and np.abs(A.T @ xt_ref - b).max() < 1e-10
+    for name in SOLVERS:
+        host = HostSolver(disc.structure.pattern, name, disc.dim, points=pts, cache=cache)
+        assert host.method == name
+        for trans, want in ((False, x_ref), (True, xt_ref)):
+            x = host.solve(data, b, trans=trans)
+            err = np.abs(x - want).max() / np.abs(want).max()
+            assert err <= 1e-10, (name, trans, err)
+    cache.close()
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_gradients_through_solve_static_match_central_differences(solver):
+    disc = mf.discretize(mf.scenes.kirsch(n=300).problem, k=13, solver=solver)
+    assert disc.structure.solver.method == solver
+
+    def loss(nu):  # nu changes the matrix non-uniformly: the adjoint solve carries it
+        mat = mf.Material(E=1e5, nu=nu, plane="stress")
+        u = mf.solve_static(disc, material=mat).displacement
+        return jnp.sum(u[:, 0] ** 2 - 0.5 * u[:, 1] ** 3)
+
+    nu, h = 0.33, 1e-4
+    g = float(jax.grad(loss)(nu))
+    fd = (float(loss(nu + h)) - float(loss(nu - h))) / (2 * h)
+    assert abs(g - fd) <= 1e-5 * abs(fd), (g, fd)
+    t = float(jax.jvp(loss, (nu,), (1.0,))[1])  # forward mode: the plain solve again
+    assert abs(t - fd) <= 1e-5 * abs(fd), (t, fd)
+
+
+def test_auto_picks_the_documented_solver(monkeypatch):
+    direct = "pardiso" if HAVE_PARDISO else "superlu"
+    L = _host
+    assert L.choose("auto", 2, L.DIRECT_MAX_DOFS) == direct
+    assert L.choose("auto", 2, L.DIRECT_MAX_DOFS + 1) == "ilu_gmres"
+    limit = L.PARDISO_MAX_DOFS_3D if HAVE_PARDISO else L.DIRECT_MAX_DOFS_3D
+    assert L.choose("auto", 3, limit) == direct
+    assert L.choose("auto", 3, limit + 1) == "block_jacobi"
+    assert L.choose("direct", 3, 10**7) == direct and L.choose("iterative", 2, 10) == "ilu_gmres"
+    monkeypatch.setenv(L.ENV, "superlu")  # the forced fallback
+    assert L.choose("auto", 2, 1000) == "superlu" and not L.available("pardiso")
+    assert L.choose("auto", 3, L.DIRECT_MAX_DOFS_3D + 1) == "block_jacobi"
+    with pytest.raises(ValueError, match="'pardiso' is not available"):
+        L.choose("pardiso", 2, 1000)
+    with pytest.raises(ValueError, match="'lu' is not a solver.*superlu"):
+        L.choose("lu", 2, 1000)
+    # discretize resolves its solver= through the same choice
+    disc = mf.discretize(mf.scenes.kirsch(n=300).problem, k=13)
+    assert disc.structure.solver.method == "superlu"
+
+
+ITERATIVE = [s for s in SOLVERS if s in ("ilu_gmres", "block_jacobi", "amg")]
+
+
+@pytest.mark.parametrize("solver", ITERATIVE)
+def test_non_converging_iterative_solve_names_solver_iterations_and_residual(solver):
+    disc, data = _system("kirsch")
+    host = HostSolver(disc.structure.pattern, solver, 2, points=np.asarray(disc.points),
+                      cache=FactorCache())  # fmt: skip
+    host.rtol, host.maxiter, host.restart = 1e-30, 1, 3
+    b = np.ones(host.pattern.shape[0])
+    with pytest.raises(_linsolve.ConvergenceError,
+                       match=rf"GMRES \({solver}\) did not converge: 3 iterations .*relative "
+                             r"residual [0-9.e+-]+ > rtol 1e-30"):  # fmt: skip
+        host.solve(data, b)
+    with pytest.raises(_linsolve.ConvergenceError, match=rf"\({solver}, transposed\)"):
+        host.solve(data, b, trans=True)
+    host.cache.close()
+
+
+def test_block_jacobi_groups_partition_compact_particle_blocks(monkeypatch):
+    monkeypatch.setattr(_host, "BLOCK_PARTICLES", 300)
+    disc = mf.discretize(mf.scenes.lame_sphere(n=1183).problem, k=60, weights="kernel",
+                         solver="block_jacobi")  # fmt: skip
+    host = disc.structure.solver
+    assert host.method == "block_jacobi" and len(host.groups) == 4
+    dofs = np.concatenate(host.groups)
+    assert np.array_equal(np.sort(dofs), np.arange(3 * disc.n))
+    x = np.asarray(disc.points)
+    for g in host.groups:  # a particle's dofs stay together, and the groups are compact
+        assert np.array_equal(g[::3] // 3, g[1::3] // 3) and len(g) <= 3 * 300
+        assert np.prod(np.ptp(x[g[::3] // 3], axis=0)) <= 0.5 * np.prod(np.ptp(x, axis=0))
+
+
+# -- PARDISO ---------------------------------------------------------------------------------
+
+
+def _nonsymmetric(n=300, seed=0):
+    rng = np.random.default_rng(seed)
+    A = sp.random(n, n, density=0.02, random_state=seed, data_rvs=rng.standard_normal)
+    return (A + sp.diags(3 + rng.random(n))).tocsr()
+
+
+@needs_pardiso
+def test_pardiso_solves_a_nonsymmetric_system_and_its_transpose():
+    A = _nonsymmetric()
+    assert abs(A - A.T).max() > 0.5  # far from symmetric: a transposed solve would show
+    b = np.random.default_rng(2).standard_normal((A.shape[0], 3))
+    order = _pardiso.Ordering()
+    f = _pardiso.PardisoFactor(A, order)
+    x, xt = f.solve(b), f.solve(b, transpose=True)
+    np.testing.assert_allclose(A @ x, b, atol=1e-12)
+    np.testing.assert_allclose(A.T @ xt, b, atol=1e-12)
+    assert np.abs(A @ xt - b).max() > 1e-3  # and the two differ
+    np.testing.assert_allclose(f.solve(b[:, 0]), x[:, 0], atol=1e-14)  # one column alike
+    assert order.perm is not None and f.nbytes > 0 and f.fill >= 1
+    # A second factor of the same pattern reuses the ordering, and is right for its values.
+    B = A.copy()
+    B.data *= np.linspace(0.5, 2.0, B.nnz)
+    g = _pardiso.PardisoFactor(B, order)
+    assert g.reused_ordering and not f.reused_ordering
+    np.testing.assert_allclose(B @ g.solve(b), b, atol=1e-11)
+    np.testing.assert_allclose(B.T @ g.solve(b, True), b, atol=1e-11)
+    f.close(), g.close()
+    with pytest.raises(_pardiso.PardisoError, match="after close"):
+        f.solve(b)
+
+
+@needs_pardiso
+def test_pardiso_falls_back_to_superlu_when_the_checks_fail(monkeypatch):
+    A = _nonsymmetric()
+    f = _pardiso.checked_factor(A, _pardiso.Ordering())
+    assert isinstance(f, _pardiso.PardisoFactor)
+    monkeypatch.setattr(_pardiso, "PARDISO_CHECK_RTOL", 0.0)  # no factor passes the check
+    g = _pardiso.checked_factor(A)
+    assert isinstance(g, _superlu.SuperLUFactor) and "backward error" in g.fallback_reason
+    b = np.ones(A.shape[0])
+    np.testing.assert_allclose(A.T @ g.solve(b, True), b, atol=1e-12)
+    # A matrix PARDISO factors only by perturbing a pivot (a structurally zero leading pivot
+    # that matching cannot fix: singular) is rejected, not solved silently.
+    S = sp.csr_matrix(np.array([[1.0, 2.0], [2.0, 4.0]]))
+    monkeypatch.setattr(_pardiso, "PARDISO_CHECK_RTOL", 1e-10)
+    with pytest.raises(np.linalg.LinAlgError):
+        _pardiso.checked_factor(S)
+
+
+# -- SuperLU ---------------------------------------------------------------------------------
+
+
+def test_superlu_falls_back_to_colamd_when_the_check_fails(monkeypatch):
+    # The fast ordering (minimum degree on A + A^T, diagonal pivoting) is checked on a random
+    # right-hand side; a backward error above SPLU_CHECK_RTOL redoes it with COLAMD.
+    disc, data = _system("kirsch")
+    A = sp.csr_matrix((data, disc.structure.pattern.indices, disc.structure.pattern.indptr),
+                      shape=disc.structure.pattern.shape)  # fmt: skip
+    specs = []
+    splu = _superlu.spla.splu
+    monkeypatch.setattr(_superlu.spla, "splu",
+                        lambda M, **k: specs.append(k["permc_spec"]) or splu(M, **k))  # fmt: skip
+    b = np.linspace(1.0, 2.0, A.shape[0])
+    for rtol, expect in ((1e-10, ["MMD_AT_PLUS_A"]), (0.0, ["MMD_AT_PLUS_A", "COLAMD"])):
+        specs.clear()
+        monkeypatch.setattr(_superlu, "SPLU_CHECK_RTOL", rtol)
+        x = _superlu.SuperLUFactor(A).solve(b)
+        assert specs == expect
+        assert np.abs(A @ x - b).max() <= 1e-12
+    specs.clear()  # rows of very different size go straight to COLAMD
+    _superlu.SuperLUFactor(sp.diags(np.where(np.arange(A.shape[0]) % 2, 1.0, 1e4)) @ A)
+    assert specs == ["COLAMD"]
+
+
+# -- FactorCache -----------------------------------------------------------------------------
+
+
+class Fake:
+    """A factor of known size that records the thread that made and closed it."""
+
+    def __init__(self, data, nbytes=100, log=None):
+        self.nbytes, self.data = nbytes, data
+        self.made_on, self.closed_on = threading.get_ident(), None
+        if log is not None:
+            log.append(self)
+
+    def close(self):
+        self.closed_on = threading.get_ident()
+
+
+class Owner:
+    pass
+
+
+def test_cache_keeps_factors_under_one_byte_bound_least_recently_used_first():
+    made = []
+    with FactorCache(max_bytes=250) as cache:  # room for two old 100-byte factors
+        a, b = Owner(), Owner()
+        cache.register(a, count_limit=10)
+        cache.register(b, count_limit=10)
+        v = [np.full(4, float(i)) for i in range(6)]
+        mk = lambda d: Fake(d, 100, made)  # noqa: E731
+        for i in (0, 1):
+            cache.get(a, v[i], mk)
+        cache.get(b, v[2], mk)
+        assert cache.nbytes() == 300 and len(cache.keys(a)) == 2
+        cache.get(a, v[0], mk)  # a hit: v[0] becomes a's newest
+        cache.get(b, v[3], mk)  # 400 > 250 + 100: the least recently used (a's v[1]) goes
+        assert [f.data[0] for f in made if f.closed_on is not None] == [1.0]
+        assert cache.nbytes() == 300 and cache.made(a) == 2 and cache.made(b) == 2
+        k0, k3 = cache.keys(a)[0], cache.keys(b)[-1]
+        assert cache.keys(a) == [k0] and cache.keys(b)[-1] == k3
+        # a big new factor evicts everything else, and is kept itself
+        cache.get(a, v[4], lambda d: Fake(d, 1000, made))
+        assert cache.nbytes() == 1000 and cache.keys(b) == [] and len(cache.keys(a)) == 1
+        # the count bound of an owner: its oldest goes before its next factor is made
+        c = Owner()
+        cache.register(c, count_limit=2)
+        held = []
+        for i in range(4):
+            cache.get(c, v[i], lambda d: held.append(len(cache.keys(c))) or Fake(d, 1))
+        assert held == [0, 1, 1, 1] and len(cache.keys(c)) == 2
+        ident = cache.thread_ident
+    # every factor was made and closed on the cache's thread (close() closes the rest)
+    assert all(f.made_on == ident and f.closed_on == ident for f in made)
+    assert ident != threading.get_ident()
+
+
+def test_cache_fast_path_on_equal_values_and_not_on_a_change(monkeypatch):
+    from mfpm_jax._linsolve import _cache
+
+    cache, o = FactorCache(), Owner()
+    cache.register(o)
+    data = np.linspace(0.0, 1.0, 1000)
+    f = cache.get(o, data, Fake)
+    hashed = []
+    blake = _cache.hashlib.blake2b
+    monkeypatch.setattr(_cache.hashlib, "blake2b",
+                        lambda *a, **k: hashed.append(1) or blake(*a, **k))  # fmt: skip
+    assert cache.get(o, data.copy(), Fake) is f and hashed == []  # equal values: no hash
+    changed = data.copy()
+    changed[7] *= 1.5
+    g = cache.get(o, changed, Fake)
+    assert g is not f and hashed == [1] and cache.made(o) == 2
+    assert cache.get(o, data, Fake) is f and cache.made(o) == 2  # a hash hit
+    assert cache.has_fast_path(o)
+    cache.clear(o)
+    assert cache.keys(o) == [] and not cache.has_fast_path(o) and f.closed_on == cache.thread_ident
+    cache.close()
+    with pytest.raises(RuntimeError, match="after close"):
+        cache.get(o, data * 2, Fake)
+
+
+def test_cache_frees_an_owners_factors_when_the_owner_goes():
+    import gc
+
+    log = []
+    cache, o = FactorCache(), Owner()
+    cache.register(o)
+    cache.get(o, np.ones(3), lambda d: Fake(d, 10, log))
+    del o
+    gc.collect()
+    cache.close()  # waits for the thread: the owner's release ran before
+    assert log[0].closed_on == cache.thread_ident
+
+
+def _rss_bytes():
+    with open("/proc/self/status") as fh:
+        return int(fh.read().split("VmRSS:")[1].split()[0]) * 1024
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="needs Linux /proc")
+def test_superlu_factors_are_freed_across_threads():
+    # scipy's SuperLU leaks a factor freed on another thread than the one that made it (scipy
+    # issue 15921), and under jit the solves run on XLA's threads. Six factorisations asked
+    # for from six fresh threads, only the newest kept, must not hold six factors' memory.
+    disc = mf.discretize(mf.scenes.kirsch(n=4000).problem, k=21, weights="kernel")
+    from mfpm_jax._assembly import matrix_values
+
+    lam, mu = disc.problem.material.lame(2)
+    st = disc.structure
+    data = np.asarray(matrix_values(st.pattern, st.plan, disc.d2, disc.d1, lam, mu, 2))
+    cache = FactorCache(max_bytes=0)  # keep only the newest factor
+    host = HostSolver(st.pattern, "superlu", 2, cache=cache)
+    b = np.ones(host.pattern.shape[0])
+
+    def call(s):
+        t = threading.Thread(target=lambda: host.solve(data * s, b))
+        t.start()
+        t.join()
+
+    call(1.0)
+    size = cache.nbytes()
+    before = _rss_bytes()
+    for s in (1.1, 1.2, 1.3, 1.4, 1.5):
+        call(s)
+    assert host.n_factorisations == 6 and len(cache.keys(host)) == 1
+    assert _rss_bytes() - before < 2 * size, (_rss_bytes() - before, size)
+    cache.close()
+
+
+# -- under-constrained problems --------------------------------------------------------------
+
+
+def test_under_constrained_statics_raise_naming_the_free_motions():
+    p, tags, nrm = _layouts.kirsch_layout(400)
+    mat = mf.Material(E=2.0, nu=0.25)
+    free = {t: mf.Traction([0.0, 0.0]) for t in (1, 2, 3)}
+    loads = {4: mf.Traction([1.0, 0.0]), 5: mf.Traction([0.0, 1.0])}
+    cloud = mf.Cloud(p, tags=tags, normals=nrm)
+    with pytest.raises(ValueError, match=r"3 rigid-body motion\(s\) free \(translation along x, "
+                                         r"translation along y, rotation about z\)"):  # fmt: skip
+        mf.solve_static(mf.Problem(cloud, mat, {**free, **loads}))
+    one = {**free, 2: mf.Symmetry(), **loads}  # x = 0 rolls: u_x and the rotation pinned
+    with pytest.raises(ValueError, match=r"1 rigid-body motion\(s\) free \(translation along y\)"):
+        mf.solve_static(mf.Problem(cloud, mat, one))
+    ok = mf.solve_static(mf.Problem(cloud, mat, {**one, 3: mf.Symmetry()}))
+    assert float(jnp.abs(ok.displacement).max()) < 10.0
+
+
+def test_under_constrained_3d_names_the_rotations():
+    p, tags, nrm = _layouts.lame_sphere_layout(700)
+    mat = mf.Material(E=1.0, nu=0.3)
+    tr = {t: mf.Traction([0.0, 0.0, 0.0]) for t in range(1, 6)}
+    cloud = mf.Cloud(p, tags=tags, normals=nrm)
+    with pytest.raises(ValueError, match=r"6 rigid-body motion\(s\) free .*rotation about x"):
+        mf.solve_static(mf.Problem(cloud, mat, tr))
+
+
+# -- both ways in CI -------------------------------------------------------------------------
+
+
+@pytest.mark.skipif(os.environ.get(_linsolve.ENV) == "superlu" or not HAVE_PARDISO,
+                    reason="already the fallback run")  # fmt: skip
+def test_the_file_passes_with_the_superlu_fallback():
+    env = dict(os.environ, **{_linsolve.ENV: "superlu"})
+    run = subprocess.run([sys.executable, "-m", "pytest", __file__, "-n", "0", "-q", "-x",
+                          "-k", "agrees or gradients or auto or non_converging or under"],
+                         env=env, capture_output=True, text=True, timeout=900)  # fmt: skip
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
+    assert " passed" in run.stdout and "failed" not in run.stdout
