@@ -270,8 +270,9 @@ def solve_kirsch_fem(n_target, order=2, graded=False, a=0.2, E=E_DEFAULT, nu=NU_
     u = np.zeros(basis.N)
     I = basis.complement_dofs(D)
     Kc = K[I][:, I].tocsc()
+    c0 = time.process_time()
     u[I], solver_name = spd_solve(Kc, f[I], solver)
-    t_solve = time.perf_counter() - t0
+    t_solve, c_solve = time.perf_counter() - t0, time.process_time() - c0
 
     # ---- post --------------------------------------------------------------------------
     t0 = time.perf_counter()
@@ -309,7 +310,8 @@ def solve_kirsch_fem(n_target, order=2, graded=False, a=0.2, E=E_DEFAULT, nu=NU_
         "sif": sif,
         "sif_error": float(sif_error),
         "displacement_l2": disp_l2,
-        "timings": {"mesh": t_mesh, "assemble": t_asm, "solve": t_solve, "post": t_post,
+        "timings": {"mesh": t_mesh, "assemble": t_asm, "solve": t_solve, "cpu_solve": c_solve,
+                    "post": t_post,
                     "total": time.perf_counter() - t_all},
         "n_theta": n_theta,
         "n_s": n_s,
@@ -372,8 +374,9 @@ def main(argv=None):
         for _ in range(3):
             for s in ("pardiso", "superlu"):
                 r = solve_kirsch_fem(args.compare, order=2, graded=True, solver=s)
-                print(f"P2 graded {r['n_dofs']} dofs, {r['solver']}: solve "
-                      f"{r['timings']['solve']:.3f} s, sif_error {r['sif_error']:.3e}", flush=True)
+                print(f"P2 graded {r['n_dofs']} dofs, {r['solver']}: solve wall "
+                      f"{r['timings']['solve']:.3f} s, CPU {r['timings']['cpu_solve']:.3f} s, "
+                      f"sif_error {r['sif_error']:.3e}", flush=True)
         return []
     targets = QUICK_TARGETS if args.quick else FULL_TARGETS
     rows = []

@@ -65,6 +65,8 @@ def dump(scene, n):
 
     os.makedirs(MATS, exist_ok=True)
     A, pts, dim = _equilibrated(scene, int(float(n)))
+    A = A.tocsr()
+    A.sum_duplicates()  # canonical CSR (sorted, no duplicates), as build_pattern makes it
     path = os.path.join(MATS, f"{scene}-{n}.npz")
     sp.save_npz(path, A.tocsr())
     np.save(path[:-4] + "-points.npy", pts)

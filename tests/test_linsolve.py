@@ -85,7 +85,9 @@ def test_every_solver_agrees_with_superlu_plain_and_transposed(system):
 
 @pytest.mark.parametrize("solver", SOLVERS)
 def test_gradients_through_solve_static_match_central_differences(solver):
-    disc = mf.discretize(mf.scenes.kirsch(n=300).problem, k=13, solver=solver)
+    # The scene's k = 21: on k = 13 at N = 300, pyamg's nonsymmetric smoothed aggregation
+    # stalls (GMRES at relative residual 2 after 154 iterations).
+    disc = mf.discretize(mf.scenes.kirsch(n=900).problem, k=21, weights="kernel", solver=solver)
     assert disc.structure.solver.method == solver
 
     def loss(nu):  # nu changes the matrix non-uniformly: the adjoint solve carries it
@@ -184,7 +186,12 @@ def test_pardiso_solves_a_nonsymmetric_system_and_its_transpose():
     assert g.reused_ordering and not f.reused_ordering
     np.testing.assert_allclose(B @ g.solve(b), b, atol=1e-11)
     np.testing.assert_allclose(B.T @ g.solve(b, True), b, atol=1e-11)
-    f.close(), g.close()
+    natural = _pardiso.Ordering()  # a kept ordering is the one used: the natural one fills more
+    natural.perm = np.arange(A.shape[0], dtype=np.int32)
+    h = _pardiso.PardisoFactor(A, natural)
+    assert h.fill > 1.2 * f.fill, (h.fill, f.fill)
+    np.testing.assert_allclose(A @ h.solve(b), b, atol=1e-11)
+    f.close(), g.close(), h.close()
     with pytest.raises(_pardiso.PardisoError, match="after close"):
         f.solve(b)
 
@@ -270,9 +277,12 @@ def test_cache_keeps_factors_under_one_byte_bound_least_recently_used_first():
         assert cache.nbytes() == 300 and cache.made(a) == 2 and cache.made(b) == 2
         k0, k3 = cache.keys(a)[0], cache.keys(b)[-1]
         assert cache.keys(a) == [k0] and cache.keys(b)[-1] == k3
-        # a big new factor evicts everything else, and is kept itself
+        # the newest factor is kept whatever its size; the others stay within the bound
         cache.get(a, v[4], lambda d: Fake(d, 1000, made))
-        assert cache.nbytes() == 1000 and cache.keys(b) == [] and len(cache.keys(a)) == 1
+        assert cache.nbytes() == 1200 and len(cache.keys(a)) == 2 and len(cache.keys(b)) == 1
+        kept = []  # bytes alive while the next factor is built: the peak is them + it
+        cache.get(b, v[5], lambda d: kept.append(cache.nbytes()) or Fake(d, 1000, made))
+        assert kept[0] <= 250 and cache.nbytes() == 1000 and cache.keys(a) == []
         # the count bound of an owner: its oldest goes before its next factor is made
         c = Owner()
         cache.register(c, count_limit=2)
@@ -320,8 +330,9 @@ def test_cache_frees_an_owners_factors_when_the_owner_goes():
     cache.get(o, np.ones(3), lambda d: Fake(d, 10, log))
     del o
     gc.collect()
-    cache.close()  # waits for the thread: the owner's release ran before
-    assert log[0].closed_on == cache.thread_ident
+    cache.evict(cache.max_bytes)  # runs on the cache's thread, after the owner's release
+    assert log[0].closed_on == cache.thread_ident and cache.nbytes() == 0
+    cache.close()
 
 
 def _rss_bytes():

@@ -117,8 +117,11 @@ class HostSolver:
         return self.cache.made(self)
 
     def matrix(self, data) -> sp.csr_matrix:
+        # Own index arrays: scipy sorts a non-canonical CSR's indices in place (max(axis),
+        # sum_duplicates), and shared ones would corrupt the pattern for every later matrix.
         p = self.pattern
-        return sp.csr_matrix((np.asarray(data, np.float64), p.indices, p.indptr), shape=p.shape)
+        return sp.csr_matrix((np.asarray(data, np.float64), np.array(p.indices),
+                              np.array(p.indptr)), shape=p.shape)  # fmt: skip
 
     def _make(self, data):
         if not np.all(np.isfinite(data)):
