@@ -26,10 +26,12 @@ ENV = "MFPM_JAX_SOLVER"  # "superlu" forces the fallback (PARDISO treated as abs
 
 # The automatic choice (``choose``). 2D: direct up to DIRECT_MAX_DOFS unknowns, ILU-GMRES
 # beyond. 3D: direct up to DIRECT_MAX_DOFS_3D (SuperLU) or PARDISO_MAX_DOFS_3D (PARDISO),
-# block-Jacobi GMRES beyond; the figures behind them are in the package docstring.
+# block-Jacobi GMRES beyond. Lame k = 60, factor + one solve, 1 thread, CPU s (PARDISO /
+# block Jacobi with PARDISO blocks): 1.73 / 2.06 at 7.3k dofs, 7.2-8.7 / 6.3 at 16.9k; the
+# log-interpolated crossover is ~10k dofs (benchmarks/README.md, "Linear solvers").
 DIRECT_MAX_DOFS = 600_000
 DIRECT_MAX_DOFS_3D = 6_000
-PARDISO_MAX_DOFS_3D = 30_000
+PARDISO_MAX_DOFS_3D = 10_000
 BLOCK_PARTICLES = 1250  # particles per block-Jacobi group (fastest of 1.2k / 2.5k at Lame 30k)
 
 CACHE = FactorCache()  # the process's factor cache (all solvers)
