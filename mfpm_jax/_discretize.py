@@ -258,10 +258,11 @@ def discretize(
             ``k``'s, or ``k`` itself when ``k`` is given. At orders 3 and 4 a stencil whose
             scaled moment matrix has a condition number above 1e8 is also grown, a few
             neighbours at a time; ``disc.k_rows`` and ``disc.stencil_quality()`` show the counts.
-        solver: ``"auto"``, ``"direct"`` (SuperLU), ``"iterative"`` (ILU-GMRES) or
-            ``"block_jacobi"`` (GMRES with SuperLU factors of ~1250-particle groups). ``"auto"``
-            is direct up to 600k unknowns in 2D and 6k in 3D, then ILU-GMRES (2D) or block
-            Jacobi (3D); see ``mfpm_jax/_linsolve.py``.
+        solver: ``"auto"``, ``"pardiso"``, ``"superlu"``, ``"ilu_gmres"``, ``"block_jacobi"``,
+            ``"amg"``, or the aliases ``"direct"`` (PARDISO where MKL loads, else SuperLU) and
+            ``"iterative"`` (ILU-GMRES). ``"auto"``: 2D direct up to 600k unknowns, ILU-GMRES
+            beyond; 3D direct up to 10k (PARDISO) or 6k (SuperLU), block Jacobi beyond; see
+            ``mfpm_jax/_linsolve/__init__.py``.
 
     Returns:
         :class:`Discretization`. Singular stencils raise ``ValueError`` naming the particles.
