@@ -44,8 +44,17 @@ class Scene:
     dynamic: bool = False
 
     def options(self, **overrides) -> dict:
-        """The scene's defaults with ``overrides`` applied (None values keep the default)."""
-        return {**self.defaults, **{k: v for k, v in overrides.items() if v is not None}}
+        """The scene's defaults with ``overrides`` applied (None values keep the default).
+
+        A scene's default ``k`` is measured for the order it names (a dict from order to k) or
+        for order 2 (an int); at another order without an explicit ``k`` the library's default
+        stencils of that order apply.
+        """
+        opts = {**self.defaults, **{k: v for k, v in overrides.items() if v is not None}}
+        if overrides.get("k") is None and not isinstance(opts.get("k"), dict):
+            if (opts.get("order") or 2) != 2:
+                opts["k"] = None
+        return opts
 
     def discretize(self, **overrides):
         """The Discretization that :meth:`run` uses with the same options (k, weights, order...)."""
