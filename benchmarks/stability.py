@@ -94,7 +94,7 @@ def spectra(cases, rows, keep, path=None):
                         print(f"  {scene_name} {layout} k={k} {w}: {str(err)[:70]}")
                         rows.append({**row, "stabilization": "none", "note": "singular stencil"})
                         continue
-                    sp = mf.stability.spectrum(disc)
+                    sp = mf.stability.spectrum(disc, stabilization=None)
                     lam = sp.eigenvalues
                     tol = 1e-8 * np.abs(lam).max()
                     n_pos = int(np.sum((lam.real > tol) & (np.abs(lam.imag) <= tol)))
@@ -345,7 +345,7 @@ def mixes(rows, path):
                         p = sc.problem
                         prob = p if bcs is None else mf.Problem(p.cloud, p.material, bcs)
                         disc = mf.discretize(prob, k=k, weights=w)
-                        g0 = mf.stability.spectrum(disc).growth_rate
+                        g0 = mf.stability.spectrum(disc, stabilization=None).growth_rate
                         g1 = mf.stability.spectrum(disc, stabilization="caughey").growth_rate
                         rows.append({"scene": name, "n": disc.n, "layout": f"jitter {jit}",
                                      "k": k, "weights": w, "bcs": label,

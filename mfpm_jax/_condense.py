@@ -39,7 +39,8 @@ from ._assembly import Pattern, matrix_values, second_name
 from ._discretize import Structure
 from ._linsolve import HostSolver, linear_solve
 
-__all__ = ["Blocks", "blocks", "condensed_operator", "navier_blocks", "DENSE_BB_MAX"]
+__all__ = ["Blocks", "blocks", "condensed_operator", "condensed_arrays", "condensed_apply",
+           "navier_blocks", "DENSE_BB_MAX"]
 
 # Largest K_BB (rows) inverted densely; above it the host sparse LU is used per step.
 DENSE_BB_MAX = 800
@@ -205,8 +206,21 @@ def condensed_operator(structure: Structure, d2, d1, lam, mu):
         ``(boundary, accel_I)`` where ``boundary(s_I, g) -> s_B`` solves the boundary rows and
         ``accel_I(s_I, s_B) -> K_II s_I + K_IB s_B`` is the elastic force on interior dofs.
     """
+    return condensed_apply(structure, condensed_arrays(structure, d2, d1, lam, mu))
+
+
+def condensed_arrays(structure: Structure, d2, d1, lam, mu) -> dict:
+    """The arrays behind :func:`condensed_operator` (JAX, traceable in the material):
+    ``nav`` ``[nI_particles, dim, W dim]`` Navier blocks, ``BI`` padded K_BI rows, ``scale``
+    ``[nB]`` boundary-row equilibration and ``bb`` (the K_BB inverse, block inverses or values
+    for the host LU). Built once, they can be passed to a jitted step as arguments."""
+    return _builder(structure)(d2, d1, lam, mu)
+
+
+def condensed_apply(structure: Structure, arr: dict):
+    """``(boundary, accel_I)`` closures of :func:`condensed_operator` over prebuilt
+    :func:`condensed_arrays`."""
     bl = blocks(structure)
-    arr = _builder(structure)(d2, d1, lam, mu)
     dim, bb = structure.dim, arr["bb"]
     if bl.block_local:
 

@@ -221,12 +221,12 @@ def test_spectrum_matches_dense_eigvals_and_arpack_extremes():
     from mfpm_jax._dynamics import dense_condensed
 
     lam = np.linalg.eigvals(dense_condensed(disc))
-    spec = mf.stability.spectrum(disc)
+    spec = mf.stability.spectrum(disc, stabilization=None)
     assert spec.dense and len(spec.eigenvalues) == len(lam)
     np.testing.assert_allclose(np.sort(np.abs(spec.eigenvalues)), np.sort(np.abs(lam)), rtol=1e-8)
     undamped = mf.critical_dt(disc, stabilization=None)
     np.testing.assert_allclose(spec.critical_dt, undamped, rtol=1e-6)
-    sparse = mf.stability.spectrum(disc, dense_max=10)
+    sparse = mf.stability.spectrum(disc, dense_max=10, stabilization=None)
     assert not sparse.dense
     np.testing.assert_allclose(sparse.omega_max, spec.omega_max, rtol=1e-6)
     # ARPACK's right-most eigenvalues of the first-order system: a lower bound of the growth
@@ -235,7 +235,7 @@ def test_spectrum_matches_dense_eigvals_and_arpack_extremes():
 
 def test_simulate_warns_when_the_spectrum_predicts_growth():
     disc = mf.discretize(mf.scenes.impulse_bar(n=150).problem, k=13)
-    spec = mf.stability.spectrum(disc)
+    spec = mf.stability.spectrum(disc, stabilization=None)
     assert spec.growth_rate > 1.0  # one-sided ties on the bar: growing modes
     with pytest.warns(RuntimeWarning, match="growing"):
         mf.simulate(disc, 12.0 / spec.growth_rate, throw=False, save_every=50, stabilization=None)
@@ -279,3 +279,114 @@ def test_matrix_free_force_equals_assembled_rows(scene, n, k):
     ref = K[np.ix_(bl.I, bl.I)] @ s_I + K[np.ix_(bl.I, bl.B)] @ s_B
     got = np.asarray(force(jnp.asarray(s_I), jnp.asarray(s_B)))
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+
+
+# -- prepare / step / driver: transforms, checkpoints, refusals ---------------------------------
+
+
+@pytest.fixture(scope="module")
+def bar150():
+    return mf.discretize(mf.scenes.impulse_bar(n=150).problem, k=9)
+
+
+def test_trajectory_of_a_jitted_run_with_traced_material_gives_stress(bar150):
+    # material is pytree data of the Trajectory, so it leaves the jit as values
+    dt = 0.5 * mf.critical_dt(bar150)
+    run = lambda E: mf.simulate(bar150, 10 * dt, dt=dt,  # noqa: E731
+                                material=mf.Material(E=E, nu=0.0, rho=100.0))
+    traj = jax.jit(run)(100.0)
+    sig = traj.stress(1)
+    ref = mf.simulate(bar150, 10 * dt, dt=dt, material=mf.Material(E=100.0, nu=0.0, rho=100.0))
+    assert float(traj.material.E) == 100.0
+    np.testing.assert_allclose(sig, ref.stress(1), rtol=1e-12, atol=1e-14)
+
+
+def test_spectrum_default_is_the_scheme_simulate_runs(bar150):
+    spec = mf.stability.spectrum(bar150)
+    assert spec.stabilization == "caughey"
+    assert spec.critical_dt == mf.critical_dt(bar150)  # one omega_max behind both
+    plain = mf.stability.spectrum(bar150, stabilization=None)
+    assert plain.critical_dt == mf.critical_dt(bar150, stabilization=None) > spec.critical_dt
+
+
+def test_second_call_with_new_material_values_does_not_recompile(bar150):
+    import jax.monitoring
+
+    dt = 0.5 * mf.critical_dt(bar150)
+    run = lambda E: mf.simulate(bar150, 12 * dt, dt=dt, save_every=4,  # noqa: E731
+                                material=mf.Material(E=E, nu=0.0, rho=100.0))
+    run(100.0)
+    compiles = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda name, *a, **k: compiles.append(name) if "backend_compile" in name else None)
+    try:
+        b = run(120.0)
+    finally:
+        jax.monitoring.clear_event_listeners()
+    assert compiles == [], compiles
+    assert not np.array_equal(np.asarray(run(100.0).displacement), np.asarray(b.displacement))
+
+
+def _stop_after(n_chunks, exc):
+    calls = []
+
+    def progress(step, n_steps):
+        calls.append(step)
+        if len(calls) == n_chunks:
+            raise exc
+
+    return progress
+
+
+@pytest.mark.parametrize("stabilization", ["caughey", None])
+def test_interrupted_and_resumed_run_is_bit_identical(bar150, tmp_path, stabilization):
+    # traction bar: the host LU path; 103 steps, 2 per frame, 5 frames per chunk: 10 chunks
+    # and a tail step
+    dt = 0.5 * mf.critical_dt(bar150, stabilization=stabilization)
+    kw = dict(dt=dt, save_every=2, chunk=5, stabilization=stabilization)
+    t_end = 103 * dt
+    ref = mf.simulate(bar150, t_end, **kw)
+    d = tmp_path / "ck"
+    with pytest.raises(KeyboardInterrupt, match="resume=True") as info:
+        mf.simulate(bar150, t_end, checkpoint_dir=d, progress=_stop_after(3, KeyboardInterrupt),
+                    **kw)
+    assert str(d / "manifest.json") in str(info.value)
+    assert len(info.value.trajectory.times) == 16  # frames so far: 1 + 3 chunks of 5
+    got = mf.simulate(bar150, t_end, checkpoint_dir=d, resume=True, **kw)
+    assert got.n_steps == ref.n_steps == 103
+    np.testing.assert_array_equal(np.asarray(got.times), np.asarray(ref.times))
+    np.testing.assert_array_equal(np.asarray(got.displacement), np.asarray(ref.displacement))
+    assert int(got.result) == 0 and int(got.failed_step) == -1
+
+
+def test_resume_after_a_crash_continues_from_the_last_checkpoint(bar150, tmp_path):
+    dt = 0.5 * mf.critical_dt(bar150)
+    obs = lambda t, u: (t, u[:5])  # noqa: E731  a pytree observer
+    kw = dict(dt=dt, save_every=3, chunk=4, observe=obs, checkpoint_every=2)
+    ref = mf.simulate(bar150, 60 * dt, **kw)
+    d = tmp_path / "ck"
+    with pytest.raises(RuntimeError, match="crash"):  # after chunk 3; checkpoint at chunk 2
+        mf.simulate(bar150, 60 * dt, checkpoint_dir=d, progress=_stop_after(
+            3, RuntimeError("crash")), **kw)
+    got = mf.simulate(bar150, 60 * dt, checkpoint_dir=d, resume=True, **kw)
+    leaves = jax.tree_util.tree_leaves
+    for a, b in zip(leaves(got.observed), leaves(ref.observed), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="n_steps"):  # a checkpoint of another run
+        mf.simulate(bar150, 61 * dt, checkpoint_dir=d, resume=True, **kw)
+
+
+def test_simulate_refuses_absurd_runs_and_non_finite_initial_values(bar150):
+    with pytest.raises(ValueError, match=r"1e\+12 steps.*max_steps") as info:
+        mf.simulate(bar150, 1.0, dt=1e-12)
+    assert "max_steps=" in str(info.value)
+    with pytest.raises(ValueError, match="max_steps = 10"):
+        mf.simulate(bar150, 20 * 1e-3, dt=1e-3, max_steps=10)
+    assert mf.simulate(bar150, 20 * 1e-3, dt=1e-3, max_steps=20).n_steps == 20
+    u0 = np.zeros((bar150.n, 2))
+    i = int(bar150.plan.interior[7])
+    u0[i, 1] = np.nan
+    with pytest.raises(ValueError, match=f"`u0` is NaN or inf at interior particle\\(s\\) {i}"):
+        mf.simulate(bar150, 0.1, u0=u0)
+    with pytest.raises(ValueError, match="`v0` is NaN or inf"):
+        mf.simulate(bar150, 0.1, v0=lambda x: x / 0.0)

@@ -31,7 +31,7 @@ def small_bar():
 def test_spectrum_agrees_with_explicit_condensation(small_bar):
     A = explicit_condensed(small_bar)
     lam = np.linalg.eigvals(A)
-    spec = mf.stability.spectrum(small_bar)
+    spec = mf.stability.spectrum(small_bar, stabilization=None)
     np.testing.assert_allclose(np.sort_complex(spec.eigenvalues), np.sort_complex(lam),
                                rtol=1e-7, atol=1e-9 * np.abs(lam).max())  # fmt: skip
     np.testing.assert_allclose(spec.growth_rate, np.abs(np.sqrt(lam + 0j).real).max(), rtol=1e-6)
@@ -80,7 +80,7 @@ def test_default_stabilization_removes_growing_modes(scene, ns, jitter):
         opts = sc.defaults
         assert opts["stabilization"] == "caughey"
         disc = mf.discretize(sc.problem, k=opts["k"], weights=opts["weights"])
-        plain = mf.stability.spectrum(disc)
+        plain = mf.stability.spectrum(disc, stabilization=None)
         damped = mf.stability.spectrum(disc, stabilization=opts["stabilization"])
         assert plain.growth_rate > 0.01  # the plain scheme grows (bar3d n = 300: 0.043)
         assert damped.growth_rate <= 1e-6, (n, jitter, damped.growth_rate)
@@ -96,8 +96,9 @@ def test_rod_default_k_has_no_growing_mode(jitter):
     p, tags, nrm = _layouts.rod_layout(100, None, jitter, 0)
     prob = mf.Problem(_cloud(p, tags, nrm), mf.Material(E=1.0, nu=0.0, rho=1.0),
                       {1: mf.Displacement(0.0), 2: mf.Traction(0.0)})  # fmt: skip
-    assert mf.stability.spectrum(mf.discretize(prob, k=3)).growth_rate <= 1e-6
-    assert mf.stability.spectrum(mf.discretize(prob, k=5)).growth_rate > 1.0
+    plain = lambda k: mf.stability.spectrum(mf.discretize(prob, k=k), stabilization=None)
+    assert plain(3).growth_rate <= 1e-6
+    assert plain(5).growth_rate > 1.0
     # and rod_frequencies' default is that k = 3 operator
     np.testing.assert_array_equal(mf.scenes.rod_frequencies(100, jitter=jitter)[0],
                                   mf.scenes.rod_frequencies(100, jitter=jitter, k=3)[0])
@@ -107,13 +108,13 @@ def test_rayleigh_removes_growing_modes_at_k13():
     # the shipped alternative: Rayleigh (beta = 0.3 h/c) at k = 13 kernel, bar and annulus
     for scene, n in ((mf.scenes.impulse_bar, 150), (mf.scenes.annulus, 250)):
         disc = mf.discretize(scene(n=n, jitter=0.2).problem, k=13, weights="kernel")
-        assert mf.stability.spectrum(disc).growth_rate > 0.1
+        assert mf.stability.spectrum(disc, stabilization=None).growth_rate > 0.1
         assert mf.stability.spectrum(disc, stabilization="rayleigh").growth_rate <= 1e-6
 
 
 def test_k9_jittered_has_positive_real_eigenvalues_that_damping_cannot_remove():
     disc = mf.discretize(mf.scenes.impulse_bar(n=150, jitter=0.2).problem, k=9)
-    spec = mf.stability.spectrum(disc)
+    spec = mf.stability.spectrum(disc, stabilization=None)
     lam = spec.eigenvalues
     tol = 1e-8 * np.abs(lam).max()
     assert np.any((lam.real > tol) & (np.abs(lam.imag) <= tol))
@@ -124,7 +125,7 @@ def test_simulate_warning_follows_the_stabilised_spectrum():
     import warnings
 
     disc = mf.discretize(mf.scenes.impulse_bar(n=100).problem, k=13, weights="kernel")
-    spec = mf.stability.spectrum(disc)
+    spec = mf.stability.spectrum(disc, stabilization=None)
     t_end = 12.0 / spec.growth_rate
     with pytest.warns(RuntimeWarning, match="growing"):
         mf.simulate(disc, t_end, throw=False, save_every=10**6, stabilization=None)
