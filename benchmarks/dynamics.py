@@ -133,22 +133,21 @@ def ell_bytes(disc):
 
 
 def time_mfpm(disc, dt, n1, n2):
-    """Median warm times of the compiled chunk (the jitted leapfrog loop) for n1 and n2 steps.
+    """Median warm times of the compiled chunk (the jitted leapfrog scan) for n1 and n2 steps.
 
-    ``simulate`` is called once per step count (compiles and caches the chunk on the
-    discretisation); then the cached chunk is called directly, so the fixed host work of each
-    ``simulate`` call (eager operator build, displacement scale) is excluded; the marginal
-    (T2 - T1) / (n2 - n1) also cancels the chunk's own once-per-call operator build.
-    Also returns the whole warm ``simulate`` call time / n2 ("raw").
+    The run is prepared as ``simulate`` prepares it (``_prepare.prepare``, once per step
+    count), and the cached jitted chunk (``_driver.kernels``) is then called directly, so the
+    fixed host work of each ``simulate`` call (operator build, displacement scale) is
+    excluded; the marginal (T2 - T1) / (n2 - n1) cancels what remains per call. Also returns
+    the whole warm ``simulate`` call time / n2 ("raw").
     """
+    from mfpm_jax._driver import kernels
+    from mfpm_jax._prepare import plan_steps, prepare, split_static
+    from mfpm_jax._stabilize import as_stabilization
+    from mfpm_jax._step import start
+
     obs = lambda t, u: u[0, 0]  # noqa: E731  store (almost) nothing
     mat = disc.problem.material
-    lam, mu = mat.lame(disc.dim)
-    x = disc.points
-    params = tuple(jnp.asarray(v, x.dtype) for v in (lam, mu, mat.rho, jnp.inf))
-    nI = len(blocks(disc.structure).I)
-    z = jnp.zeros((nI,), x.dtype)
-    carry = (z, z, jnp.int32(0), jnp.int32(-1), jnp.int32(0), jnp.zeros((0,), x.dtype))
 
     def chunk_for(n):
         t0 = time.perf_counter()
@@ -156,10 +155,13 @@ def time_mfpm(disc, dt, n1, n2):
                          stabilization=None)
         jax.block_until_ready(tr.observed)
         tc = time.perf_counter() - t0
-        lru = disc._cache["simulate"]  # key: (bcs, body_force, observe, dt, save_every, ...)
-        key = [k for k in lru if k[4] == n and k[2] == id(obs)]
-        f = lru[key[-1]][0]  # (chunk, start, tail)
-        return (lambda: jax.block_until_ready(f(params, carry, 1))), tc, tr
+        plan = plan_steps(disc, mat, as_stabilization(None), n * dt, dt, n, 10**9)
+        prep = prepare(disc, mat, plan, n, True, jnp.inf)
+        arrays, static = split_static((disc.problem.bcs, disc.problem.body_force))
+        K = kernels(static, obs, prep.static, jit=True)
+        z = jnp.zeros((len(blocks(disc.structure).I),), disc.points.dtype)
+        state = jax.jit(lambda p, a: start(p, _loads(static, a), z, z))(prep, arrays)
+        return (lambda: jax.block_until_ready(K.chunk(prep, state, arrays, 1))), tc, tr
 
     f1, c1, _ = chunk_for(n1)
     f2, c2, _ = chunk_for(n2)
@@ -169,6 +171,12 @@ def time_mfpm(disc, dt, n1, n2):
         mf.simulate(disc, n2 * dt, dt=dt, save_every=n2, observe=obs, throw=False,
                     stabilization=None).observed), 1)
     return (T2 - T1) / (n2 - n1), raw / n2, c1 + c2
+
+
+def _loads(static, arrays):
+    from mfpm_jax._driver import _loads as loads
+
+    return loads(static, arrays)
 
 
 def per_step(rows, scene, dim, n, bc, n2, bw, do_scipy=True):

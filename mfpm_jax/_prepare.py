@@ -35,7 +35,7 @@ GROWTH_BOUND = 1e6  # a state larger than this times the problem's displacement 
 # Largest step count simulate starts without max_steps= being raised: 1e7 steps of the 2D bar
 # at N = 1e5 take about 10 hours on one CPU (3.7 ms a step, benchmarks/README.md).
 MAX_STEPS = 10_000_000
-_JIT_CACHE = 16  # jitted kernels kept (least recently used dropped), see jitted()
+_JIT_CACHE = 32  # jitted kernels kept, all runs together (least recently used dropped)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
