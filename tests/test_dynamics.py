@@ -244,12 +244,12 @@ def test_simulate_warns_when_the_spectrum_predicts_growth():
 def test_growth_bound_sees_a_short_pulse_in_a_long_run():
     # the bar's load is a pulse of width ~0.1 at t0 = 0.3; sampled at 33 times over t_end = 60
     # it was missed and the displacement scale came out 1e4 x too small (scale ~ sigma0 L / E = 1)
-    from mfpm_jax._dynamics import _displacement_scale
+    from mfpm_jax._prepare import displacement_scale
 
     sc = mf.scenes.impulse_bar(n=150)
     disc = mf.discretize(sc.problem, k=9)
     z = jnp.zeros(2 * len(disc.plan.interior))
-    scale = _displacement_scale(disc, sc.problem.material, sc.problem.bcs, None, 60.0, z, z)
+    scale = displacement_scale(disc, sc.problem.material, sc.problem.bcs, None, 60.0, z, z)
     assert 0.9 < scale <= 1.0 + 1e-9, scale
 
 
