@@ -173,8 +173,10 @@ def simulate(
         checkpoint: ``jax.checkpoint`` each saved group of steps, and blocks of about
             sqrt(saves) groups, so that reverse-mode memory grows like the square root of the
             number of steps (plus the saved outputs) instead of linearly.
-        mesh: a ``jax.sharding.Mesh`` to shard the run over; not supported by this driver
-            (``ValueError``): the single-device path is the only one here.
+        mesh: a ``jax.sharding.Mesh`` with one particle axis: the run is sharded over its
+            devices (and processes under ``jax.distributed``) by
+            :func:`mfpm_jax.simulate_sharded`, with the same results; ``max_steps``,
+            ``progress`` and checkpoints are single-device options.
         checkpoint_dir: a directory to write the run's state to every ``checkpoint_every``
             chunks and after the last full chunk (format: ``mfpm_jax/_checkpoint.py``; the
             state is stored in the cloud's particle order). A ``KeyboardInterrupt`` during the
@@ -198,11 +200,18 @@ def simulate(
     it; the growth bound is infinite when the material or loads are traced, so only result 1
     can occur then.
     """
+    if mesh is not None:
+        if checkpoint_dir is not None or resume:
+            raise ValueError("simulate: `checkpoint_dir=` / `resume=` are not available with "
+                             "`mesh=`; checkpoint single-device runs, or drop mesh=.")
+        from ._shard_run import simulate_sharded
+
+        return simulate_sharded(problem_or_disc, t_end, dt, mesh=mesh, save_every=save_every,
+                                material=material, bcs=bcs, body_force=body_force, u0=u0,
+                                v0=v0, observe=observe, throw=throw,
+                                stabilization=stabilization, chunk=chunk)  # fmt: skip
     disc = as_discretization(problem_or_disc)
     material, bcs, body_force = resolve(disc, material, bcs, body_force)
-    if mesh is not None:
-        raise ValueError("simulate: `mesh=` (sharded runs, issue 16) is not available in this "
-                         "build; call without mesh= to run on one device.")
     if isinstance(checkpoint_every, bool) or int(checkpoint_every) != checkpoint_every \
             or checkpoint_every < 1:
         raise ValueError(f"simulate: `checkpoint_every` = {checkpoint_every!r}; use an int >= 1.")

@@ -125,7 +125,7 @@ def test_gradients_through_sharded_rollout_match_single_device():
             tr = simulate(disc, 40 * dt, dt=dt, save_every=10, material=mat, u0=u0)
             return jnp.sum(tr.displacement ** 2)
 
-        sharded = lambda d, *a, **k: mf.simulate_sharded(d, *a, mesh=mesh(3), **k)
+        sharded = lambda d, *a, **k: mf.simulate(d, *a, mesh=mesh(3), **k)  # API.md: mesh=
         g1 = jax.grad(lambda E, u: loss(mf.simulate, E, u), argnums=(0, 1))(100.0, u0)
         g3 = jax.grad(lambda E, u: loss(sharded, E, u), argnums=(0, 1))(100.0, u0)
         interior = disc.plan.interior
