@@ -10,8 +10,14 @@ second derivative. Reported per order, with order 2 as the same-run baseline:
 
     python benchmarks/high_order.py                      # 2D 1e5, 2D 1e6, 3D 1e5
     python benchmarks/high_order.py --cases 2:100000     # one case
+    python benchmarks/high_order.py --kernels            # unrolled vs batched-LAPACK kernel
+    python benchmarks/high_order.py --spectra impulse_bar:300 annulus:300
 
-Writes ``benchmarks/results/high_order_build.csv``.
+Writes ``benchmarks/results/high_order_build.csv``. ``--kernels`` compiles and runs both row
+kernels (``_build_block``: entry-unrolled Cholesky; ``_build_block_dense``: batched LAPACK) on
+one 2D block (R = 3969, jittered grid, all five derivatives), in process CPU seconds.
+``--spectra`` prints the growth rate (plain and default-damped) and the damped critical step
+of a dynamic scene's condensed operator at each order (``mf.stability.spectrum``).
 """
 
 from __future__ import annotations
@@ -83,12 +89,61 @@ def case(dim, n, orders):
     return rows
 
 
+def kernels(orders):
+    import jax.numpy as jnp
+
+    from mfpm_jax import _operators as O
+
+    points, boundary = cloud(3969, 2)
+    x = jnp.asarray(points)
+    names = ("x", "y", "xx", "yy", "xy")
+    for order in orders:
+        k = STENCIL_K[2, order][1] if order > 2 else 21
+        nbr, mask = mf.neighbours(points, k)
+        w = jnp.where(jnp.asarray(mask), 1.0, 0.0).at[:, 0].set(0.0)
+        xs = x[nbr]
+        for label, fn in (("unrolled", O._build_block), ("lapack", O._build_block_dense)):
+            if label == "lapack" and order == 2:
+                continue
+            f = jax.jit(lambda a, b, c, fn=fn, order=order: fn(
+                a, b, c, names=names, variant="mfpm", kernel=True, order=order))
+            c0 = cpu()
+            comp = f.lower(x, xs, w).compile()
+            c_compile = cpu() - c0
+            jax.block_until_ready(comp(x, xs, w))
+            c0 = cpu()
+            for _ in range(5):
+                jax.block_until_ready(comp(x, xs, w))
+            print(f"  order {order} {label:8s} K={nbr.shape[1]:3d} compile cpu {c_compile:6.2f}s "
+                  f"run cpu {(cpu() - c0) / 5 * 1e3:7.1f} ms", flush=True)
+
+
+def spectra(specs, orders):
+    for spec in specs:
+        name, n = spec.split(":")
+        scene = getattr(mf.scenes, name)(n=int(n))
+        for order in orders:
+            disc = scene.discretize(order=order)
+            plain = mf.stability.spectrum(disc, stabilization=None)
+            damped = mf.stability.spectrum(disc)
+            print(f"  {name} N={disc.n} order {order} k {disc.k_rows.min()}-"
+                  f"{disc.k_rows.max()}: growth plain {plain.growth_rate:.3g}, damped "
+                  f"{damped.growth_rate:.3g}; damped critical dt {damped.critical_dt:.4g}",
+                  flush=True)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--cases", default="2:100000,2:1000000,3:100000", help="DIM:N,...")
     ap.add_argument("--orders", default="2,3,4")
+    ap.add_argument("--kernels", action="store_true", help="compare the two row kernels")
+    ap.add_argument("--spectra", nargs="*", help="SCENE:N ... spectra per order")
     args = ap.parse_args(argv)
     orders = [int(v) for v in args.orders.split(",")]
+    if args.kernels:
+        return kernels(orders)
+    if args.spectra:
+        return spectra(args.spectra, orders)
     rows = []
     for c in args.cases.split(","):
         dim, n = c.split(":")

@@ -178,7 +178,7 @@ def sweep_fem(rows, dofs, deadline):
             print(_fmt_row(row), flush=True)
 
 
-def sweep_lame(rows, sizes, deadline):
+def sweep_lame(rows, sizes, deadline, order=None):
     import mfpm_jax as mf
 
     print("== Lame sphere MFPM (scene defaults: cube-sphere layout, k = 60, kernel)", flush=True)
@@ -186,7 +186,7 @@ def sweep_lame(rows, sizes, deadline):
         if time.time() > deadline:
             print(f"  deadline reached, skipping N >= {n}", flush=True)
             break
-        row, wall = _mfpm_row("lame_sphere", mf.scenes.lame_sphere(n=n), 3)
+        row, wall = _mfpm_row("lame_sphere", mf.scenes.lame_sphere(n=n), 3, order)
         upsert(rows, row)
         print(_fmt_row(row) + f"  (size wall {wall:.1f}s)", flush=True)
         if wall > SIZE_CAP_S:
@@ -395,6 +395,7 @@ def main(argv=None):
     ap.add_argument("--kirsch-n", default=None, help="comma list overriding the Kirsch MFPM sizes")
     ap.add_argument("--lame-n", default=None, help="comma list overriding the Lame sizes")
     ap.add_argument("--kirsch-orders", default="2,3,4", help="Taylor orders of the Kirsch sweep")
+    ap.add_argument("--lame-orders", default="2", help="Taylor orders of the Lame sweep")
     ap.add_argument("--single-run", action="store_true",
                     help="one run per MFPM size, warm = its second solve (Lame 1e5: two runs "
                          "needed more than 22 GB)")  # fmt: skip
@@ -420,7 +421,8 @@ def main(argv=None):
             for order in [int(v) for v in args.kirsch_orders.split(",")]:
                 sweep_kirsch(rows, KIRSCH_N_QUICK if args.quick else KIRSCH_N, deadline, order)
         if "lame" in parts:
-            sweep_lame(rows, LAME_N_QUICK if args.quick else LAME_N, deadline)
+            for order in [int(v) for v in args.lame_orders.split(",")]:
+                sweep_lame(rows, LAME_N_QUICK if args.quick else LAME_N, deadline, order)
     analyse(rows)
     if not args.quick:
         plot_kirsch(rows, os.path.join(RESULTS, "kirsch_work_precision.png"))
