@@ -403,6 +403,7 @@ def test_under_constrained_3d_names_the_rotations():
 
 @pytest.mark.skipif(os.environ.get(_linsolve.ENV) == "superlu" or not HAVE_PARDISO,
                     reason="already the fallback run")  # fmt: skip
+@pytest.mark.slow  # .ci/run runs this file with MFPM_JAX_SOLVER=superlu instead
 def test_the_file_passes_with_the_superlu_fallback():
     env = dict(os.environ, **{_linsolve.ENV: "superlu"})
     run = subprocess.run([sys.executable, "-m", "pytest", __file__, "-n", "0", "-q", "-x",

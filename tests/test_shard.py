@@ -81,7 +81,13 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("case", sorted(CASES))
+# Only the traction bar (the all-gather recovery, P = 3 and uneven P = 4) runs by default;
+# the other scenes and the heavier checks below are `slow` (python -m pytest -m slow).
+SLOW = pytest.mark.slow
+
+
+@pytest.mark.parametrize("case", [c if c == "traction_bar" else pytest.param(c, marks=SLOW)
+                                  for c in sorted(CASES)])  # fmt: skip
 def test_sharded_equals_single_device(case):
     make, _, kwargs, runs = CASES[case]
     out = run_body(f"""
@@ -93,7 +99,12 @@ def test_sharded_equals_single_device(case):
             ref = mf.simulate(disc, 100 * dt, dt=dt, save_every=7, stabilization=stab, **kw)
             owner = uneven(disc, n_parts) if part == "uneven" else None
             sh = mf.shard(disc, mesh(n_parts), owner=owner)
-            tr = mf.simulate_sharded(sh, 100 * dt, dt=dt, save_every=7, stabilization=stab, **kw)
+            if owner is None:  # the public path: simulate(mesh=) partitions by itself
+                tr = mf.simulate(disc, 100 * dt, dt=dt, save_every=7, stabilization=stab,
+                                 mesh=mesh(n_parts), **kw)
+            else:
+                tr = mf.simulate_sharded(sh, 100 * dt, dt=dt, save_every=7,
+                                         stabilization=stab, **kw)
             res[str(stab)] = {{"P": n_parts, "rel": rel(tr.displacement, ref.displacement),
                               "times": rel(tr.times[1:], ref.times[1:]),
                               "n_frames": [len(tr.times), len(ref.times)],
@@ -113,6 +124,7 @@ def test_sharded_equals_single_device(case):
         assert any(max(s) > 1.5 * min(s) for s in sizes), sizes
 
 
+@SLOW
 def test_gradients_through_sharded_rollout_match_single_device():
     out = run_body("""
         disc = traction_bar()
@@ -196,6 +208,7 @@ if process_id >= 0:
 """
 
 
+@SLOW
 def test_two_processes_equal_one_process(tmp_path):
     port = _free_port()
     env = lambda pid, devices, name: dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu",
@@ -252,6 +265,7 @@ def test_bad_mesh_and_owner_name_the_argument():
     assert "hyperviscosity" in out["hyper"]
 
 
+@SLOW
 def test_state_round_trips_through_particle_order_across_device_counts():
     out = run_body("""
         from mfpm_jax._shard_run import state_from_particles, state_to_particles
