@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._assembly import matrix_values
-from ._checks import check_finite_loads
+from ._checks import check_finite_loads, eager
 from ._discretize import Discretization, Structure, discretize
 from ._linsolve import linear_solve
 from ._problem import Material, Mixed, Problem, check_bcs, evaluate, evaluate_scalar
@@ -230,7 +230,8 @@ def check_rigid_motions(disc: Discretization):
         import scipy.sparse as sp
 
         p = st.pattern
-        data = np.asarray(matrix_values(p, st.plan, disc.d2, disc.d1, 1.0, 1.0, st.dim))
+        with eager():  # concrete weights inside a user's jit: evaluate, do not stage
+            data = np.asarray(matrix_values(p, st.plan, disc.d2, disc.d1, 1.0, 1.0, st.dim))
         A = sp.csr_matrix((data, p.indices, p.indptr), shape=p.shape)
         row = np.maximum(abs(A).max(axis=1).toarray().ravel(), 1e-300)
         R, names = _rigid_modes(np.asarray(disc.points))
