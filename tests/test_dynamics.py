@@ -73,7 +73,9 @@ def test_condensed_stepping_matches_full_system(scene, n, stabilization):
     from mfpm_jax._stabilize import resolve_stabilization
 
     sc = scene(n=n)
-    disc = mf.discretize(sc.problem, k=9 if "3d" not in sc.name else 19)
+    # voronoi weights: the algebra under test does not depend on them, and 3D kernel stencils
+    # of k = 19 have a growing mode (benchmarks/README.md, Stable defaults)
+    disc = mf.discretize(sc.problem, k=9 if "3d" not in sc.name else 19, weights="voronoi")
     assert not blocks(disc.structure).block_local  # traction rows couple boundary particles
     dt = 0.5 * mf.critical_dt(disc, stabilization=stabilization)
     traj = mf.simulate(disc, 40 * dt, dt=dt, stabilization=stabilization)
