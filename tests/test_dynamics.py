@@ -159,7 +159,9 @@ def test_rod_frequencies_second_order():
 
 def test_blow_up_is_reported_with_frames_so_far():
     sc = mf.scenes.impulse_bar(n=300)
-    disc = mf.discretize(sc.problem, k=13)  # k = 13 on the bar has fast-growing modes
+    # voronoi weights with k = 13 on the bar have fast-growing modes even damped (the default
+    # kernel weights have none: tests/test_default_stability.py)
+    disc = mf.discretize(sc.problem, k=13, weights="voronoi")
     with pytest.raises(RuntimeError, match="critical step") as info:
         mf.simulate(disc, 30.0, save_every=20, chunk=5)
     traj = info.value.trajectory
