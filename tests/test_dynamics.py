@@ -238,7 +238,7 @@ def test_spectrum_matches_dense_eigvals_and_arpack_extremes():
 
 
 def test_simulate_warns_when_the_spectrum_predicts_growth():
-    disc = mf.discretize(mf.scenes.impulse_bar(n=150).problem, k=13)
+    disc = mf.discretize(mf.scenes.impulse_bar(n=150).problem, k=13, weights="voronoi")
     spec = mf.stability.spectrum(disc, stabilization=None)
     assert spec.growth_rate > 1.0  # one-sided ties on the bar: growing modes
     with pytest.warns(RuntimeWarning, match="growing"):

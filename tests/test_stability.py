@@ -96,7 +96,8 @@ def test_rod_default_k_has_no_growing_mode(jitter):
     p, tags, nrm = _layouts.rod_layout(100, None, jitter, 0)
     prob = mf.Problem(_cloud(p, tags, nrm), mf.Material(E=1.0, nu=0.0, rho=1.0),
                       {1: mf.Displacement(0.0), 2: mf.Traction(0.0)})  # fmt: skip
-    plain = lambda k: mf.stability.spectrum(mf.discretize(prob, k=k), stabilization=None)
+    plain = lambda k: mf.stability.spectrum(mf.discretize(prob, k=k, weights="voronoi"),
+                                            stabilization=None)  # fmt: skip
     assert plain(3).growth_rate <= 1e-6
     assert plain(5).growth_rate > 1.0
     # and rod_frequencies' default is that k = 3 operator
@@ -113,7 +114,8 @@ def test_rayleigh_removes_growing_modes_at_k13():
 
 
 def test_k9_jittered_has_positive_real_eigenvalues_that_damping_cannot_remove():
-    disc = mf.discretize(mf.scenes.impulse_bar(n=150, jitter=0.2).problem, k=9)
+    disc = mf.discretize(mf.scenes.impulse_bar(n=150, jitter=0.2).problem, k=9,
+                         weights="voronoi")  # fmt: skip
     spec = mf.stability.spectrum(disc, stabilization=None)
     lam = spec.eigenvalues
     tol = 1e-8 * np.abs(lam).max()
