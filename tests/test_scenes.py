@@ -49,7 +49,7 @@ def test_scene_discretize_is_the_discretisation_run_uses(kirsch_report):
     assert scene.discretize(order=2).k == 21  # the scene's measured k at order 2
     assert disc.structure.weights == kirsch_report.weights == "kernel"
     np.testing.assert_array_equal(disc.neighbours, kirsch_report.disc.neighbours)
-    assert scene.discretize(k=13).k == 13
+    assert scene.discretize(k=13, order=2).k == 13
     assert mf.scenes.default_k("impulse_bar", jitter=0.2) == 13
     assert mf.scenes.default_k("impulse_bar") == 9
 
