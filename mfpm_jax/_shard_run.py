@@ -317,10 +317,10 @@ def compiled_chunk(sh: Sharded, dt: float, stabilization=DEFAULT_STABILIZATION,
 
 def _trajectory(cls, disc, material, dt, n_steps, times, frames, observe, status, failed):
     times = jnp.asarray(times)
-    if observe is None:
-        return cls(times, frames, None, status, failed, disc, material, dt, n_steps)
-    observed = jax.vmap(observe)(times, frames)
-    return cls(times, None, observed, status, failed, disc, material, dt, n_steps)
+    observed = None if observe is None else jax.vmap(observe)(times, frames)
+    return cls(times=times, displacement=frames if observe is None else None, observed=observed,
+               result=status, failed_step=failed, material=material, points=disc.points,
+               disc=disc, dt=dt, n_steps=n_steps)
 
 
 
