@@ -89,9 +89,13 @@ def exact_field(dim):
     def u1(x):
         if dim == 2:
             return 0.1 * jnp.array([jnp.sin(1.3 * x[0] + 0.4 * x[1]), jnp.cos(0.7 * x[0] - x[1])])
-        return 0.1 * jnp.array([jnp.sin(1.3 * x[0] + 0.4 * x[1] - 0.2 * x[2]),
-                                jnp.cos(0.7 * x[0] - x[1] + 0.5 * x[2]),
-                                jnp.sin(0.3 * x[0] + 0.8 * x[1] + 1.1 * x[2])])  # fmt: skip
+        return 0.1 * jnp.array(
+            [
+                jnp.sin(1.3 * x[0] + 0.4 * x[1] - 0.2 * x[2]),
+                jnp.cos(0.7 * x[0] - x[1] + 0.5 * x[2]),
+                jnp.sin(0.3 * x[0] + 0.8 * x[1] + 1.1 * x[2]),
+            ]
+        )
 
     def sig1(x):
         g = jax.jacfwd(u1)(x)
@@ -124,7 +128,8 @@ def box_problem(n, dim, mix, jitter=0.0, seed=0, exact=False):
             bcs[j + 1] = mf.Displacement((lambda x, t: u(x)) if exact else np.zeros(dim))
         else:
             bcs[j + 1] = mf.Traction(
-                (lambda x, t, nrm=jnp.asarray(nrm): sig(x) @ nrm) if exact else np.zeros(dim))
+                (lambda x, t, nrm=jnp.asarray(nrm): sig(x) @ nrm) if exact else np.zeros(dim)
+            )
     return mf.Problem(cloud, mf.Material(**MATERIAL), bcs, body_force=b if exact else None)
 
 
@@ -149,15 +154,22 @@ def cloud_cases(quick=False):
         # one clamped side; symmetry quarter; symmetry + clamp + traction
         for mix, j in (("DTTT", 0.2), ("STST", 0.2), ("SDTT", 0.1)):
             add(f"square_{mix}", 2, 17, (j,), lambda n, j, m=mix: box_problem(n, 2, m, j), two)
-    add("cube_DTDTDT", 3, 7, (0.0, 0.2), lambda n, j: box_problem(n, 3, "DTDTDT", j),
-        CANDIDATES[3])
+    add("cube_DTDTDT", 3, 7, (0.0, 0.2), lambda n, j: box_problem(n, 3, "DTDTDT", j), CANDIDATES[3])
     if not quick:
         add("cube_STSTST", 3, 7, (0.2,), lambda n, j: box_problem(n, 3, "STSTST", j), three)
-        for name, scene, n, dim in (("annulus", mf.scenes.annulus, 270, 2),
-                                    ("bar", mf.scenes.impulse_bar, 156, 2),
-                                    ("bar3d", mf.scenes.impulse_bar_3d, 300, 3)):
-            add(f"scene_{name}", dim, n, (0.2,),
-                lambda n, j, scene=scene: scene(n=n, jitter=j).problem, two if dim == 2 else three)
+        for name, scene, n, dim in (
+            ("annulus", mf.scenes.annulus, 270, 2),
+            ("bar", mf.scenes.impulse_bar, 156, 2),
+            ("bar3d", mf.scenes.impulse_bar_3d, 300, 3),
+        ):
+            add(
+                f"scene_{name}",
+                dim,
+                n,
+                (0.2,),
+                lambda n, j, scene=scene: scene(n=n, jitter=j).problem,
+                two if dim == 2 else three,
+            )
     return cases
 
 
@@ -182,18 +194,38 @@ def spectra_row(name, dim, n, jitter, make, weights, k, hyper, dense_max=4000):
     try:
         disc = mf.discretize(prob, k=k, weights=weights)
     except ValueError as err:  # singular stencils
-        return dict(cloud=name, dim=dim, n=n, N=len(prob.cloud.points), jitter=jitter,
-                    weights=weights, k=k, note=f"discretize: {str(err)[:60]}")
+        return dict(
+            cloud=name,
+            dim=dim,
+            n=n,
+            N=len(prob.cloud.points),
+            jitter=jitter,
+            weights=weights,
+            k=k,
+            note=f"discretize: {str(err)[:60]}",
+        )
     plain = mf.stability.spectrum(disc, stabilization=None, dense_max=dense_max)
     dflt = mf.stability.spectrum(disc, stabilization=DEFAULT_STAB, dense_max=dense_max)
     lam = plain.eigenvalues
     tol = 1e-8 * np.abs(lam).max()
     posreal = int(np.sum((lam.real > tol) & (np.abs(lam.imag) <= tol)))
-    row = dict(cloud=name, dim=dim, n=n, N=len(prob.cloud.points), jitter=jitter,
-               weights=weights, k=k, dense=plain.dense, plain_growth=plain.growth_rate,
-               default_growth=dflt.growth_rate, default_decay=dflt.decay_rate,
-               pos_real=posreal, plain_dt=plain.critical_dt, default_dt=dflt.critical_dt,
-               rayleigh_growth=growth(disc, "rayleigh").growth_rate)
+    row = dict(
+        cloud=name,
+        dim=dim,
+        n=n,
+        N=len(prob.cloud.points),
+        jitter=jitter,
+        weights=weights,
+        k=k,
+        dense=plain.dense,
+        plain_growth=plain.growth_rate,
+        default_growth=dflt.growth_rate,
+        default_decay=dflt.decay_rate,
+        pos_real=posreal,
+        plain_dt=plain.critical_dt,
+        default_dt=dflt.critical_dt,
+        rayleigh_growth=growth(disc, "rayleigh").growth_rate,
+    )
     for p in (1, 2, 3):
         row[f"alpha_p{p}"] = threshold(disc, p)
     if hyper:
@@ -202,10 +234,29 @@ def spectra_row(name, dim, n, jitter, make, weights, k, hyper, dense_max=4000):
     return row
 
 
-FIELDS = ["cloud", "dim", "n", "N", "jitter", "weights", "k", "dense", "plain_growth",
-          "default_growth", "default_decay", "pos_real", "plain_dt", "default_dt",
-          "rayleigh_growth", "alpha_p1", "alpha_p2", "alpha_p3", "hyper_growth", "seconds",
-          "note"]
+FIELDS = [
+    "cloud",
+    "dim",
+    "n",
+    "N",
+    "jitter",
+    "weights",
+    "k",
+    "dense",
+    "plain_growth",
+    "default_growth",
+    "default_decay",
+    "pos_real",
+    "plain_dt",
+    "default_dt",
+    "rayleigh_growth",
+    "alpha_p1",
+    "alpha_p2",
+    "alpha_p3",
+    "hyper_growth",
+    "seconds",
+    "note",
+]
 
 
 def run_spectra(quick, out, only=None):
@@ -222,9 +273,24 @@ def run_spectra(quick, out, only=None):
                 row = spectra_row(name, dim, n, jitter, make, weights, k, hyper=hyper)
                 w.writerow(row)
                 f.flush()
-                print({a: row.get(a) for a in ("cloud", "n", "jitter", "weights", "k",
-                                                "plain_growth", "default_growth", "pos_real",
-                                                "alpha_p2", "seconds")}, flush=True)  # fmt: skip
+                print(
+                    {
+                        a: row.get(a)
+                        for a in (
+                            "cloud",
+                            "n",
+                            "jitter",
+                            "weights",
+                            "k",
+                            "plain_growth",
+                            "default_growth",
+                            "pos_real",
+                            "alpha_p2",
+                            "seconds",
+                        )
+                    },
+                    flush=True,
+                )
 
 
 def run_large(out, configs):
@@ -241,21 +307,42 @@ def run_large(out, configs):
                     disc = mf.discretize(prob, k=k, weights=weights)
                     plain = mf.stability.spectrum(disc, stabilization=None)
                     dflt = mf.stability.spectrum(disc, stabilization=DEFAULT_STAB)
-                    row = dict(cloud=name, dim=dim, n=n, N=len(prob.cloud.points),
-                               jitter=jitter, weights=weights, k=k, dense=plain.dense,
-                               plain_growth=plain.growth_rate, default_growth=dflt.growth_rate,
-                               default_decay=dflt.decay_rate, plain_dt=plain.critical_dt,
-                               default_dt=dflt.critical_dt,
-                               seconds=round(time.perf_counter() - t0, 1),
-                               note="ARPACK extremes: growth is a lower bound")
+                    row = dict(
+                        cloud=name,
+                        dim=dim,
+                        n=n,
+                        N=len(prob.cloud.points),
+                        jitter=jitter,
+                        weights=weights,
+                        k=k,
+                        dense=plain.dense,
+                        plain_growth=plain.growth_rate,
+                        default_growth=dflt.growth_rate,
+                        default_decay=dflt.decay_rate,
+                        plain_dt=plain.critical_dt,
+                        default_dt=dflt.critical_dt,
+                        seconds=round(time.perf_counter() - t0, 1),
+                        note="ARPACK extremes: growth is a lower bound",
+                    )
                     w.writerow(row)
                     f.flush()
                     print(row, flush=True)
 
 
 def run_accuracy(out, quick):
-    fields = ["cloud", "dim", "weights", "k", "n", "N", "h", "err_max", "err_l2", "order_max",
-              "order_l2"]
+    fields = [
+        "cloud",
+        "dim",
+        "weights",
+        "k",
+        "n",
+        "N",
+        "h",
+        "err_max",
+        "err_l2",
+        "order_max",
+        "order_l2",
+    ]
     sizes = {2: (17, 33) if quick else (17, 33, 65), 3: (6, 8) if quick else (6, 8, 11)}
     mixes = {2: "DTDT", 3: "DTDTDT"}
     with open(out, "w", newline="") as f:
@@ -268,23 +355,43 @@ def run_accuracy(out, quick):
                     prob = box_problem(n, dim, mixes[dim], exact=True)
                     u, _, _ = exact_field(dim)
                     ue = np.asarray(u(jnp.asarray(prob.cloud.points)))
-                    uh = np.asarray(mf.solve_static(mf.discretize(prob, k=k, weights=weights))
-                                    .displacement)  # fmt: skip
+                    uh = np.asarray(
+                        mf.solve_static(mf.discretize(prob, k=k, weights=weights)).displacement
+                    )
                     e = np.linalg.norm(uh - ue, axis=1)
                     hs.append(1.0 / (n - 1))
                     emax.append(e.max() / np.abs(ue).max())
                     el2.append(np.sqrt(np.mean(e**2)) / np.sqrt(np.mean(ue**2)))
-                    rows.append(dict(cloud=f"box_{mixes[dim]}", dim=dim, weights=weights, k=k,
-                                     n=n, N=len(ue), h=hs[-1], err_max=emax[-1],
-                                     err_l2=el2[-1]))  # fmt: skip
+                    rows.append(
+                        dict(
+                            cloud=f"box_{mixes[dim]}",
+                            dim=dim,
+                            weights=weights,
+                            k=k,
+                            n=n,
+                            N=len(ue),
+                            h=hs[-1],
+                            err_max=emax[-1],
+                            err_l2=el2[-1],
+                        )
+                    )
                 om = np.polyfit(np.log(hs), np.log(emax), 1)[0]
                 ol = np.polyfit(np.log(hs), np.log(el2), 1)[0]
                 for r in rows:
                     r.update(order_max=round(om, 2), order_l2=round(ol, 2))
                     w.writerow(r)
                 f.flush()
-                print(weights, k, dim, [f"{e:.3g}" for e in emax], "order", round(om, 2),
-                      [f"{e:.3g}" for e in el2], round(ol, 2), flush=True)
+                print(
+                    weights,
+                    k,
+                    dim,
+                    [f"{e:.3g}" for e in emax],
+                    "order",
+                    round(om, 2),
+                    [f"{e:.3g}" for e in el2],
+                    round(ol, 2),
+                    flush=True,
+                )
 
 
 def main():
@@ -297,11 +404,12 @@ def main():
     parts = args.parts.split(",")
     print("simulate's default stabilization:", DEFAULT_STAB, flush=True)
     if "spectra" in parts:
-        run_spectra(args.quick, RESULTS / "default_stability.csv",
-                    set(args.only.split(",")) - {""})
+        run_spectra(args.quick, RESULTS / "default_stability.csv", set(args.only.split(",")) - {""})
     if "large" in parts:
-        run_large(RESULTS / "default_stability.csv",
-                  {2: [("voronoi", 13), ("kernel", 13)], 3: [("voronoi", 27), ("kernel", 27)]})
+        run_large(
+            RESULTS / "default_stability.csv",
+            {2: [("voronoi", 13), ("kernel", 13)], 3: [("voronoi", 27), ("kernel", 27)]},
+        )
     if "accuracy" in parts:
         run_accuracy(RESULTS / "default_stability_accuracy.csv", args.quick)
 

@@ -48,10 +48,34 @@ from mfpm_jax.scenes import _dynamic as dyn  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
-FIELDS = ["kind", "scene", "dim", "bc", "n_req", "n", "nI", "nB", "n_steps", "dt",
-          "t_step_mfpm", "t_step_mfpm_raw", "t_step_scipy", "ratio", "particle_steps_per_s",
-          "bytes_step", "eff_bw", "copy_bw", "t_discretize", "t_critical_dt", "t_compile",
-          "err_stress_max", "err_stress_l2", "err_disp_l2", "wall_warm", "wall_cold"]
+FIELDS = [
+    "kind",
+    "scene",
+    "dim",
+    "bc",
+    "n_req",
+    "n",
+    "nI",
+    "nB",
+    "n_steps",
+    "dt",
+    "t_step_mfpm",
+    "t_step_mfpm_raw",
+    "t_step_scipy",
+    "ratio",
+    "particle_steps_per_s",
+    "bytes_step",
+    "eff_bw",
+    "copy_bw",
+    "t_discretize",
+    "t_critical_dt",
+    "t_compile",
+    "err_stress_max",
+    "err_stress_l2",
+    "err_disp_l2",
+    "wall_warm",
+    "wall_cold",
+]
 
 
 def med(f, reps=3):
@@ -81,15 +105,22 @@ def bar_problem(scene, n, bc):
 def scipy_blocks(disc):
     mat, dim = disc.problem.material, disc.dim
     lam, mu = mat.lame(dim)
-    data = np.asarray(matrix_values(disc.structure.pattern, disc.plan, disc.d2, disc.d1,
-                                    lam, mu, dim))  # fmt: skip
+    data = np.asarray(
+        matrix_values(disc.structure.pattern, disc.plan, disc.d2, disc.d1, lam, mu, dim)
+    )
     p = disc.structure.pattern
     K = sp.csr_matrix((data, p.indices, p.indptr), shape=p.shape)
     bl = blocks(disc.structure)
     I, B = bl.I, bl.B
     KI, KB = K[I], K[B]
-    return (KI[:, I].tocsr(), KI[:, B].tocsr(), KB[:, I].tocsr(), KB[:, B].tocsc(), bl,
-            float(mat.rho))  # fmt: skip
+    return (
+        KI[:, I].tocsr(),
+        KI[:, B].tocsr(),
+        KB[:, I].tocsr(),
+        KB[:, B].tocsc(),
+        bl,
+        float(mat.rho),
+    )
 
 
 def scipy_loop(disc, dt, n_steps):
@@ -109,7 +140,7 @@ def scipy_loop(disc, dt, n_steps):
         s = np.zeros(len(bl.I))
         for k in range(n_steps):
             t = k * dt
-            amp = math.exp(-((t - 0.3) / 0.1) ** 2)  # a cheap scalar load history
+            amp = math.exp(-(((t - 0.3) / 0.1) ** 2))  # a cheap scalar load history
             sB = lu.solve(amp * g_peak - KBI @ s)
             f = KII @ s + KIB @ sB
             s_prev, s = s, 2 * s - s_prev + c * f
@@ -151,8 +182,9 @@ def time_mfpm(disc, dt, n1, n2):
 
     def chunk_for(n):
         t0 = time.perf_counter()
-        tr = mf.simulate(disc, n * dt, dt=dt, save_every=n, observe=obs, throw=False,
-                         stabilization=None)
+        tr = mf.simulate(
+            disc, n * dt, dt=dt, save_every=n, observe=obs, throw=False, stabilization=None
+        )
         jax.block_until_ready(tr.observed)
         tc = time.perf_counter() - t0
         plan = plan_steps(disc, mat, as_stabilization(None), n * dt, dt, n, 10**9)
@@ -167,9 +199,14 @@ def time_mfpm(disc, dt, n1, n2):
     f2, c2, _ = chunk_for(n2)
     f1(), f2()
     T1, T2 = med(f1), med(f2)
-    raw = med(lambda: jax.block_until_ready(
-        mf.simulate(disc, n2 * dt, dt=dt, save_every=n2, observe=obs, throw=False,
-                    stabilization=None).observed), 1)
+    raw = med(
+        lambda: jax.block_until_ready(
+            mf.simulate(
+                disc, n2 * dt, dt=dt, save_every=n2, observe=obs, throw=False, stabilization=None
+            ).observed
+        ),
+        1,
+    )
     return (T2 - T1) / (n2 - n1), raw / n2, c1 + c2
 
 
@@ -196,16 +233,37 @@ def per_step(rows, scene, dim, n, bc, n2, bw, do_scipy=True):
         t_sc = med(run) / n2
         ratio = t_sc / step
     nbytes = ell_bytes(disc)
-    r = {"kind": "step", "scene": scene.__name__, "dim": dim, "bc": bc, "n_req": n, "n": disc.n,
-         "nI": len(bl.I), "nB": len(bl.B), "n_steps": n2, "dt": dt, "t_step_mfpm": step,
-         "t_step_mfpm_raw": raw, "t_step_scipy": t_sc, "ratio": ratio,
-         "particle_steps_per_s": disc.n / step, "bytes_step": nbytes, "eff_bw": nbytes / step,
-         "copy_bw": bw, "t_discretize": t_disc, "t_critical_dt": t_crit, "t_compile": t_comp}
+    r = {
+        "kind": "step",
+        "scene": scene.__name__,
+        "dim": dim,
+        "bc": bc,
+        "n_req": n,
+        "n": disc.n,
+        "nI": len(bl.I),
+        "nB": len(bl.B),
+        "n_steps": n2,
+        "dt": dt,
+        "t_step_mfpm": step,
+        "t_step_mfpm_raw": raw,
+        "t_step_scipy": t_sc,
+        "ratio": ratio,
+        "particle_steps_per_s": disc.n / step,
+        "bytes_step": nbytes,
+        "eff_bw": nbytes / step,
+        "copy_bw": bw,
+        "t_discretize": t_disc,
+        "t_critical_dt": t_crit,
+        "t_compile": t_comp,
+    }
     rows.append(r)
-    print(f"{scene.__name__:15s} {bc:12s} N={disc.n:7d} step mfpm {step * 1e3:8.3f} ms "
-          f"(raw {raw * 1e3:.3f}) scipy {t_sc * 1e3:8.3f} ms ratio {ratio:5.2f} "
-          f"{disc.n / step:.3g} p-steps/s, {nbytes / step / 1e9:.2f} GB/s "
-          f"[disc {t_disc:.1f}s crit {t_crit:.1f}s compile {t_comp:.1f}s]", flush=True)
+    print(
+        f"{scene.__name__:15s} {bc:12s} N={disc.n:7d} step mfpm {step * 1e3:8.3f} ms "
+        f"(raw {raw * 1e3:.3f}) scipy {t_sc * 1e3:8.3f} ms ratio {ratio:5.2f} "
+        f"{disc.n / step:.3g} p-steps/s, {nbytes / step / 1e9:.2f} GB/s "
+        f"[disc {t_disc:.1f}s crit {t_crit:.1f}s compile {t_comp:.1f}s]",
+        flush=True,
+    )
     return r
 
 
@@ -237,14 +295,28 @@ def work_precision(rows, name, n):
     traj, errors, _, _ = scene.report(scene, disc, opts)  # warm
     jax.block_until_ready(traj.result)
     t4 = time.perf_counter()
-    r = {"kind": "wp", "scene": name, "dim": 2, "bc": "scene", "n_req": n, "n": disc.n,
-         "n_steps": traj.n_steps, "dt": traj.dt, "t_discretize": t2 - t1,
-         "err_stress_max": errors.get("stress_max"), "err_stress_l2": errors.get("stress_l2"),
-         "err_disp_l2": errors.get("displacement_l2"), "wall_warm": (t2 - t1) + (t4 - t3),
-         "wall_cold": (t1 - t0) + (t3 - t2)}
+    r = {
+        "kind": "wp",
+        "scene": name,
+        "dim": 2,
+        "bc": "scene",
+        "n_req": n,
+        "n": disc.n,
+        "n_steps": traj.n_steps,
+        "dt": traj.dt,
+        "t_discretize": t2 - t1,
+        "err_stress_max": errors.get("stress_max"),
+        "err_stress_l2": errors.get("stress_l2"),
+        "err_disp_l2": errors.get("displacement_l2"),
+        "wall_warm": (t2 - t1) + (t4 - t3),
+        "wall_cold": (t1 - t0) + (t3 - t2),
+    }
     rows.append(r)
-    print(f"wp {name:12s} N={disc.n:6d} steps={traj.n_steps:5d} {errors} warm {r['wall_warm']:.2f}s"
-          f" cold {r['wall_cold']:.2f}s", flush=True)
+    print(
+        f"wp {name:12s} N={disc.n:6d} steps={traj.n_steps:5d} {errors} warm {r['wall_warm']:.2f}s"
+        f" cold {r['wall_cold']:.2f}s",
+        flush=True,
+    )
 
 
 def fit(x, y):
@@ -258,13 +330,20 @@ def plot(rows, path):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
-    for name, keys, a in (("impulse_bar", ("err_stress_max", "err_stress_l2"), ax[0]),
-                          ("annulus", ("err_disp_l2",), ax[1])):  # fmt: skip
+    for name, keys, a in (
+        ("impulse_bar", ("err_stress_max", "err_stress_l2"), ax[0]),
+        ("annulus", ("err_disp_l2",), ax[1]),
+    ):
         rr = [r for r in rows if r["kind"] == "wp" and r["scene"] == name]
         for k in keys:
             a.loglog([r["wall_warm"] for r in rr], [r[k] for r in rr], "o-", label=f"{k} (warm)")
-            a.loglog([r["wall_cold"] for r in rr], [r[k] for r in rr], "x--", alpha=0.5,
-                     label=f"{k} (cold)")  # fmt: skip
+            a.loglog(
+                [r["wall_cold"] for r in rr],
+                [r[k] for r in rr],
+                "x--",
+                alpha=0.5,
+                label=f"{k} (cold)",
+            )
         a.set_xlabel("wall time [s]")
         a.set_ylabel("relative error")
         a.set_title(name)
@@ -281,10 +360,15 @@ def main():
     ap.add_argument("--only-wp", action="store_true")
     ap.add_argument("--wp-bar", type=int, nargs="*", help="bar resolutions (default 500..4000)")
     ap.add_argument("--wp-annulus", type=int, nargs="*", help="annulus resolutions")
-    ap.add_argument("--rows", nargs="*", default=None, metavar="DIM:N:STEPS[:BC]",
-                    help="per-step rows instead of the default sweep, e.g. 2:1000000:40 "
-                         "3:200000:40:traction (BC: traction or displacement; both if "
-                         "omitted)")  # fmt: skip
+    ap.add_argument(
+        "--rows",
+        nargs="*",
+        default=None,
+        metavar="DIM:N:STEPS[:BC]",
+        help="per-step rows instead of the default sweep, e.g. 2:1000000:40 "
+        "3:200000:40:traction (BC: traction or displacement; both if "
+        "omitted)",
+    )
     args = ap.parse_args()
     os.makedirs(RESULTS, exist_ok=True)
     rows = []
@@ -300,18 +384,23 @@ def main():
         cfg2 = [(int(n), int(st)) + tuple(bc) for d, n, st, *bc in spec if d == "2"]
         cfg3 = [(int(n), int(st)) + tuple(bc) for d, n, st, *bc in spec if d == "3"]
     if not args.only_wp:
-        for scene, dim, cfg in ((mf.scenes.impulse_bar, 2, cfg2),
-                                (mf.scenes.impulse_bar_3d, 3, cfg3)):
+        for scene, dim, cfg in (
+            (mf.scenes.impulse_bar, 2, cfg2),
+            (mf.scenes.impulse_bar_3d, 3, cfg3),
+        ):
             for n, ns, *bcs in cfg:
                 for bc in bcs or ("traction", "displacement"):
                     per_step(rows, scene, dim, n, bc, ns, bw)
         for dim in (2, 3):
-            rr = [r for r in rows if r["kind"] == "step" and r["dim"] == dim
-                  and r["bc"] == "traction"]  # fmt: skip
+            rr = [
+                r for r in rows if r["kind"] == "step" and r["dim"] == dim and r["bc"] == "traction"
+            ]
             if len(rr) > 1 and min(r["t_step_mfpm"] for r in rr) > 0:
-                print(f"{dim}D cost exponent (time/step ~ N^p): mfpm p = "
-                      f"{fit([r['n'] for r in rr], [r['t_step_mfpm'] for r in rr]):.2f}, scipy p = "
-                      f"{fit([r['n'] for r in rr], [r['t_step_scipy'] for r in rr]):.2f}")
+                print(
+                    f"{dim}D cost exponent (time/step ~ N^p): mfpm p = "
+                    f"{fit([r['n'] for r in rr], [r['t_step_mfpm'] for r in rr]):.2f}, scipy p = "
+                    f"{fit([r['n'] for r in rr], [r['t_step_scipy'] for r in rr]):.2f}"
+                )
     if args.wp_bar is not None:
         wp_bar = args.wp_bar
     if args.wp_annulus is not None:
@@ -323,15 +412,19 @@ def main():
         for n in wp_ann:
             work_precision(rows, "annulus", n)
             print("ROW", {k: rows[-1].get(k) for k in FIELDS if k in rows[-1]}, flush=True)
-        for name, keys in (("impulse_bar", ("err_stress_max", "err_stress_l2")),
-                           ("annulus", ("err_disp_l2",))):  # fmt: skip
+        for name, keys in (
+            ("impulse_bar", ("err_stress_max", "err_stress_l2")),
+            ("annulus", ("err_disp_l2",)),
+        ):
             rr = [r for r in rows if r["kind"] == "wp" and r["scene"] == name]
             h = np.asarray([r["n"] for r in rr], float) ** -0.5
             for k in keys:
                 if len(rr) < 2:
                     continue
-                print(f"{name} {k}: order (vs h) {fit(h, [r[k] for r in rr]):.2f}, "
-                      f"error ~ wall^{fit([r['wall_warm'] for r in rr], [r[k] for r in rr]):.2f}")
+                print(
+                    f"{name} {k}: order (vs h) {fit(h, [r[k] for r in rr]):.2f}, "
+                    f"error ~ wall^{fit([r['wall_warm'] for r in rr], [r[k] for r in rr]):.2f}"
+                )
         if not args.quick:
             plot(rows, os.path.join(RESULTS, "dynamics_work_precision.png"))
     suffix = "_quick" if args.quick else ("_wp" if args.only_wp else "")

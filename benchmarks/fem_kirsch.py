@@ -90,8 +90,9 @@ def kirsch_stress_np(X, Y, sigma0=SIGMA0_DEFAULT, a=0.2):
     return sxx, syy, sxy
 
 
-def kirsch_displacement_np(X, Y, E=E_DEFAULT, nu=NU_DEFAULT, sigma0=SIGMA0_DEFAULT, a=0.2,
-                           plane="stress"):
+def kirsch_displacement_np(
+    X, Y, E=E_DEFAULT, nu=NU_DEFAULT, sigma0=SIGMA0_DEFAULT, a=0.2, plane="stress"
+):
     """Exact Kirsch displacement (u_x, u_y); kappa = (3-nu)/(1+nu) (stress) or 3-4nu (strain)."""
     if plane == "stress":
         kappa = (3.0 - nu) / (1.0 + nu)
@@ -106,12 +107,16 @@ def kirsch_displacement_np(X, Y, E=E_DEFAULT, nu=NU_DEFAULT, sigma0=SIGMA0_DEFAU
     c3r3 = X * (X * X - 3.0 * Y * Y)
     s3r3 = Y * (3.0 * X * X - Y * Y)
     k = sigma0 * a / (8.0 * mu)
-    ux = k * ((kappa + 1.0) * X / a
-              + 2.0 * ((1.0 + kappa) * a * X / r2 + a * c3r3 / (r2 * r2))
-              - 2.0 * a ** 3 * c3r3 / (r2 * r2 * r2))
-    uy = k * ((kappa - 3.0) * Y / a
-              + 2.0 * ((1.0 - kappa) * a * Y / r2 + a * s3r3 / (r2 * r2))
-              - 2.0 * a ** 3 * s3r3 / (r2 * r2 * r2))
+    ux = k * (
+        (kappa + 1.0) * X / a
+        + 2.0 * ((1.0 + kappa) * a * X / r2 + a * c3r3 / (r2 * r2))
+        - 2.0 * a**3 * c3r3 / (r2 * r2 * r2)
+    )
+    uy = k * (
+        (kappa - 3.0) * Y / a
+        + 2.0 * ((1.0 - kappa) * a * Y / r2 + a * s3r3 / (r2 * r2))
+        - 2.0 * a**3 * s3r3 / (r2 * r2 * r2)
+    )
     return ux, uy
 
 
@@ -131,8 +136,9 @@ def kirsch_mesh_points(n_theta, n_s, graded=False, a=0.2):
     u = np.arange(n_theta + 1) / n_theta  # arc-length fraction on both boundaries
     th = 0.5 * np.pi * u
     inner = a * np.stack([np.cos(th), np.sin(th)])  # [2, n_theta+1]
-    outer = np.where(u <= 0.5, np.stack([np.ones_like(u), 2.0 * u]),
-                     np.stack([2.0 - 2.0 * u, np.ones_like(u)]))
+    outer = np.where(
+        u <= 0.5, np.stack([np.ones_like(u), 2.0 * u]), np.stack([2.0 - 2.0 * u, np.ones_like(u)])
+    )
     # exact values at the ends / corner
     inner[:, 0] = (a, 0.0)
     inner[:, -1] = (0.0, a)
@@ -177,8 +183,17 @@ def _sizes(n_target, order, graded):
 # --------------------------------------------------------------------------------------------
 
 
-def solve_kirsch_fem(n_target, order=2, graded=False, a=0.2, E=E_DEFAULT, nu=NU_DEFAULT,
-                     sigma0=SIGMA0_DEFAULT, curved=True, solver="auto") -> dict:
+def solve_kirsch_fem(
+    n_target,
+    order=2,
+    graded=False,
+    a=0.2,
+    E=E_DEFAULT,
+    nu=NU_DEFAULT,
+    sigma0=SIGMA0_DEFAULT,
+    curved=True,
+    solver="auto",
+) -> dict:
     """Solve the Kirsch plate with scikit-fem P1/P2 on an O-grid of ~``n_target`` dofs.
 
     Args:
@@ -224,7 +239,8 @@ def solve_kirsch_fem(n_target, order=2, graded=False, a=0.2, E=E_DEFAULT, nu=NU_
         mesh = MeshTri2.from_mesh(mesh)
         tol = 1e-9
         hole_f = mesh.facets_satisfying(
-            lambda x: np.hypot(x[0], x[1]) < a + 1e-3 * (1.0 / n_theta), boundaries_only=True)
+            lambda x: np.hypot(x[0], x[1]) < a + 1e-3 * (1.0 / n_theta), boundaries_only=True
+        )
         # facets whose both vertices lie on the hole circle
         fv = mesh.facets[:, hole_f]
         rv = np.hypot(mesh.doflocs[0, fv], mesh.doflocs[1, fv])
@@ -261,8 +277,9 @@ def solve_kirsch_fem(n_target, order=2, graded=False, a=0.2, E=E_DEFAULT, nu=NU_
         return dot(tr, v)
 
     f = asm(traction, fbasis)
-    D = np.unique(np.concatenate([basis.get_dofs(f_x0).all("u^1"),
-                                  basis.get_dofs(f_y0).all("u^2")]))
+    D = np.unique(
+        np.concatenate([basis.get_dofs(f_x0).all("u^1"), basis.get_dofs(f_y0).all("u^2")])
+    )
     t_asm = time.perf_counter() - t0
 
     # ---- solve -------------------------------------------------------------------------
@@ -277,14 +294,18 @@ def solve_kirsch_fem(n_target, order=2, graded=False, a=0.2, E=E_DEFAULT, nu=NU_
     # ---- post --------------------------------------------------------------------------
     t0 = time.perf_counter()
     # SIF: gradient at the vertex (0, a) in every adjacent element, averaged.
-    pv = mesh.doflocs[:, :mesh.t.max() + 1] if order == 2 else mesh.p
+    pv = mesh.doflocs[:, : mesh.t.max() + 1] if order == 2 else mesh.p
     k_node = int(np.argmin((pv[0] - 0.0) ** 2 + (pv[1] - a) ** 2))
     ref_vertices = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
     sxx_vals = []
     for e_ix in np.nonzero(np.any(mesh.t == k_node, axis=0))[0]:
         loc = int(np.nonzero(mesh.t[:, e_ix] == k_node)[0][0])
-        cb = Basis(mesh, elem, elements=np.array([e_ix]),
-                   quadrature=(ref_vertices[loc][:, None], np.array([0.5])))
+        cb = Basis(
+            mesh,
+            elem,
+            elements=np.array([e_ix]),
+            quadrature=(ref_vertices[loc][:, None], np.array([0.5])),
+        )
         G = cb.interpolate(u).grad[:, :, 0, 0]  # G[i, j] = du_i / dx_j
         exx, eyy = G[0, 0], G[1, 1]
         sxx_vals.append(lam_star * (exx + eyy) + 2.0 * mu * exx)
@@ -310,9 +331,14 @@ def solve_kirsch_fem(n_target, order=2, graded=False, a=0.2, E=E_DEFAULT, nu=NU_
         "sif": sif,
         "sif_error": float(sif_error),
         "displacement_l2": disp_l2,
-        "timings": {"mesh": t_mesh, "assemble": t_asm, "solve": t_solve, "cpu_solve": c_solve,
-                    "post": t_post,
-                    "total": time.perf_counter() - t_all},
+        "timings": {
+            "mesh": t_mesh,
+            "assemble": t_asm,
+            "solve": t_solve,
+            "cpu_solve": c_solve,
+            "post": t_post,
+            "total": time.perf_counter() - t_all,
+        },
         "n_theta": n_theta,
         "n_s": n_s,
         "n_elements": int(mesh.t.shape[1]),
@@ -326,8 +352,12 @@ def _pardiso_module():
     """``mfpm_jax/_linsolve/_pardiso.py`` loaded by path (it imports numpy and scipy only)."""
     import importlib.util
 
-    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                        "mfpm_jax", "_linsolve", "_pardiso.py")  # fmt: skip
+    path = os.path.join(
+        os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+        "mfpm_jax",
+        "_linsolve",
+        "_pardiso.py",
+    )
     spec = importlib.util.spec_from_file_location("_mfpm_fem_pardiso", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
@@ -364,56 +394,84 @@ P1_TIME_CAP_S = 30.0
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes only, no CSV unless --csv")
-    ap.add_argument("--csv", default=None,
-                    help="CSV path (default benchmarks/results/fem_kirsch.csv)")
+    ap.add_argument(
+        "--csv", default=None, help="CSV path (default benchmarks/results/fem_kirsch.csv)"
+    )
     ap.add_argument("--solver", default="auto", choices=("auto", "pardiso", "superlu"))
-    ap.add_argument("--compare", type=int, default=None, metavar="DOFS",
-                    help="only time P2 graded at ~DOFS with PARDISO and SuperLU (3 runs each)")
+    ap.add_argument(
+        "--compare",
+        type=int,
+        default=None,
+        metavar="DOFS",
+        help="only time P2 graded at ~DOFS with PARDISO and SuperLU (3 runs each)",
+    )
     args = ap.parse_args(argv)
     if args.compare:
         for _ in range(3):
             for s in ("pardiso", "superlu"):
                 r = solve_kirsch_fem(args.compare, order=2, graded=True, solver=s)
-                print(f"P2 graded {r['n_dofs']} dofs, {r['solver']}: solve wall "
-                      f"{r['timings']['solve']:.3f} s, CPU {r['timings']['cpu_solve']:.3f} s, "
-                      f"sif_error {r['sif_error']:.3e}", flush=True)
+                print(
+                    f"P2 graded {r['n_dofs']} dofs, {r['solver']}: solve wall "
+                    f"{r['timings']['solve']:.3f} s, CPU {r['timings']['cpu_solve']:.3f} s, "
+                    f"sif_error {r['sif_error']:.3e}",
+                    flush=True,
+                )
         return []
     targets = QUICK_TARGETS if args.quick else FULL_TARGETS
     rows = []
-    hdr = (f"{'method':7s} {'graded':6s} {'n_dofs':>8s} {'n_th':>5s} {'n_s':>5s} {'sif':>10s} "
-           f"{'sif_error':>10s} {'disp_l2':>10s} {'mesh':>7s} {'asm':>7s} {'solve':>7s} "
-           f"{'total':>7s}")
+    hdr = (
+        f"{'method':7s} {'graded':6s} {'n_dofs':>8s} {'n_th':>5s} {'n_s':>5s} {'sif':>10s} "
+        f"{'sif_error':>10s} {'disp_l2':>10s} {'mesh':>7s} {'asm':>7s} {'solve':>7s} "
+        f"{'total':>7s}"
+    )
     print(hdr)
     for order in (1, 2):
         for graded in (False, True):
             prev = None
             for n in targets[order]:
                 # P1: stop before a size expected (time ~ N^1.5) to exceed the cap
-                if order == 1 and prev is not None and \
-                        prev["timings"]["total"] * (n / prev["n_dofs"]) ** 1.5 > P1_TIME_CAP_S:
+                if (
+                    order == 1
+                    and prev is not None
+                    and prev["timings"]["total"] * (n / prev["n_dofs"]) ** 1.5 > P1_TIME_CAP_S
+                ):
                     break
                 r = prev = solve_kirsch_fem(n, order=order, graded=graded, solver=args.solver)
                 rows.append(r)
                 tm = r["timings"]
-                print(f"{r['method']:7s} {str(r['graded']):6s} {r['n_dofs']:8d} "
-                      f"{r['n_theta']:5d} {r['n_s']:5d} {r['sif']:10.6f} {r['sif_error']:10.3e} "
-                      f"{r['displacement_l2']:10.3e} {tm['mesh']:7.3f} {tm['assemble']:7.3f} "
-                      f"{tm['solve']:7.3f} {tm['total']:7.3f}", flush=True)
+                print(
+                    f"{r['method']:7s} {str(r['graded']):6s} {r['n_dofs']:8d} "
+                    f"{r['n_theta']:5d} {r['n_s']:5d} {r['sif']:10.6f} {r['sif_error']:10.3e} "
+                    f"{r['displacement_l2']:10.3e} {tm['mesh']:7.3f} {tm['assemble']:7.3f} "
+                    f"{tm['solve']:7.3f} {tm['total']:7.3f}",
+                    flush=True,
+                )
     path = args.csv
     if path is None and not args.quick:
-        path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
-                            "fem_kirsch.csv")
+        path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "fem_kirsch.csv")
     if path:
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-        keys = ["method", "graded", "n_dofs", "n_nodes", "n_theta", "n_s", "n_elements",
-                "curved_hole", "sif", "sif_error", "displacement_l2"]
+        keys = [
+            "method",
+            "graded",
+            "n_dofs",
+            "n_nodes",
+            "n_theta",
+            "n_s",
+            "n_elements",
+            "curved_hole",
+            "sif",
+            "sif_error",
+            "displacement_l2",
+        ]
         tkeys = ["mesh", "assemble", "solve", "post", "total"]
         with open(path, "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(keys + [f"t_{k}" for k in tkeys] + ["solver"])
             for r in rows:
-                w.writerow([r[k] for k in keys] + [f"{r['timings'][k]:.4f}" for k in tkeys]
-                           + [r["solver"]])
+                w.writerow(
+                    [r[k] for k in keys] + [f"{r['timings'][k]:.4f}" for k in tkeys] + [r["solver"]]
+                )
         print(f"wrote {path}")
     return rows
 

@@ -63,8 +63,18 @@ def statics(n, positions):
     vals = [(1e5 * (1 + 1e-3 * i), 0.33) for i in range(1, 4)]
     tf = median_time(fwd, vals)
     tg = median_time(vg, [(E * 1.0001, nu) for E, nu in vals])
-    rows = [dict(case="statics E,nu", n=disc.n, n_steps=0, variant="adjoint", t_forward=tf,
-                 t_gradient=tg, ratio=tg / tf, temp_mb="")]  # fmt: skip
+    rows = [
+        dict(
+            case="statics E,nu",
+            n=disc.n,
+            n_steps=0,
+            variant="adjoint",
+            t_forward=tf,
+            t_gradient=tg,
+            ratio=tg / tf,
+            temp_mb="",
+        )
+    ]
     if positions:
         x0 = jnp.asarray(disc.points)
 
@@ -77,8 +87,18 @@ def statics(n, positions):
         xs = [(x0 * (1 + 1e-9 * i),) for i in range(2, 5)]
         tf2 = median_time(pf, xs)
         tg2 = median_time(pg, [(x * (1 + 1e-10),) for (x,) in xs])
-        rows.append(dict(case="statics positions", n=disc.n, n_steps=0, variant="adjoint",
-                         t_forward=tf2, t_gradient=tg2, ratio=tg2 / tf2, temp_mb=""))  # fmt: skip
+        rows.append(
+            dict(
+                case="statics positions",
+                n=disc.n,
+                n_steps=0,
+                variant="adjoint",
+                t_forward=tf2,
+                t_gradient=tg2,
+                ratio=tg2 / tf2,
+                temp_mb="",
+            )
+        )
     return rows
 
 
@@ -98,19 +118,33 @@ def dynamics(n, steps_list):
         for ck in (False, True):
 
             def loss(E, ck=ck):
-                tr = mf.simulate(disc, t_end, dt=dt, material=dataclasses.replace(m0, E=E),
-                                 observe=lambda t, u: u[sensor, 0], checkpoint=ck,
-                                 stabilization=None)  # fmt: skip
+                tr = mf.simulate(
+                    disc,
+                    t_end,
+                    dt=dt,
+                    material=dataclasses.replace(m0, E=E),
+                    observe=lambda t, u: u[sensor, 0],
+                    checkpoint=ck,
+                    stabilization=None,
+                )
                 return jnp.sum(tr.observed**2)
 
             g = jax.jit(jax.grad(loss)).lower(m0.E).compile()
             f = jax.jit(loss).lower(m0.E).compile()
             tf = median_time(f, [(m0.E * (1 + 1e-3 * i),) for i in range(3)])
             tg = median_time(g, [(m0.E * (1 + 1e-3 * i),) for i in range(3)])
-            rows.append(dict(case="dynamics E", n=disc.n, n_steps=n_steps,
-                             variant="checkpointed" if ck else "plain", t_forward=tf,
-                             t_gradient=tg, ratio=tg / tf,
-                             temp_mb=g.memory_analysis().temp_size_in_bytes / 1e6))  # fmt: skip
+            rows.append(
+                dict(
+                    case="dynamics E",
+                    n=disc.n,
+                    n_steps=n_steps,
+                    variant="checkpointed" if ck else "plain",
+                    t_forward=tf,
+                    t_gradient=tg,
+                    ratio=tg / tf,
+                    temp_mb=g.memory_analysis().temp_size_in_bytes / 1e6,
+                )
+            )
             print(rows[-1], flush=True)
     return rows
 
@@ -120,22 +154,41 @@ def sweeps(n_static, n_bar, n_steps, n_values=64):
     scene = mf.scenes.kirsch(n=n_static)
     disc = mf.discretize(scene.problem, k=21, weights="kernel")
     m0 = scene.problem.material
-    f = jax.jit(lambda E: jnp.sum(mf.solve_static(
-        disc, material=dataclasses.replace(m0, E=E)).displacement ** 2))  # fmt: skip
+    f = jax.jit(
+        lambda E: jnp.sum(
+            mf.solve_static(disc, material=dataclasses.replace(m0, E=E)).displacement ** 2
+        )
+    )
     Es = jnp.linspace(0.5e5, 1.5e5, n_values)
     vf = jax.jit(jax.vmap(f))
     jax.block_until_ready(vf(Es * 1.01))
     jax.block_until_ready(f(1.2e5))
     tv = median_time(vf, [(Es * (1 + 1e-4 * i),) for i in range(3)])
     tl = median_time(lambda E: [f(e) for e in E], [(Es * (1 + 1e-4 * i),) for i in range(1)])
-    rows.append(dict(case="statics vmap 64 E", n=disc.n, n_steps=0, variant="vmap vs loop",
-                     t_forward=tl, t_gradient=tv, ratio=tl / tv, temp_mb=""))  # fmt: skip
+    rows.append(
+        dict(
+            case="statics vmap 64 E",
+            n=disc.n,
+            n_steps=0,
+            variant="vmap vs loop",
+            t_forward=tl,
+            t_gradient=tv,
+            ratio=tl / tv,
+            temp_mb="",
+        )
+    )
     disc, m0, sensor, dtc = bar_setup(n_bar)
     dt = min(3.0 / n_steps, 0.9 * dtc)
 
     def run(E):
-        tr = mf.simulate(disc, dt * n_steps, dt=dt, material=dataclasses.replace(m0, E=E),
-                         observe=lambda t, u: u[sensor, 0], stabilization=None)  # fmt: skip
+        tr = mf.simulate(
+            disc,
+            dt * n_steps,
+            dt=dt,
+            material=dataclasses.replace(m0, E=E),
+            observe=lambda t, u: u[sensor, 0],
+            stabilization=None,
+        )
         return jnp.sum(tr.observed**2)
 
     g = jax.jit(run)
@@ -145,19 +198,36 @@ def sweeps(n_static, n_bar, n_steps, n_values=64):
     jax.block_until_ready(g(110.0))
     tv = median_time(vg, [(Es * (1 + 1e-4 * i),) for i in range(3)])
     tl = median_time(lambda E: [g(e) for e in E], [(Es,)])
-    rows.append(dict(case="dynamics vmap 64 E", n=disc.n, n_steps=n_steps,
-                     variant="vmap vs loop", t_forward=tl, t_gradient=tv, ratio=tl / tv,
-                     temp_mb=""))  # fmt: skip
+    rows.append(
+        dict(
+            case="dynamics vmap 64 E",
+            n=disc.n,
+            n_steps=n_steps,
+            variant="vmap vs loop",
+            t_forward=tl,
+            t_gradient=tv,
+            ratio=tl / tv,
+            temp_mb="",
+        )
+    )
     return rows
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--parts", default="statics,dynamics,sweeps",
-                    help="comma-separated subset of statics,dynamics,sweeps")  # fmt: skip
-    ap.add_argument("--statics-n", type=int, nargs="*", default=None,
-                    help="particle counts for the statics part (default 1e4 1e5)")  # fmt: skip
+    ap.add_argument(
+        "--parts",
+        default="statics,dynamics,sweeps",
+        help="comma-separated subset of statics,dynamics,sweeps",
+    )
+    ap.add_argument(
+        "--statics-n",
+        type=int,
+        nargs="*",
+        default=None,
+        help="particle counts for the statics part (default 1e4 1e5)",
+    )
     a = ap.parse_args()
     parts = a.parts.split(",")
     rows = []
@@ -170,8 +240,9 @@ def main():
     if "dynamics" in parts:
         rows += dynamics(400, (300, 1000) if a.quick else (1000, 10_000))
     if "sweeps" in parts:
-        rows += sweeps(800 if a.quick else 2000, 400, 300 if a.quick else 1000,
-                       8 if a.quick else 64)  # fmt: skip
+        rows += sweeps(
+            800 if a.quick else 2000, 400, 300 if a.quick else 1000, 8 if a.quick else 64
+        )
     os.makedirs(RESULTS, exist_ok=True)
     tag = "quick" if a.quick else "_".join(parts) if len(parts) < 3 else ""
     path = os.path.join(RESULTS, f"gradients{'_' + tag if tag else ''}.csv")
@@ -179,12 +250,14 @@ def main():
         w = csv.DictWriter(fh, FIELDS)
         w.writeheader()
         w.writerows(rows)
-    print(f"\n| case | N | steps | variant | forward s | gradient s | ratio | temp MB |")
+    print("\n| case | N | steps | variant | forward s | gradient s | ratio | temp MB |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         tm = f"{r['temp_mb']:.1f}" if r["temp_mb"] != "" else ""
-        print(f"| {r['case']} | {r['n']} | {r['n_steps']} | {r['variant']} | "
-              f"{r['t_forward']:.3g} | {r['t_gradient']:.3g} | {r['ratio']:.2f} | {tm} |")
+        print(
+            f"| {r['case']} | {r['n']} | {r['n_steps']} | {r['variant']} | "
+            f"{r['t_forward']:.3g} | {r['t_gradient']:.3g} | {r['ratio']:.2f} | {tm} |"
+        )
     print(f"wrote {path}")
 
 

@@ -76,16 +76,29 @@ def case(dim, n, orders):
             t = time.perf_counter()
             build(points, nbr, mask, order)
             warm.append(time.perf_counter() - t)
-        rows.append({"dim": dim, "n": len(points), "order": order, "k": k, "k_boundary": kb,
-                     "K": nbr.shape[1], "cold_s": cold, "cold_cpu_s": cold_cpu,
-                     "warm_s": statistics.median(warm)})  # fmt: skip
+        rows.append(
+            {
+                "dim": dim,
+                "n": len(points),
+                "order": order,
+                "k": k,
+                "k_boundary": kb,
+                "K": nbr.shape[1],
+                "cold_s": cold,
+                "cold_cpu_s": cold_cpu,
+                "warm_s": statistics.median(warm),
+            }
+        )
         jax.clear_caches()
     base = next(r["warm_s"] for r in rows if r["order"] == orders[0])
     for r in rows:
         r["ratio"] = r["warm_s"] / base
-        print(f"  {dim}D N={r['n']:8d} order {r['order']} k={r['k']}/{r['k_boundary']} "
-              f"K={r['K']:3d} cold {r['cold_s']:7.2f}s (cpu {r['cold_cpu_s']:6.2f}s) "
-              f"warm {r['warm_s']:7.3f}s  x{r['ratio']:.2f} vs order {orders[0]}", flush=True)
+        print(
+            f"  {dim}D N={r['n']:8d} order {r['order']} k={r['k']}/{r['k_boundary']} "
+            f"K={r['K']:3d} cold {r['cold_s']:7.2f}s (cpu {r['cold_cpu_s']:6.2f}s) "
+            f"warm {r['warm_s']:7.3f}s  x{r['ratio']:.2f} vs order {orders[0]}",
+            flush=True,
+        )
     return rows
 
 
@@ -105,8 +118,11 @@ def kernels(orders):
         for label, fn in (("unrolled", O._build_block), ("lapack", O._build_block_dense)):
             if label == "lapack" and order == 2:
                 continue
-            f = jax.jit(lambda a, b, c, fn=fn, order=order: fn(
-                a, b, c, names=names, variant="mfpm", kernel=True, order=order))
+            f = jax.jit(
+                lambda a, b, c, fn=fn, order=order: fn(
+                    a, b, c, names=names, variant="mfpm", kernel=True, order=order
+                )
+            )
             c0 = cpu()
             comp = f.lower(x, xs, w).compile()
             c_compile = cpu() - c0
@@ -114,8 +130,11 @@ def kernels(orders):
             c0 = cpu()
             for _ in range(5):
                 jax.block_until_ready(comp(x, xs, w))
-            print(f"  order {order} {label:8s} K={nbr.shape[1]:3d} compile cpu {c_compile:6.2f}s "
-                  f"run cpu {(cpu() - c0) / 5 * 1e3:7.1f} ms", flush=True)
+            print(
+                f"  order {order} {label:8s} K={nbr.shape[1]:3d} compile cpu {c_compile:6.2f}s "
+                f"run cpu {(cpu() - c0) / 5 * 1e3:7.1f} ms",
+                flush=True,
+            )
 
 
 def spectra(specs, orders):
@@ -126,10 +145,12 @@ def spectra(specs, orders):
             disc = scene.discretize(order=order)
             plain = mf.stability.spectrum(disc, stabilization=None)
             damped = mf.stability.spectrum(disc)
-            print(f"  {name} N={disc.n} order {order} k {disc.k_rows.min()}-"
-                  f"{disc.k_rows.max()}: growth plain {plain.growth_rate:.3g}, damped "
-                  f"{damped.growth_rate:.3g}; damped critical dt {damped.critical_dt:.4g}",
-                  flush=True)
+            print(
+                f"  {name} N={disc.n} order {order} k {disc.k_rows.min()}-"
+                f"{disc.k_rows.max()}: growth plain {plain.growth_rate:.3g}, damped "
+                f"{damped.growth_rate:.3g}; damped critical dt {damped.critical_dt:.4g}",
+                flush=True,
+            )
 
 
 def main(argv=None):

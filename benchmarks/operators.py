@@ -82,16 +82,22 @@ def timed_auto(fn, budget, lo=3, hi=7, warm=True):
     return float(np.median(ts)), float(np.min(ts)), reps, out
 
 
-def record(section, method, dim, n, dtype="float64", med=None, mn=None, reps=None,
-           compile_s=None, **extra):  # fmt: skip
+def record(
+    section, method, dim, n, dtype="float64", med=None, mn=None, reps=None, compile_s=None, **extra
+):
     row = {
-        "section": section, "method": method, "dim": dim or "", "k": K_OF.get(dim, ""),
-        "N": n or "", "dtype": dtype,
+        "section": section,
+        "method": method,
+        "dim": dim or "",
+        "k": K_OF.get(dim, ""),
+        "N": n or "",
+        "dtype": dtype,
         "compile_s": "" if compile_s is None else f"{compile_s:.3f}",
         "median_s": "" if med is None else f"{med:.6g}",
-        "min_s": "" if mn is None else f"{mn:.6g}", "reps": reps or "",
+        "min_s": "" if mn is None else f"{mn:.6g}",
+        "reps": reps or "",
         "particles_per_s": f"{n / med:.4g}" if (n and med) else "",
-    }  # fmt: skip
+    }
     row.update({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in extra.items()})
     ROWS.append(row)
     ex = "  ".join(f"{k}={row[k]}" for k in extra if row[k] != "")
@@ -140,8 +146,10 @@ def _scaled_system(xp, centres, nbr_points, w, dim):
     r = xp.sqrt(xp.sum(d * d, axis=-1))
     h = xp.sum(r, axis=1) / xp.maximum(xp.sum((w > 0) & (r > 0), axis=1), 1)
     ds = d / h[:, None, None]
-    W = xp.stack([xp.prod(xp.stack([ds[..., c] ** a[c] for c in range(dim)]), axis=0)
-                  for a in alphas], axis=-1)  # fmt: skip
+    W = xp.stack(
+        [xp.prod(xp.stack([ds[..., c] ** a[c] for c in range(dim)]), axis=0) for a in alphas],
+        axis=-1,
+    )
     cinv = np.array([1.0 / np.prod([math.factorial(c) for c in a]) for a in alphas])
     hpow = np.array([sum(a) for a in alphas])
     return W, cinv, h, hpow, w / xp.max(w, axis=1, keepdims=True)
@@ -206,7 +214,9 @@ def bench_build(dim, n, p, idx, ref_kernel=None):
             t0 = time.perf_counter()
             comp = kern.lower(x, xn, w, names=names).compile()
             t_comp = time.perf_counter() - t0
-            med, mn, reps, out = timed_auto(lambda: jax.block_until_ready(comp(x, xn, w)), 8.0)
+            med, mn, reps, out = timed_auto(
+                lambda comp=comp, x=x, xn=xn, w=w: jax.block_until_ready(comp(x, xn, w)), 8.0
+            )
             res[label, dn] = med
             record("build", label, dim, n, dn, med, mn, reps, t_comp)
             if label == "build_weights" and dn == "float64":
@@ -217,10 +227,19 @@ def bench_build(dim, n, p, idx, ref_kernel=None):
     # (reading w once); on this VM it is dominated by first-touch page faults.
     w = unit_weights(idx.shape, jnp)
     floor = jax.jit(lambda w: [w * (i + 1.0) for i in range(len(names))])
-    med, mn, reps, _ = timed_auto(lambda: jax.block_until_ready(floor(w)), 4.0, 3, 9)
+    med, mn, reps, _ = timed_auto(lambda w=w: jax.block_until_ready(floor(w)), 4.0, 3, 9)
     res["floor"] = med
-    record("build", f"floor: write {len(names)} fresh [N, K] arrays", dim, n, "float64", med,
-           mn, reps, GBps=(len(names) + 1) * w.size * 8 / med / 1e9)  # fmt: skip
+    record(
+        "build",
+        f"floor: write {len(names)} fresh [N, K] arrays",
+        dim,
+        n,
+        "float64",
+        med,
+        mn,
+        reps,
+        GBps=(len(names) + 1) * w.size * 8 / med / 1e9,
+    )
     del w
 
     # Baselines, float64. They hold several [N, K, m] temporaries: on row blocks of 250k rows
@@ -233,13 +252,14 @@ def bench_build(dim, n, p, idx, ref_kernel=None):
     comp = vmap_weights.lower(x[:rows], xn[:rows], w[:rows]).compile()
     t_comp = time.perf_counter() - t0
 
-    def vmap_run():
+    def vmap_run(comp=comp, x=x, xn=xn, w=w):
         return [jax.block_until_ready(comp(x[s], xn[s], w[s])) for s in blocks(n, rows)]
 
     med, mn, reps, gv = timed_auto(vmap_run, 10.0, hi=5)
     res["vmap"] = med
-    record("build", "jax.vmap(jnp.linalg.solve)", dim, n, "float64", med, mn, reps, t_comp,
-           note=note)  # fmt: skip
+    record(
+        "build", "jax.vmap(jnp.linalg.solve)", dim, n, "float64", med, mn, reps, t_comp, note=note
+    )
     gv = np.concatenate([np.asarray(g) for g in gv])
     del x, xn, w, comp
 
@@ -253,17 +273,30 @@ def bench_build(dim, n, p, idx, ref_kernel=None):
     err = 0.0
     for i, r in enumerate(names):  # max |difference| / max |weight|, over derivatives
         scale = np.max(np.abs(g[:, i]))
-        err = max(err, np.max(np.abs(w64[r] - g[:, i])) / scale,
-                  np.max(np.abs(gv[:, i] - g[:, i])) / scale)  # fmt: skip
+        err = max(
+            err,
+            np.max(np.abs(w64[r] - g[:, i])) / scale,
+            np.max(np.abs(gv[:, i] - g[:, i])) / scale,
+        )
     t64, t32 = res["build_weights", "float64"], res["build_weights", "float32"]
     extra = {}
     if ref_kernel is not None:
-        extra = dict(ref_over_new_f64=res["build_weights (ref kernel)", "float64"] / t64,
-                     ref_over_new_f32=res["build_weights (ref kernel)", "float32"] / t32)
-    record("ratio", "numpy / build_weights", dim, n, numpy_over_f64=res["numpy"] / t64,
-           f64_over_floor=t64 / res["floor"],
-           numpy_over_f32=res["numpy"] / t32, vmap_over_f64=res["vmap"] / t64,
-           max_rel_diff=float(err), **extra)  # fmt: skip
+        extra = dict(
+            ref_over_new_f64=res["build_weights (ref kernel)", "float64"] / t64,
+            ref_over_new_f32=res["build_weights (ref kernel)", "float32"] / t32,
+        )
+    record(
+        "ratio",
+        "numpy / build_weights",
+        dim,
+        n,
+        numpy_over_f64=res["numpy"] / t64,
+        f64_over_floor=t64 / res["floor"],
+        numpy_over_f32=res["numpy"] / t32,
+        vmap_over_f64=res["vmap"] / t64,
+        max_rel_diff=float(err),
+        **extra,
+    )
     return res
 
 
@@ -293,11 +326,32 @@ def bench_apply(dim, n, p, idx, bw, reps=9):
     med_c, mn_c, reps_c, _ = timed_auto(lambda: a1 @ un, 4.0, 5, 15)
     b_one = nnz * (8 + 4) + 2 * n * 8  # weights, indices, u and result
     b_csr = b_one + (n + 1) * 4  # + indptr
-    record("apply", f"jax gather, 1 operator ({one})", dim, n, "float64", med_g, mn_g, reps_g,
-           t_comp, GBps=b_one / med_g / 1e9, of_copy_bw=b_one / med_g / bw,
-           csr_over_jax=med_c / med_g)  # fmt: skip
-    record("apply", f"scipy CSR matvec, 1 operator ({one})", dim, n, "float64", med_c, mn_c,
-           reps_c, GBps=b_csr / med_c / 1e9, of_copy_bw=b_csr / med_c / bw)  # fmt: skip
+    record(
+        "apply",
+        f"jax gather, 1 operator ({one})",
+        dim,
+        n,
+        "float64",
+        med_g,
+        mn_g,
+        reps_g,
+        t_comp,
+        GBps=b_one / med_g / 1e9,
+        of_copy_bw=b_one / med_g / bw,
+        csr_over_jax=med_c / med_g,
+    )
+    record(
+        "apply",
+        f"scipy CSR matvec, 1 operator ({one})",
+        dim,
+        n,
+        "float64",
+        med_c,
+        mn_c,
+        reps_c,
+        GBps=b_csr / med_c / 1e9,
+        of_copy_bw=b_csr / med_c / bw,
+    )
     res["gather"], res["csr"] = med_g, med_c
 
     # Operators.apply: all derivatives in one call (one gather of u), against one stacked CSR
@@ -306,19 +360,50 @@ def bench_apply(dim, n, p, idx, bw, reps=9):
     med_b, mn_b, reps_b, _ = timed_auto(lambda: big @ un, 4.0, 5, 15)
     b_all = m * nnz * 8 + nnz * 4 + (1 + m) * n * 8  # indices once
     b_big = m * nnz * 12 + (m * n + 1) * 4 + (1 + m) * n * 8
-    record("apply", f"Operators.apply ({m} operators)", dim, n, "float64", med_a, mn_a, reps_a,
-           GBps=b_all / med_a / 1e9, of_copy_bw=b_all / med_a / bw,
-           csr_over_jax=med_b / med_a)  # fmt: skip
-    record("apply", f"scipy CSR [{m}N x N] matvec", dim, n, "float64", med_b, mn_b, reps_b,
-           GBps=b_big / med_b / 1e9, of_copy_bw=b_big / med_b / bw)  # fmt: skip
+    record(
+        "apply",
+        f"Operators.apply ({m} operators)",
+        dim,
+        n,
+        "float64",
+        med_a,
+        mn_a,
+        reps_a,
+        GBps=b_all / med_a / 1e9,
+        of_copy_bw=b_all / med_a / bw,
+        csr_over_jax=med_b / med_a,
+    )
+    record(
+        "apply",
+        f"scipy CSR [{m}N x N] matvec",
+        dim,
+        n,
+        "float64",
+        med_b,
+        mn_b,
+        reps_b,
+        GBps=b_big / med_b / 1e9,
+        of_copy_bw=b_big / med_b / bw,
+    )
 
     w32, u32 = w1.astype(jnp.float32), u.astype(jnp.float32)
     gc32 = gather.lower(w32, nbr, u32).compile()
-    med32, mn32, reps32, _ = timed_auto(lambda: jax.block_until_ready(gc32(w32, nbr, u32)), 4.0,
-                                        5, 15)  # fmt: skip
+    med32, mn32, reps32, _ = timed_auto(
+        lambda: jax.block_until_ready(gc32(w32, nbr, u32)), 4.0, 5, 15
+    )
     b32 = nnz * (4 + 4) + 2 * n * 4
-    record("apply", f"jax gather, 1 operator ({one})", dim, n, "float32", med32, mn32, reps32,
-           GBps=b32 / med32 / 1e9, of_copy_bw=b32 / med32 / bw)  # fmt: skip
+    record(
+        "apply",
+        f"jax gather, 1 operator ({one})",
+        dim,
+        n,
+        "float32",
+        med32,
+        mn32,
+        reps32,
+        GBps=b32 / med32 / 1e9,
+        of_copy_bw=b32 / med32 / bw,
+    )
     res["apply"], res["csr_all"], res["gather32"] = med_a, med_b, med32
     res["gather_GBps"] = b_one / med_g / 1e9
     return res
@@ -336,16 +421,22 @@ def bench_order(dim, n):
         nbr = jnp.asarray(idx)
         w = jnp.asarray(np.random.default_rng(2).normal(size=idx.shape))
         u = jnp.asarray(p[:, 0])
-        med_g, mn_g, reps_g, _ = timed_auto(lambda: jax.block_until_ready(gather(w, nbr, u)),
-                                            4.0, 5, 15)  # fmt: skip
-        record("order", f"cKDTree build+query, {label} order", dim, n, "float64", med_t, mn_t,
-               reps_t)  # fmt: skip
-        record("order", f"jax gather matvec, {label} order", dim, n, "float64", med_g, mn_g,
-               reps_g)  # fmt: skip
+        med_g, mn_g, reps_g, _ = timed_auto(
+            lambda: jax.block_until_ready(gather(w, nbr, u)), 4.0, 5, 15
+        )
+        record(
+            "order", f"cKDTree build+query, {label} order", dim, n, "float64", med_t, mn_t, reps_t
+        )
+        record("order", f"jax gather matvec, {label} order", dim, n, "float64", med_g, mn_g, reps_g)
         res[label] = (med_t, med_g)
-    record("ratio", "random / morton order", dim, n,
-           kdtree_random_over_morton=res["random"][0] / res["morton"][0],
-           gather_random_over_morton=res["random"][1] / res["morton"][1])  # fmt: skip
+    record(
+        "ratio",
+        "random / morton order",
+        dim,
+        n,
+        kdtree_random_over_morton=res["random"][0] / res["morton"][0],
+        gather_random_over_morton=res["random"][1] / res["morton"][1],
+    )
     return res
 
 
@@ -353,14 +444,20 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="N = 1e4 only (smoke run, < 1 min)")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "operators.csv"))
-    ap.add_argument("--ref-kernel", default=None, metavar="PATH",
-                    help="also time build_weights from this copy of _operators.py")
+    ap.add_argument(
+        "--ref-kernel",
+        default=None,
+        metavar="PATH",
+        help="also time build_weights from this copy of _operators.py",
+    )
     args = ap.parse_args(argv)
     sizes = [10_000] if args.quick else [10_000, 100_000, 1_000_000]
     big = sizes[-1]
     ref = load_kernel(args.ref_kernel) if args.ref_kernel else None
-    print(f"jax {jax.__version__} ({jax.default_backend()}), numpy {np.__version__}, "
-          f"{os.cpu_count()} CPUs, {platform.machine()}, x64 on")  # fmt: skip
+    print(
+        f"jax {jax.__version__} ({jax.default_backend()}), numpy {np.__version__}, "
+        f"{os.cpu_count()} CPUs, {platform.machine()}, x64 on"
+    )
     t_start = time.perf_counter()
     bw = copy_bandwidth(1 << (26 if args.quick else 30))
     record("memory", "numpy copy, read + write", 0, 0, GBps=bw / 1e9)
@@ -385,30 +482,40 @@ def main(argv=None):
         wr = csv.DictWriter(f, fieldnames=keys)
         wr.writeheader()
         wr.writerows(ROWS)
-    print(f"\nwrote {args.out} ({time.perf_counter() - t_start:.0f} s); copy bandwidth "
-          f"{bw / 1e9:.1f} GB/s\n")
+    print(
+        f"\nwrote {args.out} ({time.perf_counter() - t_start:.0f} s); copy bandwidth "
+        f"{bw / 1e9:.1f} GB/s\n"
+    )
     ref_col = " ref kernel f64 [s] |" if ref else ""
-    print(f"| dim | N | knn [s] | build f64 [s] | build f32 [s] |{ref_col} numpy [s] | "
-          "vmap solve [s] | numpy / f64 | numpy / f32 | vmap / f64 | f64 [M particles/s] | "
-          "write floor [s] |")
+    print(
+        f"| dim | N | knn [s] | build f64 [s] | build f32 [s] |{ref_col} numpy [s] | "
+        "vmap solve [s] | numpy / f64 | numpy / f32 | vmap / f64 | f64 [M particles/s] | "
+        "write floor [s] |"
+    )
     print("|---" * (12 + bool(ref)) + "|")
     for (dim, n), s in summary.items():
         t64, t32 = s["build_weights", "float64"], s["build_weights", "float32"]
         rc = f" {s['build_weights (ref kernel)', 'float64']:.3f} |" if ref else ""
-        print(f"| {dim}D | {n:.0e} | {s['knn']:.3f} | {t64:.3f} | {t32:.3f} |{rc} "
-              f"{s['numpy']:.3f} | {s['vmap']:.3f} | {s['numpy'] / t64:.1f}x | "
-              f"{s['numpy'] / t32:.1f}x | {s['vmap'] / t64:.1f}x | {n / t64 / 1e6:.2f} | "
-              f"{s['floor']:.3f} |")
+        print(
+            f"| {dim}D | {n:.0e} | {s['knn']:.3f} | {t64:.3f} | {t32:.3f} |{rc} "
+            f"{s['numpy']:.3f} | {s['vmap']:.3f} | {s['numpy'] / t64:.1f}x | "
+            f"{s['numpy'] / t32:.1f}x | {s['vmap'] / t64:.1f}x | {n / t64 / 1e6:.2f} | "
+            f"{s['floor']:.3f} |"
+        )
     for dim, a in apply.items():
-        print(f"{dim}D N={big:.0e} apply: gather {a['gather'] * 1e3:.1f} ms "
-              f"({a['gather_GBps']:.1f} GB/s = {a['gather_GBps'] * 1e9 / bw:.0%} of copy), CSR "
-              f"{a['csr'] * 1e3:.1f} ms; Operators.apply {a['apply'] * 1e3:.1f} ms, stacked CSR "
-              f"{a['csr_all'] * 1e3:.1f} ms; float32 gather {a['gather32'] * 1e3:.1f} ms")
+        print(
+            f"{dim}D N={big:.0e} apply: gather {a['gather'] * 1e3:.1f} ms "
+            f"({a['gather_GBps']:.1f} GB/s = {a['gather_GBps'] * 1e9 / bw:.0%} of copy), CSR "
+            f"{a['csr'] * 1e3:.1f} ms; Operators.apply {a['apply'] * 1e3:.1f} ms, stacked CSR "
+            f"{a['csr_all'] * 1e3:.1f} ms; float32 gather {a['gather32'] * 1e3:.1f} ms"
+        )
     for dim, o in order.items():
-        print(f"{dim}D N={big:.0e} random / morton order: KD-tree "
-              f"{o['random'][0]:.2f} / {o['morton'][0]:.2f} s = "
-              f"{o['random'][0] / o['morton'][0]:.2f}x, gather {o['random'][1] * 1e3:.1f} / "
-              f"{o['morton'][1] * 1e3:.1f} ms = {o['random'][1] / o['morton'][1]:.2f}x")
+        print(
+            f"{dim}D N={big:.0e} random / morton order: KD-tree "
+            f"{o['random'][0]:.2f} / {o['morton'][0]:.2f} s = "
+            f"{o['random'][0] / o['morton'][0]:.2f}x, gather {o['random'][1] * 1e3:.1f} / "
+            f"{o['morton'][1] * 1e3:.1f} ms = {o['random'][1] / o['morton'][1]:.2f}x"
+        )
 
 
 if __name__ == "__main__":

@@ -1,15 +1,15 @@
 """Small measurements quoted in README.md and the issue notes, one subcommand each.
 
-    python benchmarks/probes.py annulus_order   # annulus displacement_l2 over 4 sizes, order
-    python benchmarks/probes.py float32         # bar stress_l2 in float64 and float32
-    python benchmarks/probes.py arpack          # critical_dt ARPACK settings: |lambda|, matvecs, s
-    python benchmarks/probes.py first_call      # annulus N=1e3: discretize, critical_dt, simulate
-    python benchmarks/probes.py caughey_cost    # default damping vs plain: ms/step, total time
-    python benchmarks/probes.py alpha_thresholds bar 13 kernel 150,300,600  # Caughey alpha table
-    python benchmarks/probes.py force_layout    # interior force layouts vs scipy CSR, ms/apply
-    python benchmarks/probes.py callback_cost   # per-step cost of the host K_BB solve (2D bar)
-    python benchmarks/probes.py splu_ordering [--rss]  # SuperLU orderings: time, fill, error
-    python benchmarks/probes.py solver_3d [3310 10094]  # Lame k=60: direct / ILU / block Jacobi
+python benchmarks/probes.py annulus_order   # annulus displacement_l2 over 4 sizes, order
+python benchmarks/probes.py float32         # bar stress_l2 in float64 and float32
+python benchmarks/probes.py arpack          # critical_dt ARPACK settings: |lambda|, matvecs, s
+python benchmarks/probes.py first_call      # annulus N=1e3: discretize, critical_dt, simulate
+python benchmarks/probes.py caughey_cost    # default damping vs plain: ms/step, total time
+python benchmarks/probes.py alpha_thresholds bar 13 kernel 150,300,600  # Caughey alpha table
+python benchmarks/probes.py force_layout    # interior force layouts vs scipy CSR, ms/apply
+python benchmarks/probes.py callback_cost   # per-step cost of the host K_BB solve (2D bar)
+python benchmarks/probes.py splu_ordering [--rss]  # SuperLU orderings: time, fill, error
+python benchmarks/probes.py solver_3d [3310 10094]  # Lame k=60: direct / ILU / block Jacobi
 """
 
 import sys
@@ -30,8 +30,9 @@ def annulus_order():
             ns.append(r["n_particles"])
             es.append(r["errors"]["displacement_l2"])
         order = np.polyfit(np.log(np.asarray(ns, float) ** -0.5), np.log(es), 1)[0]
-        print(f"k = {k} {w} {st}: N {ns} displacement_l2 {[f'{e:.2e}' for e in es]} "
-              f"order {order:.2f}")
+        print(
+            f"k = {k} {w} {st}: N {ns} displacement_l2 {[f'{e:.2e}' for e in es]} order {order:.2f}"
+        )
 
 
 def float32():
@@ -39,8 +40,10 @@ def float32():
     for x64 in (True, False):
         jax.config.update("jax_enable_x64", x64)
         r = sc.run(t_end=1.5)
-        print(f"x64={x64}: N {r['n_particles']} stress_l2 {r['errors']['stress_l2']:.6e} "
-              f"stable {r['stable']}")  # fmt: skip
+        print(
+            f"x64={x64}: N {r['n_particles']} stress_l2 {r['errors']['stress_l2']:.6e} "
+            f"stable {r['stable']}"
+        )
 
 
 def arpack():
@@ -65,10 +68,20 @@ def arpack():
             return np.asarray(op(jnp.asarray(v)))
 
         t = time.perf_counter()
-        lam = spla.eigs(spla.LinearOperator((nI, nI), matvec=mv), k=1, which="LM", v0=v0,
-                        tol=tol, ncv=ncv, maxiter=20000, return_eigenvectors=False)  # fmt: skip
-        print(f"tol {tol:g} ncv {ncv}: |lambda| {abs(lam[0]):.10g} matvecs {count[0]} "
-              f"{time.perf_counter() - t:.2f} s")  # fmt: skip
+        lam = spla.eigs(
+            spla.LinearOperator((nI, nI), matvec=mv),
+            k=1,
+            which="LM",
+            v0=v0,
+            tol=tol,
+            ncv=ncv,
+            maxiter=20000,
+            return_eigenvectors=False,
+        )
+        print(
+            f"tol {tol:g} ncv {ncv}: |lambda| {abs(lam[0]):.10g} matvecs {count[0]} "
+            f"{time.perf_counter() - t:.2f} s"
+        )
 
 
 def first_call():
@@ -96,8 +109,11 @@ def caughey_cost():
         dt = 0.5 * mf.critical_dt(disc)  # valid for both schemes
         per = {}
         for st in ("none", "caughey"):
-            run = lambda: jax.block_until_ready(mf.simulate(
-                disc, steps * dt, dt=dt, save_every=steps, observe=obs, stabilization=st).observed)
+            run = lambda: jax.block_until_ready(
+                mf.simulate(
+                    disc, steps * dt, dt=dt, save_every=steps, observe=obs, stabilization=st
+                ).observed
+            )
             run()
             ts = []
             for _ in range(3):
@@ -107,10 +123,13 @@ def caughey_cost():
             per[st] = float(np.median(ts)) / steps
         crit = {st: mf.critical_dt(disc, stabilization=st) for st in ("none", "caughey")}
         total = {st: per[st] * np.ceil(3.0 / (0.9 * crit[st])) for st in per}
-        print(f"N {disc.n}: ms/step plain {1e3 * per['none']:.3f} caughey "
-              f"{1e3 * per['caughey']:.3f} (x{per['caughey'] / per['none']:.2f}); critical dt "
-              f"ratio {crit['caughey'] / crit['none']:.3f}; time to t = 3 "
-              f"x{total['caughey'] / total['none']:.2f}", flush=True)
+        print(
+            f"N {disc.n}: ms/step plain {1e3 * per['none']:.3f} caughey "
+            f"{1e3 * per['caughey']:.3f} (x{per['caughey'] / per['none']:.2f}); critical dt "
+            f"ratio {crit['caughey'] / crit['none']:.3f}; time to t = 3 "
+            f"x{total['caughey'] / total['none']:.2f}",
+            flush=True,
+        )
 
 
 def alpha_thresholds():
@@ -120,8 +139,11 @@ def alpha_thresholds():
     from mfpm_jax._stabilize import local_lengths
 
     jax.config.update("jax_enable_x64", True)
-    scenes = {"bar": mf.scenes.impulse_bar, "annulus": mf.scenes.annulus,
-              "bar3d": mf.scenes.impulse_bar_3d}  # fmt: skip
+    scenes = {
+        "bar": mf.scenes.impulse_bar,
+        "annulus": mf.scenes.annulus,
+        "bar3d": mf.scenes.impulse_bar_3d,
+    }
     args = sys.argv[2:] or ["bar", "13", "kernel", "150,300,600"]
     name, k, w, ns = args[0], int(args[1]), args[2], [int(v) for v in args[3].split(",")]
     for n in ns:
@@ -159,8 +181,7 @@ def force_layout():
     reps = 50
 
     def per_apply(f, *args):
-        run = jax.jit(lambda a, *r: jax.lax.fori_loop(0, reps, lambda i, x: x + 1e-9 * f(x, *r),
-                                                       a))  # fmt: skip
+        run = jax.jit(lambda a, *r: jax.lax.fori_loop(0, reps, lambda i, x: x + 1e-9 * f(x, *r), a))
         run(*args).block_until_ready()
         return med(lambda: run(*args).block_until_ready(), 5) / reps
 
@@ -202,26 +223,32 @@ def force_layout():
 
         def block_einsum4(x, b, nav):
             G = jnp.concatenate([x, b]).reshape(-1, dim)[idx]
-            return jnp.einsum("pcke,pke->pc", nav.reshape(nav.shape[0], dim, -1, dim),
-                              G).reshape(-1)  # fmt: skip
+            return jnp.einsum("pcke,pke->pc", nav.reshape(nav.shape[0], dim, -1, dim), G).reshape(
+                -1
+            )
 
-        err = float(jnp.max(jnp.abs(block(sI, sB, nav) - old(sI, sB))) /
-                    jnp.max(jnp.abs(old(sI, sB))))  # fmt: skip
+        err = float(
+            jnp.max(jnp.abs(block(sI, sB, nav) - old(sI, sB))) / jnp.max(jnp.abs(old(sI, sB)))
+        )
         t_old = per_apply(old, sI, sB)
         t_blk = per_apply(block, sI, sB, nav)
         t_mul = per_apply(block_mulsum, sI, sB, nav)
         t_e4 = per_apply(block_einsum4, sI, sB, nav)
-        K = sp.csr_matrix((np.asarray(data), st.pattern.indices, st.pattern.indptr),
-                          shape=st.pattern.shape)  # fmt: skip
+        K = sp.csr_matrix(
+            (np.asarray(data), st.pattern.indices, st.pattern.indptr), shape=st.pattern.shape
+        )
         KI = K[bl.I]
         KII, KIB = KI[:, bl.I].tocsr(), KI[:, bl.B].tocsr()
         x, b = np.asarray(sI), np.asarray(sB)
         t_sp = med(lambda: [KII @ x + KIB @ b for _ in range(reps)], 5) / reps
-        print(f"{dim}D N {disc.n} (K {idx.shape[1]}): ELL {1e3 * t_old:.3f} ms, block "
-              f"{1e3 * t_blk:.3f} ms (x{t_old / t_blk:.2f}), as multiply-sum {1e3 * t_mul:.3f} ms, "
-              f"as 4-index einsum {1e3 * t_e4:.3f} ms, "
-              f"scipy CSR {1e3 * t_sp:.3f} ms (scipy/block {t_sp / t_blk:.2f}); block vs ELL "
-              f"rel. diff {err:.1e}", flush=True)
+        print(
+            f"{dim}D N {disc.n} (K {idx.shape[1]}): ELL {1e3 * t_old:.3f} ms, block "
+            f"{1e3 * t_blk:.3f} ms (x{t_old / t_blk:.2f}), as multiply-sum {1e3 * t_mul:.3f} ms, "
+            f"as 4-index einsum {1e3 * t_e4:.3f} ms, "
+            f"scipy CSR {1e3 * t_sp:.3f} ms (scipy/block {t_sp / t_blk:.2f}); block vs ELL "
+            f"rel. diff {err:.1e}",
+            flush=True,
+        )
 
 
 def callback_cost():
@@ -252,9 +279,12 @@ def callback_cost():
         lu = spla.splu(KBB, permc_spec="COLAMD")
         rhs = np.ones(KBB.shape[0])
         t_lu = med(lambda: [lu.solve(rhs) for _ in range(100)], 5) / 100
-        print(f"N {disc.n} (K_BB {KBB.shape[0]} rows): step {1e3 * t_real:.3f} ms, without the "
-              f"K_BB solve {1e3 * t_none:.3f} ms (the solve: {1e3 * (t_real - t_none):.3f} ms); "
-              f"splu.solve alone {1e3 * t_lu:.3f} ms", flush=True)
+        print(
+            f"N {disc.n} (K_BB {KBB.shape[0]} rows): step {1e3 * t_real:.3f} ms, without the "
+            f"K_BB solve {1e3 * t_none:.3f} ms (the solve: {1e3 * (t_real - t_none):.3f} ms); "
+            f"splu.solve alone {1e3 * t_lu:.3f} ms",
+            flush=True,
+        )
 
 
 def splu_ordering():
@@ -281,16 +311,23 @@ def splu_ordering():
             "print(sys.argv[1], 'kirsch(n=64000).run():', round(time.perf_counter() - t0, 1),"
             " 's, peak RSS', round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2),"
             " 'GB', flush=True)\n"
-        )  # fmt: skip
+        )
         for spec in ("MMD_AT_PLUS_A", "COLAMD"):
             subprocess.run([sys.executable, "-c", code, spec], check=True)
         return
-    cases = {"kirsch:16000": (mf.scenes.kirsch, 16000, 21, 2),
-             "kirsch:64000": (mf.scenes.kirsch, 64000, 21, 2),
-             "lame:3310": (mf.scenes.lame_sphere, 3310, 60, 3)}  # fmt: skip
-    options = {"COLAMD": {"permc_spec": "COLAMD"},
-               "MMD_AT_PLUS_A": {"permc_spec": "MMD_AT_PLUS_A", "diag_pivot_thresh": 0.1,
-                                 "options": {"SymmetricMode": True}}}  # fmt: skip
+    cases = {
+        "kirsch:16000": (mf.scenes.kirsch, 16000, 21, 2),
+        "kirsch:64000": (mf.scenes.kirsch, 64000, 21, 2),
+        "lame:3310": (mf.scenes.lame_sphere, 3310, 60, 3),
+    }
+    options = {
+        "COLAMD": {"permc_spec": "COLAMD"},
+        "MMD_AT_PLUS_A": {
+            "permc_spec": "MMD_AT_PLUS_A",
+            "diag_pivot_thresh": 0.1,
+            "options": {"SymmetricMode": True},
+        },
+    }
     for name in [a for a in sys.argv[2:] if not a.startswith("-")] or list(cases):
         scene, n, k, dim = cases[name]
         disc = mf.discretize(scene(n=n).problem, k=k, weights="kernel")
@@ -308,11 +345,15 @@ def splu_ordering():
                 lu = spla.splu(A.tocsc(), **kw)
                 t = time.perf_counter() - t0
                 x = lu.solve(b)
-                eta = np.abs(A @ x - b).max() / (spla.norm(A, np.inf) * np.abs(x).max()
-                                                 + np.abs(b).max())  # fmt: skip
-                print(f"{name} (N {disc.n}, symmetric {sym:.3f}) {eq:12s} {spec:13s}: factor "
-                      f"{t:6.2f} s, fill {(lu.L.nnz + lu.U.nnz) / A.nnz:5.1f}x, backward error "
-                      f"{eta:.1e}", flush=True)
+                eta = np.abs(A @ x - b).max() / (
+                    spla.norm(A, np.inf) * np.abs(x).max() + np.abs(b).max()
+                )
+                print(
+                    f"{name} (N {disc.n}, symmetric {sym:.3f}) {eq:12s} {spec:13s}: factor "
+                    f"{t:6.2f} s, fill {(lu.L.nnz + lu.U.nnz) / A.nnz:5.1f}x, backward error "
+                    f"{eta:.1e}",
+                    flush=True,
+                )
 
 
 def solver_3d():
@@ -342,23 +383,34 @@ def solver_3d():
             calls = []
             gmres = _linsolve.spla.gmres
             _linsolve.spla.gmres = lambda *a, **k: gmres(
-                *a, callback=lambda r: calls.append(1), callback_type="pr_norm", **k)
+                *a, callback=lambda r: calls.append(1), callback_type="pr_norm", **k
+            )
             t0 = time.perf_counter()
             x = host.solve(data, b)
             t = time.perf_counter() - t0
             _linsolve.spla.gmres = gmres
             ref = x if ref is None else ref
             diff = np.abs(x - ref).max() / np.abs(ref).max()
-            print(f"lame N {disc.n} ({A.shape[0]} dofs, nnz {A.nnz}) {method:12s}: factor + "
-                  f"solve {t:6.2f} s, fill {host._bytes() / _linsolve.FACTOR_BYTES_PER_ENTRY / A.nnz:5.1f}x, GMRES iterations "
-                  f"{len(calls)}, rel. diff to the first {diff:.1e}", flush=True)
+            print(
+                f"lame N {disc.n} ({A.shape[0]} dofs, nnz {A.nnz}) {method:12s}: factor + "
+                f"solve {t:6.2f} s, fill {host._bytes() / _linsolve.FACTOR_BYTES_PER_ENTRY / A.nnz:5.1f}x, GMRES iterations "
+                f"{len(calls)}, rel. diff to the first {diff:.1e}",
+                flush=True,
+            )
             del host
 
 
 if __name__ == "__main__":
-    probes = {"annulus_order": annulus_order, "float32": float32, "arpack": arpack,
-              "first_call": first_call, "caughey_cost": caughey_cost,
-              "alpha_thresholds": alpha_thresholds, "force_layout": force_layout,
-              "callback_cost": callback_cost, "splu_ordering": splu_ordering,
-              "solver_3d": solver_3d}  # fmt: skip
+    probes = {
+        "annulus_order": annulus_order,
+        "float32": float32,
+        "arpack": arpack,
+        "first_call": first_call,
+        "caughey_cost": caughey_cost,
+        "alpha_thresholds": alpha_thresholds,
+        "force_layout": force_layout,
+        "callback_cost": callback_cost,
+        "splu_ordering": splu_ordering,
+        "solver_3d": solver_3d,
+    }
     probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()

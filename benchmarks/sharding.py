@@ -46,11 +46,30 @@ from mfpm_jax._shard_run import compiled_chunk  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
-FIELDS = ["bc", "damping", "n", "P", "own_interior_max", "halo_exact_B_max", "halo_padded_B",
-          "exchanges_step", "ppermute_step", "allgather_step", "allgather_B", "bytes_step",
-          "t_step_ms", "t_single_ms", "ratio_single", "copy_bw_GBs", "t_copy_ms", "load"]
-_COLL = re.compile(r"= (\w+)\[([0-9,]*)\][^=]* (all-gather|collective-permute|all-reduce)"
-                   r"(-start)?\(")
+FIELDS = [
+    "bc",
+    "damping",
+    "n",
+    "P",
+    "own_interior_max",
+    "halo_exact_B_max",
+    "halo_padded_B",
+    "exchanges_step",
+    "ppermute_step",
+    "allgather_step",
+    "allgather_B",
+    "bytes_step",
+    "t_step_ms",
+    "t_single_ms",
+    "ratio_single",
+    "copy_bw_GBs",
+    "t_copy_ms",
+    "load",
+]
+_COLL = re.compile(
+    r"= (\w+)\[([0-9,]*)\][^=]* (all-gather|collective-permute|all-reduce)"
+    r"(-start)?\("
+)
 _ITEM = {"f64": 8, "f32": 4, "s32": 4, "pred": 1}
 
 
@@ -81,8 +100,13 @@ def step_collectives(hlo):
             comps[name] = []
         elif name is not None:
             comps[name].append(line)
-    bodies = {m.group(1) for lines in comps.values() for line in lines
-              for m in [re.search(r"body=%?([\w.\-]+)", line)] if m and " while(" in line}
+    bodies = {
+        m.group(1)
+        for lines in comps.values()
+        for line in lines
+        for m in [re.search(r"body=%?([\w.\-]+)", line)]
+        if m and " while(" in line
+    }
     out = {"collective-permute": [0, 0], "all-gather": [0, 0], "all-reduce": [0, 0]}
     for body in bodies:
         for line in comps.get(body, []):
@@ -120,8 +144,9 @@ def main():
             one = lambda k: mf.simulate(disc, k * dt, dt=dt, save_every=k, stabilization=damping)
             for k in (steps // 2, steps):
                 one(k)  # compile
-            t_single = (med(lambda: one(steps).displacement)
-                        - med(lambda: one(steps // 2).displacement)) / (steps - steps // 2)
+            t_single = (
+                med(lambda: one(steps).displacement) - med(lambda: one(steps // 2).displacement)
+            ) / (steps - steps // 2)
             for P in (1, 2, 4):
                 sh = mf.shard(disc, Mesh(np.array(jax.devices()[:P]), ("p",)))
                 hb = sh.halo_bytes()
@@ -129,19 +154,31 @@ def main():
                 coll = step_collectives(comp.as_text())
                 t = med(lambda: comp(*args)) / steps
                 moved = coll["collective-permute"][1] + coll["all-gather"][1]
-                row = {"bc": bc, "damping": str(damping), "n": disc.n, "P": P,
-                       "own_interior_max": sh.nI, "halo_exact_B_max": max(hb["exact_per_shard"]),
-                       "halo_padded_B": hb["padded_per_shard"],
-                       "exchanges_step": 2 if damping is None else 5,  # _shard_step.py
-                       "ppermute_step": coll["collective-permute"][0],
-                       "allgather_step": coll["all-gather"][0],
-                       "allgather_B": coll["all-gather"][1], "bytes_step": moved,
-                       "t_step_ms": 1e3 * t, "t_single_ms": 1e3 * t_single,
-                       "ratio_single": t / t_single, "copy_bw_GBs": bw / 1e9,
-                       "t_copy_ms": 1e3 * moved / bw, "load": os.getloadavg()[0]}  # fmt: skip
+                row = {
+                    "bc": bc,
+                    "damping": str(damping),
+                    "n": disc.n,
+                    "P": P,
+                    "own_interior_max": sh.nI,
+                    "halo_exact_B_max": max(hb["exact_per_shard"]),
+                    "halo_padded_B": hb["padded_per_shard"],
+                    "exchanges_step": 2 if damping is None else 5,  # _shard_step.py
+                    "ppermute_step": coll["collective-permute"][0],
+                    "allgather_step": coll["all-gather"][0],
+                    "allgather_B": coll["all-gather"][1],
+                    "bytes_step": moved,
+                    "t_step_ms": 1e3 * t,
+                    "t_single_ms": 1e3 * t_single,
+                    "ratio_single": t / t_single,
+                    "copy_bw_GBs": bw / 1e9,
+                    "t_copy_ms": 1e3 * moved / bw,
+                    "load": os.getloadavg()[0],
+                }
                 rows.append(row)
-                print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()},
-                      flush=True)
+                print(
+                    {k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()},
+                    flush=True,
+                )
     os.makedirs(os.path.dirname(a.out), exist_ok=True)
     with open(a.out, "w", newline="") as f:
         w = csv.DictWriter(f, FIELDS)

@@ -34,9 +34,25 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 RESULTS = os.path.join(HERE, "results")
 MATS = os.environ.get("MFPM_SOLVER_MATS", "/tmp/mfpm_solver_mats")
-FIELDS = ["matrix", "n_dofs", "nnz", "solver", "threads", "t_factor", "t_solve", "t_solve_T",
-          "cpu_factor", "cpu_solve", "cpu_solve_T", "fill", "peak_rss_gb", "residual",
-          "residual_T", "iterations", "note"]  # fmt: skip
+FIELDS = [
+    "matrix",
+    "n_dofs",
+    "nnz",
+    "solver",
+    "threads",
+    "t_factor",
+    "t_solve",
+    "t_solve_T",
+    "cpu_factor",
+    "cpu_solve",
+    "cpu_solve_T",
+    "fill",
+    "peak_rss_gb",
+    "residual",
+    "residual_T",
+    "iterations",
+    "note",
+]
 
 
 def _equilibrated(scene, n):
@@ -49,9 +65,12 @@ def _equilibrated(scene, n):
     from mfpm_jax._assembly import matrix_values
 
     s = {"kirsch": mf.scenes.kirsch, "lame": mf.scenes.lame_sphere}[scene](n=n)
-    disc = mf.discretize(s.problem, k=s.defaults.get("k"),
-                         weights=s.defaults.get("weights", "voronoi"),
-                         solver="superlu")  # fmt: skip
+    disc = mf.discretize(
+        s.problem,
+        k=s.defaults.get("k"),
+        weights=s.defaults.get("weights", "voronoi"),
+        solver="superlu",
+    )
     st, dim = disc.structure, disc.dim
     lam, mu = disc.problem.material.lame(dim)
     data = np.asarray(matrix_values(st.pattern, st.plan, disc.d2, disc.d1, lam, mu, dim))
@@ -108,23 +127,44 @@ def cell(name, solver, threads):
     res = float(np.linalg.norm(A @ x - b) / np.linalg.norm(b))
     res_t = float(np.linalg.norm(A.T @ xt - b) / np.linalg.norm(b))
     note = getattr(fac, "fallback_reason", "")
-    out = {"matrix": name, "n_dofs": A.shape[0], "nnz": A.nnz, "solver": host.method,
-           "threads": threads, "t_factor": round(t_f, 3), "t_solve": round(float(np.median(ts)), 4),
-           "t_solve_T": round(float(np.median(tt)), 4), "cpu_factor": round(c_f, 3),
-           "cpu_solve": round(float(np.median(cs)), 4),
-           "cpu_solve_T": round(float(np.median(ct)), 4), "fill": round(float(fac.fill), 2),
-           "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 3),
-           "residual": f"{res:.1e}", "residual_T": f"{res_t:.1e}",
-           "iterations": getattr(fac, "iterations", ""), "note": note}  # fmt: skip
+    out = {
+        "matrix": name,
+        "n_dofs": A.shape[0],
+        "nnz": A.nnz,
+        "solver": host.method,
+        "threads": threads,
+        "t_factor": round(t_f, 3),
+        "t_solve": round(float(np.median(ts)), 4),
+        "t_solve_T": round(float(np.median(tt)), 4),
+        "cpu_factor": round(c_f, 3),
+        "cpu_solve": round(float(np.median(cs)), 4),
+        "cpu_solve_T": round(float(np.median(ct)), 4),
+        "fill": round(float(fac.fill), 2),
+        "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 3),
+        "residual": f"{res:.1e}",
+        "residual_T": f"{res_t:.1e}",
+        "iterations": getattr(fac, "iterations", ""),
+        "note": note,
+    }
     print(json.dumps(out), flush=True)
 
 
 def _child(args, threads, timeout):
-    env = dict(os.environ, MKL_NUM_THREADS=str(threads), OMP_NUM_THREADS=str(threads),
-               OPENBLAS_NUM_THREADS=str(threads), PYTHONPATH=os.path.dirname(HERE))  # fmt: skip
+    env = dict(
+        os.environ,
+        MKL_NUM_THREADS=str(threads),
+        OMP_NUM_THREADS=str(threads),
+        OPENBLAS_NUM_THREADS=str(threads),
+        PYTHONPATH=os.path.dirname(HERE),
+    )
     try:
-        p = subprocess.run([sys.executable, __file__, *args], env=env, capture_output=True,
-                           text=True, timeout=timeout)  # fmt: skip
+        p = subprocess.run(
+            [sys.executable, __file__, *args],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+        )
     except subprocess.TimeoutExpired:
         return None, f"timeout {timeout} s"
     lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
@@ -171,9 +211,12 @@ def refactor(name, repeats=3):
             b = np.ones(A.shape[0])
             res = np.linalg.norm(B @ f.solve(b) - b) / np.linalg.norm(b)
             f.close()
-        print(f"{name}: PARDISO factor with {label}: median wall {np.median(ts):.3f} s, CPU "
-              f"{np.median(cs):.3f} s (CPU runs {', '.join(f'{t:.3f}' for t in cs)}), "
-              f"residual {res:.1e}", flush=True)
+        print(
+            f"{name}: PARDISO factor with {label}: median wall {np.median(ts):.3f} s, CPU "
+            f"{np.median(cs):.3f} s (CPU runs {', '.join(f'{t:.3f}' for t in cs)}), "
+            f"residual {res:.1e}",
+            flush=True,
+        )
 
 
 def kbb(n=100_000, steps=200):
@@ -190,8 +233,11 @@ def kbb(n=100_000, steps=200):
         t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(steps):
             f.solve(b)
-        print(f"K_BB {A.shape[0]} rows, {name}: wall {1e3 * (time.perf_counter() - t0) / steps:.3f}"
-              f" ms, CPU {1e3 * (time.process_time() - c0) / steps:.3f} ms per solve", flush=True)
+        print(
+            f"K_BB {A.shape[0]} rows, {name}: wall {1e3 * (time.perf_counter() - t0) / steps:.3f}"
+            f" ms, CPU {1e3 * (time.process_time() - c0) / steps:.3f} ms per solve",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":
@@ -202,9 +248,12 @@ if __name__ == "__main__":
     elif cmd == "cell":
         cell(args[0], args[1], int(args[2]))
     elif cmd == "table":
-        table(args, opts.get("solvers", "superlu,pardiso").split(","),
-              [int(t) for t in opts.get("threads", "1").split(",")],
-              int(opts.get("timeout", 600)))  # fmt: skip
+        table(
+            args,
+            opts.get("solvers", "superlu,pardiso").split(","),
+            [int(t) for t in opts.get("threads", "1").split(",")],
+            int(opts.get("timeout", 600)),
+        )
     elif cmd == "refactor":
         refactor(args[0])
     elif cmd == "kbb":

@@ -39,8 +39,11 @@ import numpy as np  # noqa: E402
 import mfpm_jax as mf  # noqa: E402
 
 RESULTS = pathlib.Path(__file__).parent / "results"
-SCENES = {"impulse_bar": mf.scenes.impulse_bar, "annulus": mf.scenes.annulus,
-          "impulse_bar_3d": mf.scenes.impulse_bar_3d}  # fmt: skip
+SCENES = {
+    "impulse_bar": mf.scenes.impulse_bar,
+    "annulus": mf.scenes.annulus,
+    "impulse_bar_3d": mf.scenes.impulse_bar_3d,
+}
 
 
 def random_interior(scene, seed=0):
@@ -86,8 +89,13 @@ def spectra(cases, rows, keep, path=None):
                 if True:
                     start = len(rows)
                     t0 = time.perf_counter()
-                    row = {"scene": scene_name, "n": len(prob.cloud.points), "layout": layout,
-                           "k": k, "weights": w}  # fmt: skip
+                    row = {
+                        "scene": scene_name,
+                        "n": len(prob.cloud.points),
+                        "layout": layout,
+                        "k": k,
+                        "weights": w,
+                    }
                     try:
                         disc = mf.discretize(prob, k=k, weights=w)
                     except ValueError as err:
@@ -99,31 +107,54 @@ def spectra(cases, rows, keep, path=None):
                     tol = 1e-8 * np.abs(lam).max()
                     n_pos = int(np.sum((lam.real > tol) & (np.abs(lam.imag) <= tol)))
                     base = {**row, "omega_max": sp.omega_max, "n_positive_real": n_pos}
-                    rows.append({**base, "stabilization": "none", "growth_rate": sp.growth_rate,
-                                 "critical_dt": sp.critical_dt, "decay_rate": 0.0})  # fmt: skip
+                    rows.append(
+                        {
+                            **base,
+                            "stabilization": "none",
+                            "growth_rate": sp.growth_rate,
+                            "critical_dt": sp.critical_dt,
+                            "decay_rate": 0.0,
+                        }
+                    )
                     damped = {}
                     for kind in ("rayleigh", "caughey"):  # exact per mode, cached eigenvalues
                         damped[kind] = sd = mf.stability.spectrum(disc, stabilization=kind)
-                        rows.append({**base, "stabilization": kind, "growth_rate": sd.growth_rate,
-                                     "decay_rate": sd.decay_rate,
-                                     "critical_dt": sd.critical_dt})  # fmt: skip
+                        rows.append(
+                            {
+                                **base,
+                                "stabilization": kind,
+                                "growth_rate": sd.growth_rate,
+                                "decay_rate": sd.decay_rate,
+                                "critical_dt": sd.critical_dt,
+                            }
+                        )
                     if (k, w) in hyper and layout in ("structured", "jitter_0.2"):
                         sh = mf.stability.spectrum(disc, stabilization="hyperviscosity")
-                        rows.append({**base, "stabilization": "hyperviscosity",
-                                     "growth_rate": sh.growth_rate, "decay_rate": sh.decay_rate,
-                                     "critical_dt": sh.critical_dt})  # fmt: skip
+                        rows.append(
+                            {
+                                **base,
+                                "stabilization": "hyperviscosity",
+                                "growth_rate": sh.growth_rate,
+                                "decay_rate": sh.decay_rate,
+                                "critical_dt": sh.critical_dt,
+                            }
+                        )
                         if (scene_name, layout, k, w) in keep:
                             keep[(scene_name, layout, k, w)] = {
                                 "none": np.concatenate([np.sqrt(lam + 0j), -np.sqrt(lam + 0j)]),
                                 "rayleigh": damped["rayleigh"].first_order,
                                 "caughey": damped["caughey"].first_order,
-                                "hyperviscosity": sh.first_order}
+                                "hyperviscosity": sh.first_order,
+                            }
                     g = [r["growth_rate"] for r in rows[start:]]
                     if path is not None:  # written as it goes: a cut-short run keeps its rows
                         write(path, rows)
-                    print(f"  {scene_name:14s} n={row['n']:5d} {layout:10s} k={k:2d} {w:8s} "
-                          f"growth none/ray/caughey(/hyp) = {' / '.join(f'{x:.3g}' for x in g)} "
-                          f"pos_real={n_pos} ({time.perf_counter() - t0:.1f} s)", flush=True)
+                    print(
+                        f"  {scene_name:14s} n={row['n']:5d} {layout:10s} k={k:2d} {w:8s} "
+                        f"growth none/ray/caughey(/hyp) = {' / '.join(f'{x:.3g}' for x in g)} "
+                        f"pos_real={n_pos} ({time.perf_counter() - t0:.1f} s)",
+                        flush=True,
+                    )
 
 
 def plot_spectra(keep, path):
@@ -135,8 +166,12 @@ def plot_spectra(keep, path):
     cases = [(key, v) for key, v in keep.items() if v is not None]
     fig, axes = plt.subplots(1, len(cases), figsize=(6 * len(cases), 4.5), squeeze=False)
     for ax, (key, v) in zip(axes[0], cases):
-        for name, mk, col in (("none", "o", "k"), ("rayleigh", "x", "C0"),
-                              ("caughey", "s", "C2"), ("hyperviscosity", "+", "C3")):  # fmt: skip
+        for name, mk, col in (
+            ("none", "o", "k"),
+            ("rayleigh", "x", "C0"),
+            ("caughey", "s", "C2"),
+            ("hyperviscosity", "+", "C3"),
+        ):
             mu = v[name]
             ax.scatter(mu.real, mu.imag, s=10, marker=mk, c=col, label=name, alpha=0.7)
         ax.axvline(0.0, color="gray", lw=0.8)
@@ -174,15 +209,34 @@ def accuracy(ann_cfg, bar_cfg, ann_ns, bar_ns, rows):
             rep = mf.scenes.annulus(n=n).run(k=k, weights=w, stabilization=stab)
             ns.append(rep["n_particles"])
             errs.append(rep["errors"]["displacement_l2"])
-            rows.append({"scene": "annulus", "n": rep["n_particles"], "k": k, "weights": w,
-                         "stabilization": stab, "stable": rep["stable"],
-                         "n_steps": rep["n_steps"], "dt": rep["dt"],
-                         "displacement_l2": errs[-1]})  # fmt: skip
+            rows.append(
+                {
+                    "scene": "annulus",
+                    "n": rep["n_particles"],
+                    "k": k,
+                    "weights": w,
+                    "stabilization": stab,
+                    "stable": rep["stable"],
+                    "n_steps": rep["n_steps"],
+                    "dt": rep["dt"],
+                    "displacement_l2": errs[-1],
+                }
+            )
         order = fitted_order(ns, errs)
-        rows.append({"scene": "annulus", "n": "order", "k": k, "weights": w,
-                     "stabilization": stab, "displacement_l2": order})  # fmt: skip
-        print(f"  annulus k={k} {w} {stab}: errs {['%.2e' % e for e in errs]} order {order:.2f}",
-              flush=True)
+        rows.append(
+            {
+                "scene": "annulus",
+                "n": "order",
+                "k": k,
+                "weights": w,
+                "stabilization": stab,
+                "displacement_l2": order,
+            }
+        )
+        print(
+            f"  annulus k={k} {w} {stab}: errs {[f'{e:.2e}' for e in errs]} order {order:.2f}",
+            flush=True,
+        )
     for k, w, stab in bar_cfg:
         ns, errs = [], []
         for n in bar_ns:
@@ -192,28 +246,51 @@ def accuracy(ann_cfg, bar_cfg, ann_ns, bar_ns, rows):
             sec0, _ = per_step_time(disc, "none", 0.5)
             ns.append(rep["n_particles"])
             errs.append(rep["errors"]["stress_max"])
-            rows.append({"scene": "impulse_bar", "n": rep["n_particles"], "k": k, "weights": w,
-                         "stabilization": stab, "stable": rep["stable"],
-                         "n_steps": rep["n_steps"], "dt": rep["dt"],
-                         "stress_l2": rep["errors"]["stress_l2"],
-                         "stress_max": rep["errors"]["stress_max"], "ms_per_step": 1e3 * sec,
-                         "step_cost_ratio": sec / sec0})  # fmt: skip
-            print(f"  bar n={rep['n_particles']} k={k} {w} {stab}: stable={rep['stable']} "
-                  f"stress_l2 {rep['errors']['stress_l2']:.3g} max {rep['errors']['stress_max']:.3g}"
-                  f" dt {rep['dt']:.4g} {1e3 * sec:.3f} ms/step ({sec / sec0:.2f}x plain)",
-                  flush=True)
+            rows.append(
+                {
+                    "scene": "impulse_bar",
+                    "n": rep["n_particles"],
+                    "k": k,
+                    "weights": w,
+                    "stabilization": stab,
+                    "stable": rep["stable"],
+                    "n_steps": rep["n_steps"],
+                    "dt": rep["dt"],
+                    "stress_l2": rep["errors"]["stress_l2"],
+                    "stress_max": rep["errors"]["stress_max"],
+                    "ms_per_step": 1e3 * sec,
+                    "step_cost_ratio": sec / sec0,
+                }
+            )
+            print(
+                f"  bar n={rep['n_particles']} k={k} {w} {stab}: stable={rep['stable']} "
+                f"stress_l2 {rep['errors']['stress_l2']:.3g} max {rep['errors']['stress_max']:.3g}"
+                f" dt {rep['dt']:.4g} {1e3 * sec:.3f} ms/step ({sec / sec0:.2f}x plain)",
+                flush=True,
+            )
         if len(ns) > 1:
             order = fitted_order(ns, errs)
-            rows.append({"scene": "impulse_bar", "n": "order", "k": k, "weights": w,
-                         "stabilization": stab, "stress_max": order})  # fmt: skip
+            rows.append(
+                {
+                    "scene": "impulse_bar",
+                    "n": "order",
+                    "k": k,
+                    "weights": w,
+                    "stabilization": stab,
+                    "stress_max": order,
+                }
+            )
             print(f"  bar k={k} {w} {stab}: stress_max order {order:.2f}", flush=True)
 
 
 def strain_energy_observer(disc):
     """``observe(t, u) -> W = 1/2 sum_i V_i sigma_i : eps_i`` (scalar)."""
     mat = disc.problem.material
-    vol = jnp.asarray(mf.voronoi_volumes(np.asarray(disc.points), np.asarray(disc.normals))
-                      if disc.volumes is None else disc.volumes)  # fmt: skip
+    vol = jnp.asarray(
+        mf.voronoi_volumes(np.asarray(disc.points), np.asarray(disc.normals))
+        if disc.volumes is None
+        else disc.volumes
+    )
     D = disc.first_derivatives  # [N, K, dim]
     nbr = jnp.asarray(disc.neighbours)
     lam, mu = mat.lame(disc.dim)
@@ -238,8 +315,16 @@ def long_run(configs, n, n_steps, rows):
         dt = 0.9 * mf.critical_dt(disc, stabilization=stab)
         t_end = n_steps * dt
         t0 = time.perf_counter()
-        tr = mf.simulate(disc, t_end, dt=dt, stabilization=stab, throw=False, save_every=1,
-                         observe=strain_energy_observer(disc), chunk=2000)  # fmt: skip
+        tr = mf.simulate(
+            disc,
+            t_end,
+            dt=dt,
+            stabilization=stab,
+            throw=False,
+            save_every=1,
+            observe=strain_energy_observer(disc),
+            chunk=2000,
+        )
         wall = time.perf_counter() - t0
         t = np.asarray(tr.times)
         W = np.asarray(tr.observed)
@@ -250,15 +335,32 @@ def long_run(configs, n, n_steps, rows):
         Wk = W[ok]
         tail = 2 * np.mean(Wk[-win:]) if len(Wk) > win else float("nan")
         blow = int(tr.failed_step)
-        rows.append({"scene": "impulse_bar", "k": k, "weights": w, "stabilization": stab,
-                     "n": disc.n, "dt": tr.dt, "n_steps": tr.n_steps, "t_end": t_end,
-                     "result": int(tr.result), "blowup_time": blow * tr.dt if blow >= 0 else "",
-                     "energy_first": first, "energy_last": tail, "last_finite_t": last_t,
-                     "energy_ratio": tail / first, "wall_s": wall})  # fmt: skip
-        print(f"  long bar n={disc.n} k={k} {w} {stab}: {tr.n_steps} steps dt={tr.dt:.4g} "
-              f"result={int(tr.result)} blow-up t={blow * tr.dt if blow >= 0 else None} "
-              f"energy first {first:.4g} last {tail:.4g} (ratio {tail / first:.3g}) "
-              f"{wall:.0f} s", flush=True)
+        rows.append(
+            {
+                "scene": "impulse_bar",
+                "k": k,
+                "weights": w,
+                "stabilization": stab,
+                "n": disc.n,
+                "dt": tr.dt,
+                "n_steps": tr.n_steps,
+                "t_end": t_end,
+                "result": int(tr.result),
+                "blowup_time": blow * tr.dt if blow >= 0 else "",
+                "energy_first": first,
+                "energy_last": tail,
+                "last_finite_t": last_t,
+                "energy_ratio": tail / first,
+                "wall_s": wall,
+            }
+        )
+        print(
+            f"  long bar n={disc.n} k={k} {w} {stab}: {tr.n_steps} steps dt={tr.dt:.4g} "
+            f"result={int(tr.result)} blow-up t={blow * tr.dt if blow >= 0 else None} "
+            f"energy first {first:.4g} last {tail:.4g} (ratio {tail / first:.3g}) "
+            f"{wall:.0f} s",
+            flush=True,
+        )
 
 
 def annulus_energy(disc):
@@ -268,8 +370,11 @@ def annulus_energy(disc):
     from mfpm_jax.scenes import _exact
 
     W_of = strain_energy_observer(disc)
-    vol = jnp.asarray(mf.voronoi_volumes(np.asarray(disc.points), np.asarray(disc.normals))
-                      if disc.volumes is None else disc.volumes)  # fmt: skip
+    vol = jnp.asarray(
+        mf.voronoi_volumes(np.asarray(disc.points), np.asarray(disc.normals))
+        if disc.volumes is None
+        else disc.volumes
+    )
     rho = float(disc.problem.material.rho)
     x = disc.points
 
@@ -295,9 +400,17 @@ def long_run_annulus(configs, n, n_steps, rows):
         observe, energy, exact = annulus_energy(disc)
         dt = 0.9 * mf.critical_dt(disc, stabilization=stab)
         t0 = time.perf_counter()
-        tr = mf.simulate(disc, n_steps * dt, dt=dt, stabilization=stab, throw=False,
-                         save_every=1, v0=lambda x: _exact.annulus_velocity(x, 0.0),
-                         observe=observe, chunk=2000)  # fmt: skip
+        tr = mf.simulate(
+            disc,
+            n_steps * dt,
+            dt=dt,
+            stabilization=stab,
+            throw=False,
+            save_every=1,
+            v0=lambda x: _exact.annulus_velocity(x, 0.0),
+            observe=observe,
+            chunk=2000,
+        )
         wall = time.perf_counter() - t0
         W, U = (np.asarray(a) for a in tr.observed)
         E = energy(W, U, tr.dt)
@@ -308,31 +421,55 @@ def long_run_annulus(configs, n, n_steps, rows):
             E_ex = np.array([exact(float(t)) for t in ts[sl]])
             devs.append(float(np.max(np.abs(E[sl] - E_ex)) / E_ex.max()))
         blow = int(tr.failed_step)
-        rows.append({"scene": "annulus", "k": k, "weights": w, "stabilization": stab,
-                     "n": disc.n, "dt": tr.dt, "n_steps": tr.n_steps, "t_end": n_steps * dt,
-                     "result": int(tr.result), "blowup_time": blow * tr.dt if blow >= 0 else "",
-                     "energy_dev_first": devs[0], "energy_dev_last": devs[1],
-                     "wall_s": wall})  # fmt: skip
-        print(f"  long annulus n={disc.n} k={k} {w} {stab}: {tr.n_steps} steps dt={tr.dt:.4g} "
-              f"result={int(tr.result)} blow-up t={blow * tr.dt if blow >= 0 else None} "
-              f"energy deviation first {devs[0]:.3g} last {devs[1]:.3g} {wall:.0f} s",
-              flush=True)
+        rows.append(
+            {
+                "scene": "annulus",
+                "k": k,
+                "weights": w,
+                "stabilization": stab,
+                "n": disc.n,
+                "dt": tr.dt,
+                "n_steps": tr.n_steps,
+                "t_end": n_steps * dt,
+                "result": int(tr.result),
+                "blowup_time": blow * tr.dt if blow >= 0 else "",
+                "energy_dev_first": devs[0],
+                "energy_dev_last": devs[1],
+                "wall_s": wall,
+            }
+        )
+        print(
+            f"  long annulus n={disc.n} k={k} {w} {stab}: {tr.n_steps} steps dt={tr.dt:.4g} "
+            f"result={int(tr.result)} blow-up t={blow * tr.dt if blow >= 0 else None} "
+            f"energy deviation first {devs[0]:.3g} last {devs[1]:.3g} {wall:.0f} s",
+            flush=True,
+        )
 
 
 def mixes(rows, path):
     """Boundary mixes x float64/float32 on the bar (n = 156) and the annulus (n = 270), at the
     default k / kernel weights, structured and jitter 0.2: growth plain and with Caughey."""
     variants = {
-        "impulse_bar": {"scene (clamp + traction)": None,
-                        "all displacement": {1: mf.Displacement(0.0), 2: mf.Displacement(0.0),
-                                             3: mf.Displacement(0.0)},
-                        "symmetry sides": {1: mf.Displacement(0.0), 2: mf.Symmetry(),
-                                           3: mf.Traction(0.0)}},
-        "annulus": {"scene (displacement, traction, symmetry)": None,
-                    "all displacement": {t: mf.Displacement(0.0) for t in (1, 2, 3, 4)},
-                    "traction both arcs": {1: mf.Traction(0.0), 2: mf.Traction(0.0),
-                                           3: mf.Symmetry(), 4: mf.Symmetry()}},
-    }  # fmt: skip
+        "impulse_bar": {
+            "scene (clamp + traction)": None,
+            "all displacement": {
+                1: mf.Displacement(0.0),
+                2: mf.Displacement(0.0),
+                3: mf.Displacement(0.0),
+            },
+            "symmetry sides": {1: mf.Displacement(0.0), 2: mf.Symmetry(), 3: mf.Traction(0.0)},
+        },
+        "annulus": {
+            "scene (displacement, traction, symmetry)": None,
+            "all displacement": {t: mf.Displacement(0.0) for t in (1, 2, 3, 4)},
+            "traction both arcs": {
+                1: mf.Traction(0.0),
+                2: mf.Traction(0.0),
+                3: mf.Symmetry(),
+                4: mf.Symmetry(),
+            },
+        },
+    }
     sizes = {"impulse_bar": 156, "annulus": 270}
     for x64 in (True, False):
         jax.config.update("jax_enable_x64", x64)
@@ -347,12 +484,24 @@ def mixes(rows, path):
                         disc = mf.discretize(prob, k=k, weights=w)
                         g0 = mf.stability.spectrum(disc, stabilization=None).growth_rate
                         g1 = mf.stability.spectrum(disc, stabilization="caughey").growth_rate
-                        rows.append({"scene": name, "n": disc.n, "layout": f"jitter {jit}",
-                                     "k": k, "weights": w, "bcs": label,
-                                     "dtype": "float64" if x64 else "float32",
-                                     "growth_none": g0, "growth_caughey": g1})  # fmt: skip
-                        print(f"  {name} jitter {jit} {label:40s} {'f64' if x64 else 'f32'} "
-                              f"growth plain {g0:.3g} caughey {g1:.3g}", flush=True)
+                        rows.append(
+                            {
+                                "scene": name,
+                                "n": disc.n,
+                                "layout": f"jitter {jit}",
+                                "k": k,
+                                "weights": w,
+                                "bcs": label,
+                                "dtype": "float64" if x64 else "float32",
+                                "growth_none": g0,
+                                "growth_caughey": g1,
+                            }
+                        )
+                        print(
+                            f"  {name} jitter {jit} {label:40s} {'f64' if x64 else 'f32'} "
+                            f"growth plain {g0:.3g} caughey {g1:.3g}",
+                            flush=True,
+                        )
                         write(path, rows)
         finally:
             jax.config.update("jax_enable_x64", True)
@@ -384,8 +533,10 @@ def main():
     pairs_ext = [(k, w) for k in (6, 20) for w in ("voronoi", "kernel")]
     two = ("structured", "jitter_0.2")
     if args.quick:
-        cases = [("impulse_bar", 150, two, [(9, "kernel"), (13, "kernel")], {(13, "kernel")}),
-                 ("annulus", 250, two, [(9, "voronoi"), (13, "kernel")], set())]  # fmt: skip
+        cases = [
+            ("impulse_bar", 150, two, [(9, "kernel"), (13, "kernel")], {(13, "kernel")}),
+            ("annulus", 250, two, [(9, "voronoi"), (13, "kernel")], set()),
+        ]
         ann_cfg, bar_cfg = [(13, "kernel", "caughey")], [(9, "kernel", "caughey")]
         ann_ns, bar_ns = (250, 500), (300,)
         long_cfg, long_n, long_steps = [(9, "kernel", "caughey")], 150, 20000
@@ -394,33 +545,57 @@ def main():
         # the default-criterion cases first (two resolutions, structured and jitter 0.2)
         core = [(9, "voronoi"), (9, "kernel"), (13, "kernel")]
         rest = [p for p in pairs if p not in core]
-        cases = [("impulse_bar", 150, two, core, hyper), ("annulus", 250, two, core, hyper),
-                 ("impulse_bar", 300, two, core, hyper), ("annulus", 500, two, core, hyper),
-                 ("impulse_bar_3d", 250, two, [(19, "voronoi"), (19, "kernel"), (27, "kernel")],
-                  set()),
-                 ("impulse_bar", 150, lay_all[2:], core, set()),
-                 ("annulus", 250, lay_all[2:], core, set()),
-                 ("impulse_bar", 150, lay_all, rest, set()),
-                 ("annulus", 250, lay_all, rest, set()),
-                 ("impulse_bar", 150, two, pairs_ext, set()),
-                 ("annulus", 250, two, pairs_ext, set())]  # fmt: skip
-        cases = [c if c[2] != lay_all[2:] else (c[0], c[1], ("jitter_0.1", "jitter_0.3", "random"),
-                                               c[3], c[4]) for c in cases]  # fmt: skip
-        ann_cfg = [(9, "voronoi", "none"), (13, "kernel", "none"), (13, "kernel", "rayleigh"),
-                   (13, "kernel", "caughey"), (13, "kernel", "hyperviscosity")]
-        bar_cfg = [(9, "voronoi", "none"), (9, "kernel", "none"), (9, "kernel", "caughey"),
-                   (13, "kernel", "caughey"), (13, "kernel", "rayleigh")]
+        cases = [
+            ("impulse_bar", 150, two, core, hyper),
+            ("annulus", 250, two, core, hyper),
+            ("impulse_bar", 300, two, core, hyper),
+            ("annulus", 500, two, core, hyper),
+            ("impulse_bar_3d", 250, two, [(19, "voronoi"), (19, "kernel"), (27, "kernel")], set()),
+            ("impulse_bar", 150, lay_all[2:], core, set()),
+            ("annulus", 250, lay_all[2:], core, set()),
+            ("impulse_bar", 150, lay_all, rest, set()),
+            ("annulus", 250, lay_all, rest, set()),
+            ("impulse_bar", 150, two, pairs_ext, set()),
+            ("annulus", 250, two, pairs_ext, set()),
+        ]
+        cases = [
+            c
+            if c[2] != lay_all[2:]
+            else (c[0], c[1], ("jitter_0.1", "jitter_0.3", "random"), c[3], c[4])
+            for c in cases
+        ]
+        ann_cfg = [
+            (9, "voronoi", "none"),
+            (13, "kernel", "none"),
+            (13, "kernel", "rayleigh"),
+            (13, "kernel", "caughey"),
+            (13, "kernel", "hyperviscosity"),
+        ]
+        bar_cfg = [
+            (9, "voronoi", "none"),
+            (9, "kernel", "none"),
+            (9, "kernel", "caughey"),
+            (13, "kernel", "caughey"),
+            (13, "kernel", "rayleigh"),
+        ]
         ann_ns, bar_ns = (250, 500, 1000, 2000), (460, 1100, 1900)
-        long_cfg = [(9, "kernel", "none"), (9, "kernel", "caughey"), (13, "kernel", "none"),
-                    (13, "kernel", "caughey"), (13, "kernel", "rayleigh")]
+        long_cfg = [
+            (9, "kernel", "none"),
+            (9, "kernel", "caughey"),
+            (13, "kernel", "none"),
+            (13, "kernel", "caughey"),
+            (13, "kernel", "rayleigh"),
+        ]
         long_n, long_steps = 300, 100000
         ann_long, ann_long_n = [(13, "kernel", "none"), (13, "kernel", "caughey")], 510
     t_all = time.perf_counter()
     if "spectra" in parts:
         print("spectra", flush=True)
         rows = []
-        keep = {("impulse_bar", "jitter_0.2", 13, "kernel"): None,
-                ("annulus", "jitter_0.2", 13, "kernel"): None}
+        keep = {
+            ("impulse_bar", "jitter_0.2", 13, "kernel"): None,
+            ("annulus", "jitter_0.2", 13, "kernel"): None,
+        }
         n_core = 2 if args.quick else 4
         spectra(cases[:n_core], rows, keep, RESULTS / "stability.csv")
         plot_spectra(keep, RESULTS / "stability_spectra.png")

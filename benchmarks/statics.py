@@ -3,7 +3,8 @@
 Kirsch plate (2D, plane stress): ``mf.scenes.kirsch(n=N).run()`` with the scene defaults (radially
 refined O-grid, k = 21, kernel weights), swept over N, against ``benchmarks/fem_kirsch.py``
 (P2 graded, P2 uniform, P1 graded) over a matching range of unknowns.
-Lame sphere (3D): ``mf.scenes.lame_sphere(n=N).run()`` (scene defaults: cube-sphere, k = 60, kernel).
+Lame sphere (3D): ``mf.scenes.lame_sphere(n=N).run()`` (scene defaults: cube-sphere, k = 60,
+kernel).
 
 Every MFPM size is run twice on the same scene object in the same process:
 * cold  = the first run's ``total`` (discretize incl. JIT compile of the weight kernel + first
@@ -40,10 +41,27 @@ sys.path.insert(0, HERE)
 RESULTS = os.path.join(HERE, "results")
 CSV_PATH = os.path.join(RESULTS, "statics.csv")
 
-FIELDS = ["method", "scene", "n", "n_dofs", "sif_error", "hole_stress_max", "displacement_l2",
-          "stress_l2",
-          "t_cold", "t_warm", "t_neighbours", "t_volumes", "t_assemble", "t_operators_cold",
-          "t_operators_warm", "t_solve", "t_compile", "t_fem_assemble", "t_fem_solve"]  # fmt: skip
+FIELDS = [
+    "method",
+    "scene",
+    "n",
+    "n_dofs",
+    "sif_error",
+    "hole_stress_max",
+    "displacement_l2",
+    "stress_l2",
+    "t_cold",
+    "t_warm",
+    "t_neighbours",
+    "t_volumes",
+    "t_assemble",
+    "t_operators_cold",
+    "t_operators_warm",
+    "t_solve",
+    "t_compile",
+    "t_fem_assemble",
+    "t_fem_solve",
+]
 
 KIRSCH_N = [1000, 2000, 4000, 8000, 16000, 32000, 64000, 128000, 200000]
 KIRSCH_N_QUICK = [1000, 2000]
@@ -78,13 +96,24 @@ def save_rows(rows):
         w = csv.DictWriter(f, fieldnames=FIELDS)
         w.writeheader()
         for r in rows:
-            w.writerow({k: (f"{r[k]:.6g}" if isinstance(r.get(k), float) else r.get(k, ""))
-                        for k in FIELDS})  # fmt: skip
+            w.writerow(
+                {
+                    k: (f"{r[k]:.6g}" if isinstance(r.get(k), float) else r.get(k, ""))
+                    for k in FIELDS
+                }
+            )
 
 
 def upsert(rows, row):
-    rows[:] = [r for r in rows if not (r["method"] == row["method"] and r["scene"] == row["scene"]
-                                       and int(r["n"]) == int(row["n"]))]  # fmt: skip
+    rows[:] = [
+        r
+        for r in rows
+        if not (
+            r["method"] == row["method"]
+            and r["scene"] == row["scene"]
+            and int(r["n"]) == int(row["n"])
+        )
+    ]
     rows.append(row)
     save_rows(rows)
 
@@ -117,23 +146,35 @@ def _mfpm_row(scene_name, scene, dim, order=None):
     warm = t2["neighbours"] + t2["volumes"] + t2["assemble"] + t2["operators"] + t2["solve"]
     nan = float("nan")
     row = {
-        "method": _method(order), "scene": scene_name, "n": float(n), "n_dofs": float(dim * n),
+        "method": _method(order),
+        "scene": scene_name,
+        "n": float(n),
+        "n_dofs": float(dim * n),
         "sif_error": float(e.get("sif_error", nan)),
         "hole_stress_max": float(e.get("hole_stress_max", nan)),
         "displacement_l2": float(e["displacement_l2"]),
-        "stress_l2": float(e["stress_l2"]), "t_cold": float(t1["total"]), "t_warm": float(warm),
-        "t_neighbours": float(t2["neighbours"]), "t_volumes": float(t2["volumes"]),
-        "t_assemble": float(t2["assemble"]), "t_operators_cold": float(t1["operators"]),
-        "t_operators_warm": float(t2["operators"]), "t_solve": float(t2["solve"]),
-        "t_compile": float(t1["compile"]), "t_fem_assemble": nan, "t_fem_solve": nan,
-    }  # fmt: skip
+        "stress_l2": float(e["stress_l2"]),
+        "t_cold": float(t1["total"]),
+        "t_warm": float(warm),
+        "t_neighbours": float(t2["neighbours"]),
+        "t_volumes": float(t2["volumes"]),
+        "t_assemble": float(t2["assemble"]),
+        "t_operators_cold": float(t1["operators"]),
+        "t_operators_warm": float(t2["operators"]),
+        "t_solve": float(t2["solve"]),
+        "t_compile": float(t1["compile"]),
+        "t_fem_assemble": nan,
+        "t_fem_solve": nan,
+    }
     return row, time.perf_counter() - t0  # wall of both runs
 
 
 def _fmt_row(r):
-    return (f"  {r['method']:15s} n={int(r['n']):7d} dofs={int(r['n_dofs']):7d} "
-            f"sif={r['sif_error']:.3e} u_l2={r['displacement_l2']:.3e} "
-            f"s_l2={r['stress_l2']:.3e} cold={r['t_cold']:.2f}s warm={r['t_warm']:.2f}s")  # fmt: skip
+    return (
+        f"  {r['method']:15s} n={int(r['n']):7d} dofs={int(r['n_dofs']):7d} "
+        f"sif={r['sif_error']:.3e} u_l2={r['displacement_l2']:.3e} "
+        f"s_l2={r['stress_l2']:.3e} cold={r['t_cold']:.2f}s warm={r['t_warm']:.2f}s"
+    )
 
 
 def sweep_kirsch(rows, sizes, deadline, order=2):
@@ -165,15 +206,25 @@ def sweep_fem(rows, dofs, deadline):
             tm = r["timings"]
             nan = float("nan")
             row = {
-                "method": name, "scene": "kirsch", "n": float(r["n_dofs"]) / 2,
-                "n_dofs": float(r["n_dofs"]), "sif_error": float(r["sif_error"]),
-                "displacement_l2": float(r["displacement_l2"]), "stress_l2": nan,
-                "t_cold": float(tm["total"]), "t_warm": float(tm["total"]),
-                "t_neighbours": nan, "t_volumes": nan, "t_assemble": nan,
-                "t_operators_cold": nan, "t_operators_warm": nan, "t_solve": nan,
-                "t_compile": nan, "t_fem_assemble": float(tm.get("assemble", nan)),
+                "method": name,
+                "scene": "kirsch",
+                "n": float(r["n_dofs"]) / 2,
+                "n_dofs": float(r["n_dofs"]),
+                "sif_error": float(r["sif_error"]),
+                "displacement_l2": float(r["displacement_l2"]),
+                "stress_l2": nan,
+                "t_cold": float(tm["total"]),
+                "t_warm": float(tm["total"]),
+                "t_neighbours": nan,
+                "t_volumes": nan,
+                "t_assemble": nan,
+                "t_operators_cold": nan,
+                "t_operators_warm": nan,
+                "t_solve": nan,
+                "t_compile": nan,
+                "t_fem_assemble": float(tm.get("assemble", nan)),
                 "t_fem_solve": float(tm.get("solve", nan)),
-            }  # fmt: skip
+            }
             upsert(rows, row)
             print(_fmt_row(row), flush=True)
 
@@ -198,8 +249,9 @@ def sweep_lame(rows, sizes, deadline, order=None):
 
 
 def curve(rows, method, scene):
-    rs = sorted([r for r in rows if r["method"] == method and r["scene"] == scene],
-                key=lambda r: r["n"])  # fmt: skip
+    rs = sorted(
+        [r for r in rows if r["method"] == method and r["scene"] == scene], key=lambda r: r["n"]
+    )
     return rs
 
 
@@ -241,9 +293,11 @@ def _sif_ratios(mf_c, p2g, method):
         else:
             tf_note = f"{tf:.3g}"
         ratios[target] = (tw, tc, tf, d_m, d_f, tf_note)
-        print(f"  SIF {target:.0e}: {method} warm {tw:.3g}s, cold {tc:.3g}s, dofs {d_m:.3g} | "
-              f"FEM P2 graded {tf_note}s, dofs {d_f:.3g} | warm/P2 = {tw / tf:.3g}, "
-              f"cold/P2 = {tc / tf:.3g}")
+        print(
+            f"  SIF {target:.0e}: {method} warm {tw:.3g}s, cold {tc:.3g}s, dofs {d_m:.3g} | "
+            f"FEM P2 graded {tf_note}s, dofs {d_f:.3g} | warm/P2 = {tw / tf:.3g}, "
+            f"cold/P2 = {tc / tf:.3g}"
+        )
 
     return ratios
 
@@ -257,23 +311,31 @@ def analyse(rows):
             continue
         nn = [r["n_dofs"] / 2 for r in c]  # particles / nodes
         o = {q: fit_order(nn, [r[q] for r in c], 2) for q in ("sif_error", "displacement_l2")}
-        o_tail = {q: fit_order(nn[-4:], [r[q] for r in c[-4:]], 2)
-                  for q in ("sif_error", "displacement_l2")}  # fmt: skip
+        o_tail = {
+            q: fit_order(nn[-4:], [r[q] for r in c[-4:]], 2)
+            for q in ("sif_error", "displacement_l2")
+        }
         orders[("kirsch", method)] = (o, o_tail)
-        print(f"  kirsch {method:15s} sif {o['sif_error']:5.2f} (last 4: {o_tail['sif_error']:5.2f})"
-              f"  u_l2 {o['displacement_l2']:5.2f} (last 4: {o_tail['displacement_l2']:5.2f})")
+        print(
+            f"  kirsch {method:15s} sif {o['sif_error']:5.2f} (last 4: {o_tail['sif_error']:5.2f})"
+            f"  u_l2 {o['displacement_l2']:5.2f} (last 4: {o_tail['displacement_l2']:5.2f})"
+        )
     c = curve(rows, "mfpm", "lame_sphere")
     if len(c) >= 2:
         nn = [r["n"] for r in c]
         o = {q: fit_order(nn, [r[q] for r in c], 3) for q in ("displacement_l2", "stress_l2")}
         # points with error > 1 are diverged solutions, not the asymptotic regime
         cc = [r for r in c if r["displacement_l2"] < 1.0]
-        o_t = {q: fit_order([r["n"] for r in cc], [r[q] for r in cc], 3)
-               for q in ("displacement_l2", "stress_l2")}  # fmt: skip
+        o_t = {
+            q: fit_order([r["n"] for r in cc], [r[q] for r in cc], 3)
+            for q in ("displacement_l2", "stress_l2")
+        }
         orders[("lame_sphere", "mfpm")] = (o, o_t)
-        print(f"  lame   mfpm            u_l2 {o['displacement_l2']:5.2f} (error<1 only: "
-              f"{o_t['displacement_l2']:5.2f})  stress_l2 {o['stress_l2']:5.2f} (error<1 only: "
-              f"{o_t['stress_l2']:5.2f})")
+        print(
+            f"  lame   mfpm            u_l2 {o['displacement_l2']:5.2f} (error<1 only: "
+            f"{o_t['displacement_l2']:5.2f})  stress_l2 {o['stress_l2']:5.2f} (error<1 only: "
+            f"{o_t['stress_l2']:5.2f})"
+        )
 
     print("\n== Time to reach a hole-edge stress error (MFPM warm; FEM has no such column)")
     for method in MFPM_METHODS:
@@ -298,8 +360,10 @@ def analyse(rows):
         print(f"\n== {method} stage breakdown at the largest Kirsch N = {int(r['n'])} (warm run)")
         for k in ("t_neighbours", "t_volumes", "t_assemble", "t_operators_warm", "t_solve"):
             print(f"  {k[2:]:15s} {r[k]:8.3f}s  ({100 * r[k] / r['t_warm']:5.1f}%)")
-        print(f"  warm total      {r['t_warm']:8.3f}s;  cold total {r['t_cold']:.3f}s "
-              f"(operators cold {r['t_operators_cold']:.3f}s, compile {r['t_compile']:.3f}s)")
+        print(
+            f"  warm total      {r['t_warm']:8.3f}s;  cold total {r['t_cold']:.3f}s "
+            f"(operators cold {r['t_operators_cold']:.3f}s, compile {r['t_compile']:.3f}s)"
+        )
     return orders, ratios
 
 
@@ -313,11 +377,16 @@ def plot_kirsch(rows, path):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(2, 2, figsize=(11, 9))
-    styles = {"fem_p2_graded": ("C0", "s", "FEM P2 graded"),
-              "fem_p2_uniform": ("C1", "^", "FEM P2 uniform"),
-              "fem_p1_graded": ("C2", "v", "FEM P1 graded")}  # fmt: skip
-    mf_styles = {"mfpm": ("k", "MFPM order 2 (k=21)"), "mfpm_o3": ("C3", "MFPM order 3"),
-                 "mfpm_o4": ("C4", "MFPM order 4")}  # fmt: skip
+    styles = {
+        "fem_p2_graded": ("C0", "s", "FEM P2 graded"),
+        "fem_p2_uniform": ("C1", "^", "FEM P2 uniform"),
+        "fem_p1_graded": ("C2", "v", "FEM P1 graded"),
+    }
+    mf_styles = {
+        "mfpm": ("k", "MFPM order 2 (k=21)"),
+        "mfpm_o3": ("C3", "MFPM order 3"),
+        "mfpm_o4": ("C4", "MFPM order 4"),
+    }
     for row_i, q in enumerate(("sif_error", "displacement_l2")):
         a0, a1 = ax[row_i]
         for m, (col, lab) in mf_styles.items():
@@ -329,8 +398,13 @@ def plot_kirsch(rows, path):
             a0.loglog(d, e, "-o", color=col, label=lab)
             a1.loglog([r["t_warm"] for r in mf_c], e, "-o", color=col, label=f"{lab} warm")
             if q == "sif_error" and all(math.isfinite(r["hole_stress_max"]) for r in mf_c):
-                a0.loglog(d, [r["hole_stress_max"] for r in mf_c], ":x", color=col,
-                          label=f"{lab}: hole_stress_max")  # fmt: skip
+                a0.loglog(
+                    d,
+                    [r["hole_stress_max"] for r in mf_c],
+                    ":x",
+                    color=col,
+                    label=f"{lab}: hole_stress_max",
+                )
         for m, (col, mk, lab) in styles.items():
             c = curve(rows, m, "kirsch")
             if not c:
@@ -370,8 +444,7 @@ def plot_lame(rows, path):
         e = [r[q] for r in c]
         ax[0].loglog(n, e, "-", marker=mk, label=q)
         ax[1].loglog([r["t_warm"] for r in c], e, "-", marker=mk, label=f"{q} (warm)")
-        ax[1].loglog([r["t_cold"] for r in c], e, "--", marker=mk, mfc="none",
-                     label=f"{q} (cold)")  # fmt: skip
+        ax[1].loglog([r["t_cold"] for r in c], e, "--", marker=mk, mfc="none", label=f"{q} (cold)")
     ax[0].set_xlabel("N particles")
     ax[1].set_xlabel("wall time [s] (2 shared cores, float64)")
     for a in ax:
@@ -390,15 +463,22 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="smoke run (< 1 min), no csv overwrite")
     ap.add_argument("--plot-only", action="store_true", help="re-plot/analyse statics.csv")
     ap.add_argument("--parts", default="kirsch,fem,lame", help="comma list of kirsch,fem,lame")
-    ap.add_argument("--budget-s", type=float, default=1e9,
-                    help="wall budget for the whole sweep (sizes not started after it are skipped)")
+    ap.add_argument(
+        "--budget-s",
+        type=float,
+        default=1e9,
+        help="wall budget for the whole sweep (sizes not started after it are skipped)",
+    )
     ap.add_argument("--kirsch-n", default=None, help="comma list overriding the Kirsch MFPM sizes")
     ap.add_argument("--lame-n", default=None, help="comma list overriding the Lame sizes")
     ap.add_argument("--kirsch-orders", default="2,3,4", help="Taylor orders of the Kirsch sweep")
     ap.add_argument("--lame-orders", default="2", help="Taylor orders of the Lame sweep")
-    ap.add_argument("--single-run", action="store_true",
-                    help="one run per MFPM size, warm = its second solve (Lame 1e5: two runs "
-                         "needed more than 22 GB)")  # fmt: skip
+    ap.add_argument(
+        "--single-run",
+        action="store_true",
+        help="one run per MFPM size, warm = its second solve (Lame 1e5: two runs "
+        "needed more than 22 GB)",
+    )
     args = ap.parse_args(argv)
     global KIRSCH_N, LAME_N, SINGLE_RUN
     SINGLE_RUN = args.single_run

@@ -36,9 +36,12 @@ def run(args):
         # CPU devices need a collectives backend across processes (GPUs use NCCL); asking
         # for the backend here would start XLA before initialize, which is an error
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
-        jax.distributed.initialize(coordinator_address=args.coordinator,
-                                   num_processes=args.processes, process_id=args.process_id,
-                                   initialization_timeout=120)  # fmt: skip
+        jax.distributed.initialize(
+            coordinator_address=args.coordinator,
+            num_processes=args.processes,
+            process_id=args.process_id,
+            initialization_timeout=120,
+        )
     import numpy as np
     from jax.sharding import Mesh
 
@@ -54,11 +57,15 @@ def run(args):
     x = np.asarray(disc.points)
     tip = np.argmax(x[:, 0] - np.abs(x[:, 1] - 0.1))  # the particle at the loaded end's middle
     if jax.process_index() == 0:
-        print(f"{jax.process_count()} process(es), {len(jax.devices())} devices, "
-              f"{disc.n} particles, interior per shard {sharded.n_interior.tolist()}, "
-              f"halo per shard {(sharded.halo_I + sharded.halo_B).tolist()}")
-        print(f"{traj.n_steps} steps in {wall:.1f} s (compile included); tip displacement "
-              f"at t = {float(traj.times[-1]):.2f}: {float(traj.displacement[-1][tip, 0]):.4e}")
+        print(
+            f"{jax.process_count()} process(es), {len(jax.devices())} devices, "
+            f"{disc.n} particles, interior per shard {sharded.n_interior.tolist()}, "
+            f"halo per shard {(sharded.halo_I + sharded.halo_B).tolist()}"
+        )
+        print(
+            f"{traj.n_steps} steps in {wall:.1f} s (compile included); tip displacement "
+            f"at t = {float(traj.times[-1]):.2f}: {float(traj.displacement[-1][tip, 0]):.4e}"
+        )
     if args.processes > 1:
         jax.distributed.shutdown()
 
@@ -72,10 +79,26 @@ def launch_local(args):
         port = s.getsockname()[1]
     n = args.local_processes
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={args.devices}")
-    procs = [subprocess.Popen([sys.executable, __file__, "--n", str(args.n), "--t-end",
-                               str(args.t_end), "--coordinator", f"127.0.0.1:{port}",
-                               "--processes", str(n), "--process-id", str(i)], env=env)
-             for i in range(n)]  # fmt: skip
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                __file__,
+                "--n",
+                str(args.n),
+                "--t-end",
+                str(args.t_end),
+                "--coordinator",
+                f"127.0.0.1:{port}",
+                "--processes",
+                str(n),
+                "--process-id",
+                str(i),
+            ],
+            env=env,
+        )
+        for i in range(n)
+    ]
     rc = 0
     for p in procs:
         try:
@@ -93,8 +116,12 @@ if __name__ == "__main__":
     ap.add_argument("--coordinator", default="127.0.0.1:12345")
     ap.add_argument("--processes", type=int, default=1)
     ap.add_argument("--process-id", type=int, default=0)
-    ap.add_argument("--local-processes", type=int, default=0,
-                    help="start this many processes on localhost and wait for them")
+    ap.add_argument(
+        "--local-processes",
+        type=int,
+        default=0,
+        help="start this many processes on localhost and wait for them",
+    )
     ap.add_argument("--devices", type=int, default=2, help="CPU devices per local process")
     ap.add_argument("--timeout", type=float, default=600.0)
     a = ap.parse_args()

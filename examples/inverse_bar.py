@@ -40,23 +40,32 @@ def run(n=400, t_end=2.0, noise=0.01, steps=12, start=(0.8, 1.2), seed=1):
 
         bcs = {1: mf.Displacement(0.0), 2: mf.Traction(0.0), 3: mf.Traction(load)}
         mat = mf.Material(E=E, nu=0.0, rho=BAR["rho"], plane="strain")
-        tr = mf.simulate(disc, T, dt=dt, save_every=save, material=mat, bcs=bcs,
-                         observe=lambda t, u: u[s, 0])  # fmt: skip
+        tr = mf.simulate(
+            disc, T, dt=dt, save_every=save, material=mat, bcs=bcs, observe=lambda t, u: u[s, 0]
+        )
         return tr.times, tr.observed
 
     times, _ = record(jnp.zeros(2))  # the sample times (and a compile of the forward run)
-    exact = jnp.stack([scene.exact_displacement(disc.points[s:s + 1], t)[0, 0] for t in times])
+    exact = jnp.stack([scene.exact_displacement(disc.points[s : s + 1], t)[0, 0] for t in times])
     data = mf.inverse.noisy(exact, noise, seed=seed)
     loss = lambda theta: mf.inverse.misfit(record(theta)[1], data)
     res = mf.inverse.fit(loss, jnp.zeros(2), optax.lbfgs(), n_steps=steps)
     E, s0 = E0 * float(jnp.exp(res.params[0])), s00 * float(jnp.exp(res.params[1]))
     return {
-        "n_particles": disc.n, "n_steps": n_steps, "sensor": s, "iterations": res.n_steps,
-        "E": E, "sigma0": s0, "E_error": E / BAR["E"] - 1, "sigma0_error": s0 / BAR["sigma0"] - 1,
-        "losses": res.losses.tolist(), "seconds": res.seconds,
-        "times": np.asarray(times).tolist(), "data": np.asarray(data).tolist(),
+        "n_particles": disc.n,
+        "n_steps": n_steps,
+        "sensor": s,
+        "iterations": res.n_steps,
+        "E": E,
+        "sigma0": s0,
+        "E_error": E / BAR["E"] - 1,
+        "sigma0_error": s0 / BAR["sigma0"] - 1,
+        "losses": res.losses.tolist(),
+        "seconds": res.seconds,
+        "times": np.asarray(times).tolist(),
+        "data": np.asarray(data).tolist(),
         "fit": np.asarray(record(res.params)[1]).tolist(),
-    }  # fmt: skip
+    }
 
 
 if __name__ == "__main__":
@@ -65,8 +74,10 @@ if __name__ == "__main__":
     ap.add_argument("--steps", type=int, default=12)
     a = ap.parse_args()
     out = run(a.n, steps=a.steps)
-    print(f"N = {out['n_particles']}, {out['n_steps']} time steps, {out['iterations']} L-BFGS "
-          f"iterations, {out['seconds']:.1f} s")  # fmt: skip
+    print(
+        f"N = {out['n_particles']}, {out['n_steps']} time steps, {out['iterations']} L-BFGS "
+        f"iterations, {out['seconds']:.1f} s"
+    )
     print(f"E      = {out['E']:.6g}  (error {100 * out['E_error']:+.2f}%)")
     print(f"sigma0 = {out['sigma0']:.6g}  (error {100 * out['sigma0_error']:+.2f}%)")
     print(json.dumps({k: out[k] for k in ("E_error", "sigma0_error", "iterations", "seconds")}))

@@ -31,8 +31,9 @@ def run(n=4000, n_sensors=20, noise=0.01, optimizer="lbfgs", steps=20, seed=0):
     data = mf.inverse.noisy(scene.exact_displacement(disc.points[idx]), noise, seed=seed)
 
     def material(theta):
-        return mf.Material(E=START["E"] * jnp.exp(theta[0]), nu=START["nu"] * jnp.exp(theta[1]),
-                           plane="stress")  # fmt: skip
+        return mf.Material(
+            E=START["E"] * jnp.exp(theta[0]), nu=START["nu"] * jnp.exp(theta[1]), plane="stress"
+        )
 
     def loss(theta):
         sol = mf.solve_static(disc, material=material(theta))
@@ -43,14 +44,19 @@ def run(n=4000, n_sensors=20, noise=0.01, optimizer="lbfgs", steps=20, seed=0):
     m = material(res.params)
     path = np.asarray(res.path)
     return {
-        "n_particles": disc.n, "optimizer": optimizer, "iterations": res.n_steps,
-        "E": float(m.E), "nu": float(m.nu),
-        "E_error": float(m.E) / TRUE["E"] - 1, "nu_error": float(m.nu) / TRUE["nu"] - 1,
-        "losses": res.losses.tolist(), "seconds": res.seconds,
+        "n_particles": disc.n,
+        "optimizer": optimizer,
+        "iterations": res.n_steps,
+        "E": float(m.E),
+        "nu": float(m.nu),
+        "E_error": float(m.E) / TRUE["E"] - 1,
+        "nu_error": float(m.nu) / TRUE["nu"] - 1,
+        "losses": res.losses.tolist(),
+        "seconds": res.seconds,
         "E_path": (START["E"] * np.exp(path[:, 0])).tolist(),
         "nu_path": (START["nu"] * np.exp(path[:, 1])).tolist(),
         "sensors": idx.tolist(),
-    }  # fmt: skip
+    }
 
 
 if __name__ == "__main__":
@@ -61,8 +67,10 @@ if __name__ == "__main__":
     ap.add_argument("--noise", type=float, default=0.01)
     a = ap.parse_args()
     out = run(a.n, noise=a.noise, optimizer=a.optimizer, steps=a.steps)
-    print(f"N = {out['n_particles']}, {out['optimizer']}, {out['iterations']} iterations, "
-          f"{out['seconds']:.1f} s")  # fmt: skip
+    print(
+        f"N = {out['n_particles']}, {out['optimizer']}, {out['iterations']} iterations, "
+        f"{out['seconds']:.1f} s"
+    )
     print(f"E  = {out['E']:.6g}  (error {100 * out['E_error']:+.2f}%)")
     print(f"nu = {out['nu']:.6g}  (error {100 * out['nu_error']:+.2f}%)")
     print(json.dumps({k: out[k] for k in ("E_error", "nu_error", "iterations", "seconds")}))

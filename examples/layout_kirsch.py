@@ -46,19 +46,29 @@ def run(n=1000, steps=60, lr=0.05, reach=2.5, bound=0.3):
         x = positions(d)
         sol = mf.solve_static(disc.with_points(x))
         sif = float(jnp.max(sol.stress[:, 0, 0])) / s0
-        return {"sif_error": abs(sif - 3.0) / 3.0,
-                "displacement_l2": rel_l2(sol.displacement, scene.exact_displacement(x)),
-                "stress_l2": rel_l2(sol.stress, scene.exact_stress(x))}  # fmt: skip
+        return {
+            "sif_error": abs(sif - 3.0) / 3.0,
+            "displacement_l2": rel_l2(sol.displacement, scene.exact_displacement(x)),
+            "stress_l2": rel_l2(sol.stress, scene.exact_stress(x)),
+        }
 
     d0 = jnp.zeros((len(free), 2))
     before = errors(d0)
     res = mf.inverse.fit(loss, d0, optax.adam(lr), n_steps=steps)
     after = errors(res.params)
     moved = np.asarray(positions(res.params))
-    return {"n_particles": disc.n, "n_moved": len(free), "h": h, "before": before,
-            "after": after, "losses": res.losses.tolist(), "seconds": res.seconds,
-            "points_before": x0.tolist(), "points_after": moved.tolist(),
-            "moved": free.tolist()}  # fmt: skip
+    return {
+        "n_particles": disc.n,
+        "n_moved": len(free),
+        "h": h,
+        "before": before,
+        "after": after,
+        "losses": res.losses.tolist(),
+        "seconds": res.seconds,
+        "points_before": x0.tolist(),
+        "points_after": moved.tolist(),
+        "moved": free.tolist(),
+    }
 
 
 if __name__ == "__main__":
@@ -67,8 +77,10 @@ if __name__ == "__main__":
     ap.add_argument("--steps", type=int, default=60)
     a = ap.parse_args()
     out = run(a.n, a.steps)
-    print(f"N = {out['n_particles']}, {out['n_moved']} particles moved, {a.steps} Adam steps, "
-          f"{out['seconds']:.1f} s")  # fmt: skip
+    print(
+        f"N = {out['n_particles']}, {out['n_moved']} particles moved, {a.steps} Adam steps, "
+        f"{out['seconds']:.1f} s"
+    )
     for key in ("sif_error", "displacement_l2", "stress_l2"):
         print(f"{key:16s} before {out['before'][key]:.3e}  after {out['after'][key]:.3e}")
     print(json.dumps({"before": out["before"], "after": out["after"]}))

@@ -105,8 +105,16 @@ def build_pattern(nbr: np.ndarray, mask: np.ndarray, plan: RowPlan, dim: int) ->
         raise RuntimeError(f"internal: equations {missing} have no entries")
     indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     t_unique = np.searchsorted(plan.traction_particles, tp)
-    return Pattern((ndof, ndof), indptr, c_u.astype(np.int64), r_u.astype(np.int64),
-                   n_keep, t_keep, to_csr.astype(np.int64), t_unique)  # fmt: skip
+    return Pattern(
+        (ndof, ndof),
+        indptr,
+        c_u.astype(np.int64),
+        r_u.astype(np.int64),
+        n_keep,
+        t_keep,
+        to_csr.astype(np.int64),
+        t_unique,
+    )
 
 
 def matrix_values(pattern: Pattern, plan: RowPlan, d2: dict, d1: dict, lam, mu, dim: int):
@@ -127,17 +135,29 @@ def matrix_values(pattern: Pattern, plan: RowPlan, d2: dict, d1: dict, lam, mu, 
     if len(plan.interior):
         lap = sum(d2[second_name(c, c)] for c in range(dim))
         blk = jnp.stack(
-            [jnp.stack([(lam + mu) * d2[second_name(c, e)] + (mu * lap if c == e else 0.0)
-                        for e in range(dim)], axis=-1) for c in range(dim)], axis=1,
-        )  # [nI, dim(c), K, dim(e)]  # fmt: skip
+            [
+                jnp.stack(
+                    [
+                        (lam + mu) * d2[second_name(c, e)] + (mu * lap if c == e else 0.0)
+                        for e in range(dim)
+                    ],
+                    axis=-1,
+                )
+                for c in range(dim)
+            ],
+            axis=1,
+        )  # [nI, dim(c), K, dim(e)]
         parts.append(blk.reshape(-1)[pattern.n_keep])
     if len(plan.t_particle):
         beta = jnp.asarray(plan.t_beta)
         nrm = jnp.asarray(plan.t_normal)
         eye = jnp.eye(dim)
         bn = jnp.sum(beta * nrm, axis=1)
-        C = (lam * bn[:, None, None] * eye + mu * beta[:, :, None] * nrm[:, None, :]
-             + mu * nrm[:, :, None] * beta[:, None, :])  # [nT, e, b]  # fmt: skip
+        C = (
+            lam * bn[:, None, None] * eye
+            + mu * beta[:, :, None] * nrm[:, None, :]
+            + mu * nrm[:, :, None] * beta[:, None, :]
+        )  # [nT, e, b]
         D1 = jnp.stack([d1[a] for a in first_names(dim)], axis=-1)[pattern.t_unique]  # [nT,K,b]
         parts.append(jnp.einsum("tkb,teb->tke", D1, C).reshape(-1)[pattern.t_keep])
     if len(plan.v_particle):

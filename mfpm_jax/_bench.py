@@ -72,22 +72,38 @@ def bench_rows(sizes) -> list[dict]:
         errors, _ = scene.report(scene, disc, sol, scene.options())
         warm = _warm_seconds(disc, scene.problem.material)
         base = _laplacian_seconds(disc.n * disc.dim)
-        rows.append({"n": disc.n, "k": disc.k, "sif_error": errors["sif_error"],
-                     "displacement_l2": errors["displacement_l2"], "first_s": first,
-                     "warm_s": warm, "baseline_s": base, "ratio": warm / base})  # fmt: skip
+        rows.append(
+            {
+                "n": disc.n,
+                "k": disc.k,
+                "sif_error": errors["sif_error"],
+                "displacement_l2": errors["displacement_l2"],
+                "first_s": first,
+                "warm_s": warm,
+                "baseline_s": base,
+                "ratio": warm / base,
+            }
+        )
     return rows
 
 
 def format_rows(rows) -> str:
-    head = (f"{'N':>7s} {'k':>3s} {'sif_error':>10s} {'disp_l2':>10s} {'first [s]':>10s} "
-            f"{'warm [s]':>9s} {'scipy [s]':>10s} {'warm/scipy':>10s}")  # fmt: skip
-    lines = ["mfpm-jax bench: Kirsch plate (default layout, k, weights); warm = median of "
-             f"{REPEATS} solves with new values; scipy = SuperLU of a 2D five-point Laplacian "
-             "with as many unknowns, same run", head]  # fmt: skip
+    head = (
+        f"{'N':>7s} {'k':>3s} {'sif_error':>10s} {'disp_l2':>10s} {'first [s]':>10s} "
+        f"{'warm [s]':>9s} {'scipy [s]':>10s} {'warm/scipy':>10s}"
+    )
+    lines = [
+        "mfpm-jax bench: Kirsch plate (default layout, k, weights); warm = median of "
+        f"{REPEATS} solves with new values; scipy = SuperLU of a 2D five-point Laplacian "
+        "with as many unknowns, same run",
+        head,
+    ]
     for r in rows:
-        lines.append(f"{r['n']:7d} {r['k']:3d} {r['sif_error']:10.3e} {r['displacement_l2']:10.3e} "
-                     f"{r['first_s']:10.2f} {r['warm_s']:9.3f} {r['baseline_s']:10.4f} "
-                     f"{r['ratio']:10.1f}")  # fmt: skip
+        lines.append(
+            f"{r['n']:7d} {r['k']:3d} {r['sif_error']:10.3e} {r['displacement_l2']:10.3e} "
+            f"{r['first_s']:10.2f} {r['warm_s']:9.3f} {r['baseline_s']:10.4f} "
+            f"{r['ratio']:10.1f}"
+        )
     return "\n".join(lines)
 
 

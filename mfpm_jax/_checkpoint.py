@@ -69,10 +69,17 @@ def write_segment(directory, index, leaves) -> str:
 def write_state(directory, fingerprint, progress, u_prev, u_cur, segments):
     """Write the state and then the manifest that points at it (the commit point)."""
     name = f"state-{int(progress['step']):012d}.npz"
-    _atomic(os.path.join(directory, name),
-            lambda f: np.savez(f, u_prev=np.asarray(u_prev), u_cur=np.asarray(u_cur)))
-    manifest = {"format": FORMAT, "fingerprint": fingerprint, "progress": progress,
-                "state": name, "segments": list(segments)}
+    _atomic(
+        os.path.join(directory, name),
+        lambda f: np.savez(f, u_prev=np.asarray(u_prev), u_cur=np.asarray(u_cur)),
+    )
+    manifest = {
+        "format": FORMAT,
+        "fingerprint": fingerprint,
+        "progress": progress,
+        "state": name,
+        "segments": list(segments),
+    }
     text = json.dumps(manifest, indent=1).encode()
     _atomic(os.path.join(directory, MANIFEST), lambda f: f.write(text))
     for old in glob.glob(os.path.join(directory, "state-*.npz")):
@@ -92,15 +99,23 @@ def read(directory, fingerprint):
     with open(path) as f:
         man = json.load(f)
     if man.get("format") != FORMAT:
-        raise ValueError(f"simulate: {path} has format {man.get('format')!r}, not {FORMAT!r}; "
-                         "use another checkpoint_dir or resume=False to start afresh.")
+        raise ValueError(
+            f"simulate: {path} has format {man.get('format')!r}, not {FORMAT!r}; "
+            "use another checkpoint_dir or resume=False to start afresh."
+        )
     old = man["fingerprint"]
-    diff = [f"{k}: checkpoint {old.get(k)!r}, this call {v!r}" for k, v in fingerprint.items()
-            if old.get(k) != v]
+    diff = [
+        f"{k}: checkpoint {old.get(k)!r}, this call {v!r}"
+        for k, v in fingerprint.items()
+        if old.get(k) != v
+    ]
     if diff:
-        raise ValueError(f"simulate: the checkpoint in {directory} is of another run ("
-                         + "; ".join(diff) + "); call with the same arguments to resume, or "
-                         "resume=False to start afresh.")
+        raise ValueError(
+            f"simulate: the checkpoint in {directory} is of another run ("
+            + "; ".join(diff)
+            + "); call with the same arguments to resume, or "
+            "resume=False to start afresh."
+        )
     with np.load(os.path.join(directory, man["state"])) as z:
         u_prev, u_cur = z["u_prev"], z["u_cur"]
     segs = []

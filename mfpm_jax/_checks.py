@@ -139,15 +139,18 @@ def check_finite_loads(disc, bcs, body_force, t: float = 0.0) -> None:
                 continue
             idx = np.flatnonzero((tags == tag).any(axis=1))
             if isinstance(bc, Mixed):
-                parts = [(f"{kind} component {c}", evaluate_scalar(v, x[idx], t))
-                         for kind, table in (("displacement", bc.displacement),
-                                             ("traction", bc.traction))
-                         for c, v in table.items()]  # fmt: skip
+                parts = [
+                    (f"{kind} component {c}", evaluate_scalar(v, x[idx], t))
+                    for kind, table in (
+                        ("displacement", bc.displacement),
+                        ("traction", bc.traction),
+                    )
+                    for c, v in table.items()
+                ]
             else:
                 parts = [("value", evaluate(bc.value, x[idx], t, dim))]
             for what, vals in parts:
-                _raise_if_not_finite(vals, idx, f"boundary tag {tag} ({type(bc).__name__} "
-                                                f"{what})")  # fmt: skip
+                _raise_if_not_finite(vals, idx, f"boundary tag {tag} ({type(bc).__name__} {what})")
         if body_force is not None:
             idx = np.asarray(disc.plan.interior)
             _raise_if_not_finite(evaluate(body_force, x[idx], t, dim), idx, "`body_force`")

@@ -18,8 +18,14 @@ import sys
 
 STATIC_SCENES = ("kirsch", "lame_sphere", "rod_1d")
 DYNAMIC_SCENES = ("impulse_bar", "impulse_bar_3d", "annulus")
-SCENE_DIM = {"kirsch": 2, "lame_sphere": 3, "rod_1d": 1, "impulse_bar": 2,
-             "impulse_bar_3d": 3, "annulus": 2}  # fmt: skip
+SCENE_DIM = {
+    "kirsch": 2,
+    "lame_sphere": 3,
+    "rod_1d": 1,
+    "impulse_bar": 2,
+    "impulse_bar_3d": 3,
+    "annulus": 2,
+}
 EXIT_BLOWUP, EXIT_USAGE, EXIT_INTERRUPT = 1, 2, 130
 
 
@@ -37,43 +43,90 @@ def _parser() -> argparse.ArgumentParser:
         "$MFPM_JAX_CACHE_DIR); MFPM_JAX_NO_CACHE=1 turns the cache off.",
     )
     ap.add_argument("scene", help=f"one of {', '.join(STATIC_SCENES + DYNAMIC_SCENES)}, or bench")
-    ap.add_argument("--n", type=int, default=None,
-                    help="target particle count (default: the scene's; the actual count is "
-                         "printed)")  # fmt: skip
-    ap.add_argument("--k", type=int, default=None,
-                    help="neighbours per particle, self included (default: the scene's)")
-    ap.add_argument("--layout", default=None,
-                    help="particle layout (default: the scene's documented one)")
-    ap.add_argument("--jitter", type=float, default=0.0,
-                    help="random displacement of interior particles, in units of the spacing "
-                         "(default 0)")  # fmt: skip
+    ap.add_argument(
+        "--n",
+        type=int,
+        default=None,
+        help="target particle count (default: the scene's; the actual count is printed)",
+    )
+    ap.add_argument(
+        "--k",
+        type=int,
+        default=None,
+        help="neighbours per particle, self included (default: the scene's)",
+    )
+    ap.add_argument(
+        "--layout", default=None, help="particle layout (default: the scene's documented one)"
+    )
+    ap.add_argument(
+        "--jitter",
+        type=float,
+        default=0.0,
+        help="random displacement of interior particles, in units of the spacing (default 0)",
+    )
     ap.add_argument("--seed", type=int, default=0, help="seed of the jitter (default 0)")
-    ap.add_argument("--weights", default=None, choices=("voronoi", "unit", "kernel"),
-                    help="projection weights (default: the scene's)")
-    ap.add_argument("--order", type=int, default=None, metavar="P",
-                    help="degree of the Taylor fit, passed to discretize(order=P) "
-                         "(default: the library's)")  # fmt: skip
-    ap.add_argument("--t-end", type=float, default=None,
-                    help="dynamic scenes: end time (default: the scene's)")
-    ap.add_argument("--dt", type=float, default=None,
-                    help="dynamic scenes: time step (default: a safety factor times the "
-                         "critical step)")  # fmt: skip
-    ap.add_argument("--stabilization", default=None,
-                    choices=("caughey", "rayleigh", "hyperviscosity", "none"),
-                    help="dynamic scenes: velocity damping (default caughey; none = plain)")
-    ap.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE.json",
-                    help="print exactly one JSON object (the report) to stdout, or write it "
-                         "to FILE.json")  # fmt: skip
-    ap.add_argument("--plot", default=None, metavar="FILE.png",
-                    help="save a figure of the result (needs matplotlib: the plot extra)")
-    ap.add_argument("--vtk", default=None, metavar="FILE.vtu",
-                    help="save the particles with displacement and stress for ParaView (the "
-                         "last frame for dynamic scenes; needs meshio: the io extra)")  # fmt: skip
-    ap.add_argument("--max-memory", type=float, default=None, metavar="GB",
-                    help="refuse runs estimated to need more than GB gigabytes (default: the "
-                         "memory available now)")  # fmt: skip
-    ap.add_argument("--quick", action="store_true",
-                    help="bench: two small Kirsch sizes only (well under a minute)")
+    ap.add_argument(
+        "--weights",
+        default=None,
+        choices=("voronoi", "unit", "kernel"),
+        help="projection weights (default: the scene's)",
+    )
+    ap.add_argument(
+        "--order",
+        type=int,
+        default=None,
+        metavar="P",
+        help="degree of the Taylor fit, passed to discretize(order=P) (default: the library's)",
+    )
+    ap.add_argument(
+        "--t-end", type=float, default=None, help="dynamic scenes: end time (default: the scene's)"
+    )
+    ap.add_argument(
+        "--dt",
+        type=float,
+        default=None,
+        help="dynamic scenes: time step (default: a safety factor times the critical step)",
+    )
+    ap.add_argument(
+        "--stabilization",
+        default=None,
+        choices=("caughey", "rayleigh", "hyperviscosity", "none"),
+        help="dynamic scenes: velocity damping (default caughey; none = plain)",
+    )
+    ap.add_argument(
+        "--json",
+        nargs="?",
+        const="-",
+        default=None,
+        metavar="FILE.json",
+        help="print exactly one JSON object (the report) to stdout, or write it to FILE.json",
+    )
+    ap.add_argument(
+        "--plot",
+        default=None,
+        metavar="FILE.png",
+        help="save a figure of the result (needs matplotlib: the plot extra)",
+    )
+    ap.add_argument(
+        "--vtk",
+        default=None,
+        metavar="FILE.vtu",
+        help="save the particles with displacement and stress for ParaView (the "
+        "last frame for dynamic scenes; needs meshio: the io extra)",
+    )
+    ap.add_argument(
+        "--max-memory",
+        type=float,
+        default=None,
+        metavar="GB",
+        help="refuse runs estimated to need more than GB gigabytes (default: the "
+        "memory available now)",
+    )
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="bench: two small Kirsch sizes only (well under a minute)",
+    )
     return ap
 
 
@@ -99,8 +152,10 @@ def _check_extras(args) -> None:
     need = [("--vtk", "meshio", "io"), ("--plot", "matplotlib", "plot")]
     for flag, module, extra in need:
         if getattr(args, flag[2:]) and importlib.util.find_spec(module) is None:
-            raise UserError(f"{flag} needs {module}, which is not installed: "
-                            f"pip install 'mfpm_jax[{extra}]', or drop {flag}.")  # fmt: skip
+            raise UserError(
+                f"{flag} needs {module}, which is not installed: "
+                f"pip install 'mfpm_jax[{extra}]', or drop {flag}."
+            )
 
 
 def _check_output_path(flag: str, path: str, suffix: str) -> None:
@@ -114,14 +169,17 @@ def _check_output_path(flag: str, path: str, suffix: str) -> None:
     while not os.path.exists(probe):
         probe = os.path.dirname(probe)
     if not os.path.isdir(probe):
-        raise UserError(f"{flag} {path!r}: {probe!r} is a file, not a directory; "
-                        f"choose another path.")  # fmt: skip
+        raise UserError(
+            f"{flag} {path!r}: {probe!r} is a file, not a directory; choose another path."
+        )
     if probe != folder:
-        raise UserError(f"{flag} {path!r}: the directory {folder!r} does not exist; "
-                        f"create it first (mkdir -p).")  # fmt: skip
+        raise UserError(
+            f"{flag} {path!r}: the directory {folder!r} does not exist; create it first (mkdir -p)."
+        )
     if not os.access(folder, os.W_OK | os.X_OK):
-        raise UserError(f"{flag} {path!r}: the directory {folder!r} is not writable; "
-                        f"choose another path.")  # fmt: skip
+        raise UserError(
+            f"{flag} {path!r}: the directory {folder!r} is not writable; choose another path."
+        )
     if os.path.exists(path) and not os.access(path, os.W_OK):
         # the rename would still replace it; refuse rather than overwrite a read-only file
         raise UserError(f"{flag} {path!r} exists and is read-only; choose another path.")
@@ -163,19 +221,26 @@ def _check_memory(args) -> None:
 
 def _precheck(args) -> None:
     if args.scene not in STATIC_SCENES + DYNAMIC_SCENES:
-        raise UserError(f"unknown scene {args.scene!r}; choose from "
-                        f"{', '.join(STATIC_SCENES + DYNAMIC_SCENES)} or bench.")  # fmt: skip
+        raise UserError(
+            f"unknown scene {args.scene!r}; choose from "
+            f"{', '.join(STATIC_SCENES + DYNAMIC_SCENES)} or bench."
+        )
     if args.scene in STATIC_SCENES:
         for flag in ("t_end", "dt", "stabilization"):
             if getattr(args, flag) is not None:
-                raise UserError(f"--{flag.replace('_', '-')} applies to the dynamic scenes "
-                                f"({', '.join(DYNAMIC_SCENES)}), not to {args.scene}.")  # fmt: skip
+                raise UserError(
+                    f"--{flag.replace('_', '-')} applies to the dynamic scenes "
+                    f"({', '.join(DYNAMIC_SCENES)}), not to {args.scene}."
+                )
     for flag, val in (("--t-end", args.t_end), ("--dt", args.dt), ("--jitter", args.jitter)):
         if val is not None and not math.isfinite(val):
             raise UserError(f"{flag} {val}: give a finite number.")
     _check_extras(args)
-    for flag, path, suffix in (("--json", args.json, ".json"), ("--plot", args.plot, ".png"),
-                               ("--vtk", args.vtk, ".vtu")):  # fmt: skip
+    for flag, path, suffix in (
+        ("--json", args.json, ".json"),
+        ("--plot", args.plot, ".png"),
+        ("--vtk", args.vtk, ".vtu"),
+    ):
         if path is not None and path != "-":
             _check_output_path(flag, path, suffix)
     _check_memory(args)
@@ -188,8 +253,11 @@ def _write(flag: str, path: str, write) -> None:
     try:
         write()
     except OSError as err:
-        why = "the disk is full" if err.errno in (errno.ENOSPC, errno.EDQUOT) else (
-            err.strerror or str(err))  # fmt: skip
+        why = (
+            "the disk is full"
+            if err.errno in (errno.ENOSPC, errno.EDQUOT)
+            else (err.strerror or str(err))
+        )
         raise UserError(f"{flag}: could not write {path!r}: {why}; nothing was replaced.") from err
 
 
@@ -204,8 +272,11 @@ def _print_stdout(text: str) -> None:
             os.dup2(devnull, sys.stdout.fileno())
         except (OSError, ValueError, AttributeError):
             pass
-        why = "the disk is full" if err.errno in (errno.ENOSPC, errno.EDQUOT) else (
-            err.strerror or str(err))  # fmt: skip
+        why = (
+            "the disk is full"
+            if err.errno in (errno.ENOSPC, errno.EDQUOT)
+            else (err.strerror or str(err))
+        )
         raise UserError(f"could not write the report to stdout: {why}.") from err
 
 
@@ -214,10 +285,13 @@ def _blowup_message(traj) -> str | None:
         return None
     step = int(traj.failed_step)
     what = {1: "a non-finite state", 2: "the displacement grew past its bound"}.get(
-        int(traj.result), f"result code {int(traj.result)}")  # fmt: skip
-    return (f"blow-up at step {step} of {traj.n_steps} (t = {step * traj.dt:.4g}): {what}; "
-            f"the errors cover only the frames before it. Use the default --stabilization, a "
-            f"larger --k, or a smaller --dt.")  # fmt: skip
+        int(traj.result), f"result code {int(traj.result)}"
+    )
+    return (
+        f"blow-up at step {step} of {traj.n_steps} (t = {step * traj.dt:.4g}): {what}; "
+        f"the errors cover only the frames before it. Use the default --stabilization, a "
+        f"larger --k, or a smaller --dt."
+    )
 
 
 def _run(args) -> int:
@@ -239,9 +313,14 @@ def _run(args) -> int:
         opts = {"k": args.k, "weights": args.weights, "order": args.order}
         if dynamic:
             # growth_rate from a dense spectrum when it is cheap (up to 1500 interior dofs)
-            opts.update(t_end=args.t_end, dt=args.dt, progress=args.json != "-",
-                        spectrum_max=1500, stabilization=args.stabilization,
-                        keep_frames=bool(args.vtk))  # fmt: skip
+            opts.update(
+                t_end=args.t_end,
+                dt=args.dt,
+                progress=args.json != "-",
+                spectrum_max=1500,
+                stabilization=args.stabilization,
+                keep_frames=bool(args.vtk),
+            )
         rep = scene.run(**opts)
     except ValueError as err:
         raise UserError(str(err)) from err
@@ -263,11 +342,16 @@ def _run(args) -> int:
             u = None if sol.displacement is None else sol.displacement[-1]
             fields = {} if u is None else {"displacement": u, "stress": mf.stress(disc, u)}
             if not fields:
-                print(f"mfpm-jax: --vtk: {args.scene} stored no frames; writing the particles "
-                      f"only.", file=sys.stderr)  # fmt: skip
+                print(
+                    f"mfpm-jax: --vtk: {args.scene} stored no frames; writing the particles only.",
+                    file=sys.stderr,
+                )
             elif blowup:
-                print(f"mfpm-jax: --vtk: the fields are those of t = {float(sol.times[-1]):.4g}, "
-                      f"the last frame before the blow-up.", file=sys.stderr)  # fmt: skip
+                print(
+                    f"mfpm-jax: --vtk: the fields are those of t = {float(sol.times[-1]):.4g}, "
+                    f"the last frame before the blow-up.",
+                    file=sys.stderr,
+                )
         else:
             fields = {"displacement": sol.displacement, "stress": sol.stress}
         _write("--vtk", args.vtk, lambda: write_vtu(args.vtk, disc.points, fields))
@@ -301,8 +385,11 @@ def main(argv=None) -> int:
         print("mfpm-jax: out of memory; use a smaller --n or --k.", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
-        print("mfpm-jax: interrupted; the outputs written so far are complete, no file was "
-              "left half-written.", file=sys.stderr)  # fmt: skip
+        print(
+            "mfpm-jax: interrupted; the outputs written so far are complete, no file was "
+            "left half-written.",
+            file=sys.stderr,
+        )
         return EXIT_INTERRUPT
 
 

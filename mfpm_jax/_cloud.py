@@ -78,8 +78,9 @@ class Cloud:
                     f"Cloud: boundary particle(s) {head(missing)} have a zero normal for one of "
                     f"their tags; give the outward unit normal of every boundary set."
                 )
-            normals = np.where((tags > 0)[..., None], normals / np.maximum(length, 1e-300)[
-                ..., None], 0.0)
+            normals = np.where(
+                (tags > 0)[..., None], normals / np.maximum(length, 1e-300)[..., None], 0.0
+            )
         volumes = self.volumes
         if volumes is not None:
             volumes = host_array(volumes, "volumes", "Cloud")

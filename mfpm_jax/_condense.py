@@ -39,8 +39,15 @@ from ._assembly import Pattern, matrix_values, second_name
 from ._discretize import Structure
 from ._linsolve import HostSolver, linear_solve
 
-__all__ = ["Blocks", "blocks", "condensed_operator", "condensed_arrays", "condensed_apply",
-           "navier_blocks", "DENSE_BB_MAX"]
+__all__ = [
+    "Blocks",
+    "blocks",
+    "condensed_operator",
+    "condensed_arrays",
+    "condensed_apply",
+    "navier_blocks",
+    "DENSE_BB_MAX",
+]
 
 # Largest K_BB (rows) inverted densely; above it the host sparse LU is used per step.
 DENSE_BB_MAX = 800
@@ -50,8 +57,16 @@ def _sub_pattern(rows_local, cols_local, n_rows, n_cols) -> Pattern:
     counts = np.bincount(rows_local, minlength=n_rows)
     indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     e = np.zeros(0, np.int64)
-    return Pattern((n_rows, n_cols), indptr, cols_local.astype(np.int64),
-                   rows_local.astype(np.int64), e, e, e, e)  # fmt: skip
+    return Pattern(
+        (n_rows, n_cols),
+        indptr,
+        cols_local.astype(np.int64),
+        rows_local.astype(np.int64),
+        e,
+        e,
+        e,
+        e,
+    )
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -126,8 +141,20 @@ def blocks(structure: Structure) -> Blocks:
     if np.any(mask[:, width:]):
         raise RuntimeError("internal: the neighbour table must be padded at the end of rows")
     nav_idx = row_of[structure.neighbours[interior, :width]].astype(np.int32)
-    return Blocks(I, B, pos, rows, cols, block_local, (bpart_loc, rb_ % dim, cb_ % dim),
-                  len(bparts), solver, ell, nav_idx, mask[:, :width])  # fmt: skip
+    return Blocks(
+        I,
+        B,
+        pos,
+        rows,
+        cols,
+        block_local,
+        (bpart_loc, rb_ % dim, cb_ % dim),
+        len(bparts),
+        solver,
+        ell,
+        nav_idx,
+        mask[:, :width],
+    )
 
 
 def _ell(rows, cols, n_rows):
@@ -157,9 +184,18 @@ def navier_blocks(structure: Structure, d2: dict, lam, mu):
     w = {k: v[:, :W] for k, v in d2.items()}  # a slice: nothing to constant-fold at compile
     lap = sum(w[second_name(c, c)] for c in range(dim))
     blk = jnp.stack(
-        [jnp.stack([(lam + mu) * w[second_name(c, e)] + (mu * lap if c == e else 0.0)
-                    for e in range(dim)], axis=-1) for c in range(dim)], axis=1,
-    )  # [nI, dim(c), W, dim(e)]  # fmt: skip
+        [
+            jnp.stack(
+                [
+                    (lam + mu) * w[second_name(c, e)] + (mu * lap if c == e else 0.0)
+                    for e in range(dim)
+                ],
+                axis=-1,
+            )
+            for c in range(dim)
+        ],
+        axis=1,
+    )  # [nI, dim(c), W, dim(e)]
     blk = jnp.where(bl.nav_valid[:, None, :, None], blk, 0.0)
     return blk.reshape(blk.shape[0], dim, -1)
 
@@ -180,9 +216,13 @@ def _builder(structure: Structure):
         dBI, dBB = (data[bl.pos[k]] for k in ("BI", "BB"))
         # Equilibrate boundary rows (value rows ~1, traction rows ~E/h): exact, better
         # conditioned.
-        scale = jax.lax.stop_gradient(jax.ops.segment_max(
-            jnp.abs(jnp.concatenate([dBB, dBI])),
-            np.concatenate([bl.rows["BB"], bl.rows["BI"]]), num_segments=nB))  # fmt: skip
+        scale = jax.lax.stop_gradient(
+            jax.ops.segment_max(
+                jnp.abs(jnp.concatenate([dBB, dBI])),
+                np.concatenate([bl.rows["BB"], bl.rows["BI"]]),
+                num_segments=nB,
+            )
+        )
         dBB = dBB / scale[bl.rows["BB"]]
         dBI = dBI / scale[bl.rows["BI"]]
         if bl.block_local:
@@ -193,8 +233,12 @@ def _builder(structure: Structure):
             bb = jnp.linalg.inv(K_BB)
         else:
             bb = dBB  # the host LU is built (and cached) from the values
-        return {"nav": navier_blocks(structure, d2, lam, mu), "BI": ell_vals(dBI, "BI"),
-                "scale": scale, "bb": bb}
+        return {
+            "nav": navier_blocks(structure, d2, lam, mu),
+            "BI": ell_vals(dBI, "BI"),
+            "scale": scale,
+            "bb": bb,
+        }
 
     return build
 

@@ -85,8 +85,9 @@ class Discretization:
         ops: the full :class:`Operators` (all derivatives at all particles; built on demand).
     """
 
-    def __init__(self, problem: Problem, structure: Structure, points, d2, d1, pivot=None,
-                 d1_all=None):
+    def __init__(
+        self, problem: Problem, structure: Structure, points, d2, d1, pivot=None, d1_all=None
+    ):
         self.problem = problem
         self.structure = structure
         self.points = points
@@ -126,9 +127,19 @@ class Discretization:
     def ops(self) -> Operators:
         s = self.structure
         vol = None if s.weights != "voronoi" else s.volumes
-        return self._cached("ops", lambda: operators(
-            self.points, s.neighbours, vol, s.mask, variant=s.variant,
-            kernel=s.weights == "kernel", check=False, order=s.order))  # fmt: skip
+        return self._cached(
+            "ops",
+            lambda: operators(
+                self.points,
+                s.neighbours,
+                vol,
+                s.mask,
+                variant=s.variant,
+                kernel=s.weights == "kernel",
+                check=False,
+                order=s.order,
+            ),
+        )
 
     @property
     def first_derivatives(self):
@@ -176,15 +187,18 @@ class Discretization:
         k_rows = self.structure.k_rows
         grown = self.structure.grown
         return {
-            "k": self.k, "K": int(nbr.shape[1]), "order": self.order,
+            "k": self.k,
+            "K": int(nbr.shape[1]),
+            "order": self.order,
             "mean_neighbours": float(mask.sum(1).mean()),
-            "k_min": int(k_rows.min()), "k_max": int(k_rows.max()),
+            "k_min": int(k_rows.min()),
+            "k_max": int(k_rows.max()),
             "k_counts": {int(v): int(c) for v, c in zip(*np.unique(k_rows, return_counts=True))},
             "grown": int(0 if grown is None else len(grown)),
             "min_pivot": float(np.nanmin(piv)),
             "asymmetry_interior_median": float(np.median(asym[inner])) if len(inner) else 0.0,
             "asymmetry_interior_max": float(np.max(asym[inner])) if len(inner) else 0.0,
-        }  # fmt: skip
+        }
 
 
 def _weights(structure: Structure, points, rows, names):
@@ -196,8 +210,14 @@ def _weights(structure: Structure, points, rows, names):
     nbr = structure.neighbours[rows, :width]
     w = jnp.asarray(structure.proj_weights[rows, :width], x.dtype)
     out, h, pivot = build_weights_on_table(
-        x, nbr, w, names=names, variant=structure.variant,
-        kernel=structure.weights == "kernel", order=structure.order)  # fmt: skip
+        x,
+        nbr,
+        w,
+        names=names,
+        variant=structure.variant,
+        kernel=structure.weights == "kernel",
+        order=structure.order,
+    )
     if width < K:
         out = {r: jnp.pad(v, ((0, 0), (0, K - width))) for r, v in out.items()}
     return out, h, pivot
@@ -337,9 +357,23 @@ def discretize(
 
 def _structure(cloud, st: Stencils, k, weights, variant, volumes, plan, order) -> Structure:
     """A structure without pattern and solver yet (the stencils may still grow)."""
-    return Structure(len(cloud.points), cloud.dim, k, weights, variant, st.neighbours, st.mask,
-                     volumes, plan, None, None, cloud.boundary_tags, order, st.k_rows,
-                     st.grown)  # fmt: skip
+    return Structure(
+        len(cloud.points),
+        cloud.dim,
+        k,
+        weights,
+        variant,
+        st.neighbours,
+        st.mask,
+        volumes,
+        plan,
+        None,
+        None,
+        cloud.boundary_tags,
+        order,
+        st.k_rows,
+        st.grown,
+    )
 
 
 def _grow(tree, points, st: Stencils, structure: Structure, pivot, tie_rtol) -> Stencils:
@@ -349,10 +383,18 @@ def _grow(tree, points, st: Stencils, structure: Structure, pivot, tie_rtol) -> 
     check = np.flatnonzero(np.asarray(pivot) < m / COND_MAX)
     if not check.size:
         return st
-    grown = grow(tree, points, st, check,
-                 lambda nbr, mask: _projection(structure.volumes, nbr, mask, structure.variant),
-                 variant=structure.variant, order=structure.order,
-                 kernel=structure.weights == "kernel", tie_rtol=tie_rtol, func="discretize")
+    grown = grow(
+        tree,
+        points,
+        st,
+        check,
+        lambda nbr, mask: _projection(structure.volumes, nbr, mask, structure.variant),
+        variant=structure.variant,
+        order=structure.order,
+        kernel=structure.weights == "kernel",
+        tie_rtol=tie_rtol,
+        func="discretize",
+    )
     return grown
 
 

@@ -42,16 +42,33 @@ from ._spectral import condensed_matvec as _condensed_matvec
 from ._stabilize import DEFAULT_STABILIZATION, as_stabilization
 from ._step import State
 
-__all__ = ["Trajectory", "simulate", "critical_dt", "SAFETY", "GROWTH_BOUND", "MAX_STEPS",
-           "State", "damping_matvec", "dense_condensed", "_condensed_matvec"]
+__all__ = [
+    "Trajectory",
+    "simulate",
+    "critical_dt",
+    "SAFETY",
+    "GROWTH_BOUND",
+    "MAX_STEPS",
+    "State",
+    "damping_matvec",
+    "dense_condensed",
+    "_condensed_matvec",
+]
 
 GROWTH_WARN = 10.0  # warn when a known spectrum predicts more than e^10 amplification
 
 
 @functools.partial(
     jax.tree_util.register_dataclass,
-    data_fields=["times", "displacement", "observed", "result", "failed_step", "material",
-                 "points"],
+    data_fields=[
+        "times",
+        "displacement",
+        "observed",
+        "result",
+        "failed_step",
+        "material",
+        "points",
+    ],
     meta_fields=["disc", "dt", "n_steps"],
 )
 @dataclasses.dataclass(frozen=True)
@@ -106,12 +123,18 @@ def _bar(frac, elapsed):
 
 def _fingerprint(disc, base, plan, save_every, chunk, observe, material):
     res = plan.res
-    return {"n": disc.n, "dim": disc.dim, "t_end": plan.t_end, "dt": plan.dt,
-            "n_steps": plan.n_steps, "save_every": save_every, "chunk": chunk,
-            "stabilization": [res.kind, res.beta, res.gamma, res.p],
-            "material": [float(material.E), float(material.nu), float(material.rho),
-                         material.plane],
-            "observe": observe is not None}
+    return {
+        "n": disc.n,
+        "dim": disc.dim,
+        "t_end": plan.t_end,
+        "dt": plan.dt,
+        "n_steps": plan.n_steps,
+        "save_every": save_every,
+        "chunk": chunk,
+        "stabilization": [res.kind, res.beta, res.gamma, res.p],
+        "material": [float(material.E), float(material.nu), float(material.rho), material.plane],
+        "observe": observe is not None,
+    }
 
 
 def simulate(
@@ -202,22 +225,41 @@ def simulate(
     """
     if mesh is not None:
         if checkpoint_dir is not None or resume:
-            raise ValueError("simulate: `checkpoint_dir=` / `resume=` are not available with "
-                             "`mesh=`; checkpoint single-device runs, or drop mesh=.")
+            raise ValueError(
+                "simulate: `checkpoint_dir=` / `resume=` are not available with "
+                "`mesh=`; checkpoint single-device runs, or drop mesh=."
+            )
         from ._shard_run import simulate_sharded
 
-        return simulate_sharded(problem_or_disc, t_end, dt, mesh=mesh, save_every=save_every,
-                                material=material, bcs=bcs, body_force=body_force, u0=u0,
-                                v0=v0, observe=observe, throw=throw,
-                                stabilization=stabilization, chunk=chunk)  # fmt: skip
+        return simulate_sharded(
+            problem_or_disc,
+            t_end,
+            dt,
+            mesh=mesh,
+            save_every=save_every,
+            material=material,
+            bcs=bcs,
+            body_force=body_force,
+            u0=u0,
+            v0=v0,
+            observe=observe,
+            throw=throw,
+            stabilization=stabilization,
+            chunk=chunk,
+        )
     disc = as_discretization(problem_or_disc)
     material, bcs, body_force = resolve(disc, material, bcs, body_force)
-    if isinstance(checkpoint_every, bool) or int(checkpoint_every) != checkpoint_every \
-            or checkpoint_every < 1:
+    if (
+        isinstance(checkpoint_every, bool)
+        or int(checkpoint_every) != checkpoint_every
+        or checkpoint_every < 1
+    ):
         raise ValueError(f"simulate: `checkpoint_every` = {checkpoint_every!r}; use an int >= 1.")
     if resume and checkpoint_dir is None:
-        raise ValueError("simulate: `resume=True` needs `checkpoint_dir=` (the directory a "
-                         "previous call wrote its checkpoint to).")
+        raise ValueError(
+            "simulate: `resume=True` needs `checkpoint_dir=` (the directory a "
+            "previous call wrote its checkpoint to)."
+        )
     base = disc.problem.material  # the dt check uses the problem's concrete material (API.md)
     stab = as_stabilization(stabilization)
     plan = plan_steps(disc, base, stab, t_end, dt, save_every, max_steps)
@@ -229,7 +271,8 @@ def simulate(
             f"unit time, so a run to t_end = {plan.t_end:g} amplifies it by about "
             f"e^{spec.growth_rate * plan.t_end:.1f}; expect blow-up. Use the default "
             f"stabilization='caughey' (with k >= 13 on jittered layouts), symmetric stencils "
-            f"(complete neighbour shells) and kernel weights, or shorten the run.", RuntimeWarning,
+            f"(complete neighbour shells) and kernel weights, or shorten the run.",
+            RuntimeWarning,
             stacklevel=2,
         )
 
@@ -243,8 +286,10 @@ def simulate(
     arrays, load_static = split_static((bcs, body_force))
     traced = is_traced((jax.tree_util.tree_leaves(prep), U0, V0, arrays))
     if traced and checkpoint_dir is not None:
-        raise ValueError("simulate: `checkpoint_dir=` is host-only, but this call is traced "
-                         "(jit / grad / vmap); checkpoint outside the transformation.")
+        raise ValueError(
+            "simulate: `checkpoint_dir=` is host-only, but this call is traced "
+            "(jit / grad / vmap); checkpoint outside the transformation."
+        )
     n_saves, rest, dt = plan.n_saves, plan.rest, plan.dt
     # Traced (under grad/jit/vmap) there is no host to report to between chunks, so one chunk
     # holds every saved frame and the checkpointing above spans the whole run.
@@ -268,23 +313,38 @@ def simulate(
         if n_frames > written:
             new = frames[written:n_frames]
             leaves = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *new)
-            segments.append(_checkpoint.write_segment(
-                checkpoint_dir, len(segments), jax.tree_util.tree_leaves(leaves)))
+            segments.append(
+                _checkpoint.write_segment(
+                    checkpoint_dir, len(segments), jax.tree_util.tree_leaves(leaves)
+                )
+            )
             written = n_frames
-        return _checkpoint.write_state(checkpoint_dir, fp, _progress(st, n_done),
-                                       *_fields(lay, prep, st), segments)
+        return _checkpoint.write_state(
+            checkpoint_dir, fp, _progress(st, n_done), *_fields(lay, prep, st), segments
+        )
 
     def traj_of(st, fr, n_done, fail, with_tail=False):
         stacked = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *fr)
-        times = np.concatenate([np.zeros(1), (1 + np.arange(n_done)) * save_every * dt]
-                               + ([np.array([plan.n_steps * dt])] if with_tail else []))
+        times = np.concatenate(
+            [np.zeros(1), (1 + np.arange(n_done)) * save_every * dt]
+            + ([np.array([plan.n_steps * dt])] if with_tail else [])
+        )
         if fail:  # keep the frames saved before the failing step (all finite)
             keep = max(int(np.searchsorted(times, (int(st.failed) - 0.5) * dt)), 1)
             times = times[:keep]
             stacked = jax.tree_util.tree_map(lambda v: v[:keep], stacked)
-        return Trajectory(jnp.asarray(times), None if observe is not None else stacked,
-                          stacked if observe is not None else None, st.status, st.failed,
-                          material, x, disc, dt, plan.n_steps)
+        return Trajectory(
+            jnp.asarray(times),
+            None if observe is not None else stacked,
+            stacked if observe is not None else None,
+            st.status,
+            st.failed,
+            material,
+            x,
+            disc,
+            dt,
+            plan.n_steps,
+        )
 
     t0, fail = time.perf_counter(), (not traced and int(state.status) != 0)
     committed = (state, done, len(frames))
@@ -300,8 +360,11 @@ def simulate(
             fail = int(state.status) != 0  # the one host read of the chunk
             committed = (state, done, len(frames))
             since += 1
-            if checkpoint_dir is not None and not fail and (since >= checkpoint_every
-                                                            or done == n_saves):
+            if (
+                checkpoint_dir is not None
+                and not fail
+                and (since >= checkpoint_every or done == n_saves)
+            ):
                 save(*committed)
                 since = 0
             if callable(progress):
@@ -318,7 +381,8 @@ def simulate(
         new = KeyboardInterrupt(
             f"simulate interrupted at step {int(st.step)} of {plan.n_steps}; the state is "
             f"saved in {path}; call simulate again with the same arguments and resume=True "
-            f"to continue.")
+            f"to continue."
+        )
         new.trajectory, new.checkpoint = partial, path
         raise new from err
     if rest and not fail:
@@ -329,8 +393,11 @@ def simulate(
     traj = traj_of(state, frames, done, fail, with_tail=bool(rest) and not fail)
     if fail and throw:
         code = int(state.status)
-        what = "a non-finite state" if code == 1 else (
-            f"the displacement grew past {GROWTH_BOUND:.0e} x its scale {scale:.3g}")
+        what = (
+            "a non-finite state"
+            if code == 1
+            else (f"the displacement grew past {GROWTH_BOUND:.0e} x its scale {scale:.3g}")
+        )
         err = RuntimeError(
             f"simulate: {what} at step {int(state.failed)} (t = {int(state.failed) * dt:.4g}) "
             f"with dt = {dt:.4g}; the critical step is {plan.dt_crit:.4g}. The semi-discrete "
@@ -343,8 +410,12 @@ def simulate(
 
 
 def _progress(state, done):
-    return {"saves_done": int(done), "step": int(state.step), "status": int(state.status),
-            "failed": int(state.failed)}
+    return {
+        "saves_done": int(done),
+        "step": int(state.step),
+        "status": int(state.status),
+        "failed": int(state.failed),
+    }
 
 
 def _fields(lay, prep, state):
@@ -362,11 +433,15 @@ def _restore(loaded, lay, prep, frame0):
     dtype = prep.points.dtype
     up, uc = u_prev.reshape(-1), u_cur.reshape(-1)
     sB = up[lay.B] if prep.static.kind != "none" else np.zeros(0)
-    state = State(jnp.asarray(up[lay.I], dtype), jnp.asarray(uc[lay.I], dtype),
-                  jnp.asarray(sB, dtype), jnp.int32(progress["step"]),
-                  jnp.int32(progress["status"]), jnp.int32(progress["failed"]))
+    state = State(
+        jnp.asarray(up[lay.I], dtype),
+        jnp.asarray(uc[lay.I], dtype),
+        jnp.asarray(sB, dtype),
+        jnp.int32(progress["step"]),
+        jnp.int32(progress["status"]),
+        jnp.int32(progress["failed"]),
+    )
     treedef = jax.tree_util.tree_structure(frame0)
-    frames = [jax.tree_util.tree_unflatten(treedef, [jnp.asarray(v) for v in seg])
-              for seg in segs]
+    frames = [jax.tree_util.tree_unflatten(treedef, [jnp.asarray(v) for v in seg]) for seg in segs]
     names = [f"frames-{i:06d}.npz" for i in range(len(segs))]
     return state, frames, int(progress["saves_done"]), names

@@ -39,11 +39,17 @@ _ALPHAS = {
     1: {"x": (1,), "xx": (2,)},
     2: {"x": (1, 0), "y": (0, 1), "xx": (2, 0), "yy": (0, 2), "xy": (1, 1)},
     3: {
-        "x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1),
-        "xx": (2, 0, 0), "yy": (0, 2, 0), "zz": (0, 0, 2),
-        "xy": (1, 1, 0), "yz": (0, 1, 1), "xz": (1, 0, 1),
+        "x": (1, 0, 0),
+        "y": (0, 1, 0),
+        "z": (0, 0, 1),
+        "xx": (2, 0, 0),
+        "yy": (0, 2, 0),
+        "zz": (0, 0, 2),
+        "xy": (1, 1, 0),
+        "yz": (0, 1, 1),
+        "xz": (1, 0, 1),
     },
-}  # fmt: skip
+}
 
 # Below this pivot ratio (pivot / diagonal, <= 1/cond) a moment matrix counts as singular.
 SINGULAR_PIVOT = 1e-10
@@ -93,8 +99,9 @@ def unknowns(dim: int, variant: str = "mfpm", order: int = 2) -> tuple[str, ...]
 def _monomial_exponents(dim: int, degree: int):
     if dim == 1:
         return [(degree,)]
-    return [(a,) + rest for a in range(degree + 1)
-            for rest in _monomial_exponents(dim - 1, degree - a)]  # fmt: skip
+    return [
+        (a,) + rest for a in range(degree + 1) for rest in _monomial_exponents(dim - 1, degree - a)
+    ]
 
 
 @functools.partial(
@@ -204,8 +211,16 @@ def build_weights(centres, nbr_points, w, *, names, variant="mfpm", kernel=False
         an exact screen for the stencil growth.
     """
     fetch = lambda cut: (cut(centres), cut(nbr_points), cut(w))
-    return _blocked(fetch, centres.shape[0], nbr_points.shape[1], centres.shape[-1],
-                    names=names, variant=variant, kernel=kernel, order=order)  # fmt: skip
+    return _blocked(
+        fetch,
+        centres.shape[0],
+        nbr_points.shape[1],
+        centres.shape[-1],
+        names=names,
+        variant=variant,
+        kernel=kernel,
+        order=order,
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("names", "variant", "kernel", "order"))
@@ -222,8 +237,16 @@ def build_weights_on_table(x, nbr, w, *, names, variant="mfpm", kernel=False, or
         names, variant, kernel, order: as :func:`build_weights`.
     """
     fetch = lambda cut: (x[cut(nbr)[:, 0]], x[cut(nbr)], cut(w))
-    return _blocked(fetch, nbr.shape[0], nbr.shape[1], x.shape[-1], names=names,
-                    variant=variant, kernel=kernel, order=order)  # fmt: skip
+    return _blocked(
+        fetch,
+        nbr.shape[0],
+        nbr.shape[1],
+        x.shape[-1],
+        names=names,
+        variant=variant,
+        kernel=kernel,
+        order=order,
+    )
 
 
 def _blocked(fetch, rows, k, dim, *, names, variant, kernel, order):
@@ -474,8 +497,9 @@ def operators(
             raise ValueError(f"operators: `volumes` must be finite and > 0; see {head(bad)}.")
         vol = jnp.asarray(vol, dtype)
     nbr_j, mask_j = jnp.asarray(nbr, jnp.int32), jnp.asarray(mask)
-    weights, h, pivot = _table_weights(x, nbr_j, mask_j, vol, names=names, variant=variant,
-                                       kernel=bool(kernel), order=order)  # fmt: skip
+    weights, h, pivot = _table_weights(
+        x, nbr_j, mask_j, vol, names=names, variant=variant, kernel=bool(kernel), order=order
+    )
     ops = Operators(nbr_j, mask_j, weights, h, pivot, dim, variant, order)
     if check and not traced and not is_traced(volumes):
         check_stencils(np.asarray(pts), nbr, mask, np.asarray(pivot), variant, order)
@@ -487,8 +511,9 @@ def _table_weights(x, nbr, mask, vol, *, names, variant, kernel, order):
     w = jnp.where(mask, vol[nbr], 0.0)
     if variant == "mfpm":
         w = w.at[:, 0].set(0.0)  # self adds nothing to the MFPM moments (d = 0)
-    return build_weights_on_table(x, nbr, w, names=names, variant=variant, kernel=kernel,
-                                  order=order)  # fmt: skip
+    return build_weights_on_table(
+        x, nbr, w, names=names, variant=variant, kernel=kernel, order=order
+    )
 
 
 def check_order(order, func: str) -> int:
@@ -514,8 +539,9 @@ def check_stencils(points, nbr, mask, pivot, variant="mfpm", order=2) -> None:
     dim = points.shape[1]
     rank = np.linalg.matrix_rank(d, tol=1e-9 * (np.abs(d).max() or 1.0)) if len(d) else 0
     if rank < dim:
-        cause = {1: "all neighbours coincide", 2: "collinear neighbours",
-                 3: "coplanar neighbours"}[dim]  # fmt: skip
+        cause = {1: "all neighbours coincide", 2: "collinear neighbours", 3: "coplanar neighbours"}[
+            dim
+        ]
     else:
         fit = {2: "quadratic", 3: "cubic", 4: "quartic"}[order]
         cause = f"neighbours too few or badly spread for a {fit} fit"
@@ -549,4 +575,3 @@ def condition_numbers(ops: Operators, points, volumes=None) -> np.ndarray:
     W = np.stack([np.prod([d[..., c] ** a[c] for c in range(dim)], axis=0) for a in alphas], -1)
     M = np.einsum("nk,nka,nkb->nab", w, W, W)
     return np.linalg.cond(M)
-

@@ -27,8 +27,18 @@ from ._solve import body_force_at, boundary_rhs
 from ._spectral import critical_dt
 from ._stabilize import resolve_stabilization
 
-__all__ = ["Layout", "Static", "Prepared", "Plan", "layout", "prepare", "split_static",
-           "SAFETY", "GROWTH_BOUND", "MAX_STEPS"]
+__all__ = [
+    "Layout",
+    "Static",
+    "Prepared",
+    "Plan",
+    "layout",
+    "prepare",
+    "split_static",
+    "SAFETY",
+    "GROWTH_BOUND",
+    "MAX_STEPS",
+]
 
 SAFETY = 0.9  # dt = SAFETY * critical step when dt is None
 GROWTH_BOUND = 1e6  # a state larger than this times the problem's displacement scale has blown up
@@ -73,9 +83,16 @@ def layout(structure) -> Layout:
     plan, dim = structure.plan, structure.dim
     locmap = np.empty(structure.n * dim, np.int64)
     locmap[bl.B] = np.arange(len(bl.B))
-    return Layout(structure, plan, structure.n, dim, bl.I, bl.B,
-                  locmap[plan.t_particle * dim + plan.t_slot],
-                  locmap[plan.v_particle * dim + plan.v_slot])
+    return Layout(
+        structure,
+        plan,
+        structure.n,
+        dim,
+        bl.I,
+        bl.B,
+        locmap[plan.t_particle * dim + plan.t_slot],
+        locmap[plan.v_particle * dim + plan.v_slot],
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,7 +116,8 @@ class Static:
 
 @functools.partial(
     jax.tree_util.register_dataclass,
-    data_fields=["ops", "points", "rho", "bound", "beta", "hv"], meta_fields=["static"],
+    data_fields=["ops", "points", "rho", "bound", "beta", "hv"],
+    meta_fields=["static"],
 )
 @dataclasses.dataclass(frozen=True)
 class Prepared:
@@ -187,14 +205,18 @@ def initial(value, x, dim, name, interior):
     else:
         v = jnp.asarray(value, x.dtype)
         if v.shape != x.shape:
-            raise ValueError(f"simulate: `{name}` has shape {v.shape}; expected {x.shape} "
-                             "([N, dim] in the cloud's order) or a function f(x) -> [n, dim].")
+            raise ValueError(
+                f"simulate: `{name}` has shape {v.shape}; expected {x.shape} "
+                "([N, dim] in the cloud's order) or a function f(x) -> [n, dim]."
+            )
     if not is_traced(v):
         bad = interior[~np.isfinite(np.asarray(v)[interior]).all(axis=1)]
         if bad.size:
-            raise ValueError(f"simulate: `{name}` is NaN or inf at interior particle(s) "
-                             f"{head(bad)}; give finite initial values (boundary values are "
-                             "not used: they follow from the boundary conditions).")
+            raise ValueError(
+                f"simulate: `{name}` is NaN or inf at interior particle(s) "
+                f"{head(bad)}; give finite initial values (boundary values are "
+                "not used: they follow from the boundary conditions)."
+            )
     return v
 
 
@@ -245,11 +267,17 @@ def displacement_scale(disc, material, bcs, body_force, t_end, U0, V0):
         ts = jnp.asarray(np.linspace(0.0, float(t_end), max(n_t, 2)), x.dtype)
         try:
             scale = float(jitted(_peaks, (lay, static))(x, arrays, L, E, ts))
-        except (jax.errors.ConcretizationTypeError, jax.errors.TracerBoolConversionError,
-                TypeError, ValueError):
+        except (
+            jax.errors.ConcretizationTypeError,
+            jax.errors.TracerBoolConversionError,
+            TypeError,
+            ValueError,
+        ):
             with eager():
-                scale = max(float(_peak_at((lay, static), x, arrays, L, E, float(t)))
-                            for t in np.linspace(0.0, float(t_end), 33))
+                scale = max(
+                    float(_peak_at((lay, static), x, arrays, L, E, float(t)))
+                    for t in np.linspace(0.0, float(t_end), 33)
+                )
         scale = max(scale, float(jnp.max(jnp.abs(U0))), float(jnp.max(jnp.abs(V0))) * L / c)
         return scale if scale > 0 else 1.0
     except (jax.errors.ConcretizationTypeError, TypeError):
@@ -274,7 +302,8 @@ def plan_steps(disc, base, stab, t_end, dt, save_every, max_steps):
             raise ValueError(
                 f"simulate: t_end = {t_end:g} with dt = {dt_:.4g} needs {n:.4g} steps, above "
                 f"max_steps = {int(max_steps):.4g}; shorten t_end, use a larger dt (up to the "
-                f"critical step), or pass max_steps={n} if the run is meant to be that long.")
+                f"critical step), or pass max_steps={n} if the run is meant to be that long."
+            )
         return n
 
     if dt is not None:
@@ -291,8 +320,12 @@ def plan_steps(disc, base, stab, t_end, dt, save_every, max_steps):
             f"simulate: `dt` = {dt:.4g} exceeds the critical step {dt_crit:.4g} of the "
             f"condensed operator with stabilization={res.kind!r} (critical_dt(disc, "
             f"stabilization={res.kind!r})); use dt <= {dt_crit:.4g} or dt=None"
-            + (", or stabilization=None for the undamped step "
-               f"{critical_dt(disc, base, None):.4g}." if res.kind != "none" else ".")
+            + (
+                ", or stabilization=None for the undamped step "
+                f"{critical_dt(disc, base, None):.4g}."
+                if res.kind != "none"
+                else "."
+            )
         )
     n_steps = count(dt)
     dt = t_end / n_steps
@@ -322,5 +355,12 @@ def prepare(disc, material, plan: Plan, save_every: int, remat: bool, bound) -> 
     ops = condensed_arrays(disc.structure, disc.d2, disc.d1, lam, mu)
     hv = _hyperviscosity(disc, res) if res.kind == "hyperviscosity" else None
     static = Static(lay, plan.dt, int(save_every), res.kind, res.p, bool(remat))
-    return Prepared(ops, x, jnp.asarray(material.rho, dtype), jnp.asarray(bound, dtype),
-                    jnp.asarray(res.beta, dtype), hv, static)
+    return Prepared(
+        ops,
+        x,
+        jnp.asarray(material.rho, dtype),
+        jnp.asarray(bound, dtype),
+        jnp.asarray(res.beta, dtype),
+        hv,
+        static,
+    )

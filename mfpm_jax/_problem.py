@@ -205,7 +205,9 @@ def check_bcs(bcs, tags: tuple[int, ...], dim: int, where: str = "Problem") -> d
         if isinstance(bc, Mixed):
             bad = [c for c in (*bc.displacement, *bc.traction) if not 0 <= c < dim]
             if bad:
-                raise ValueError(f"{where}: bcs[{t}] names component(s) {bad} outside 0..{dim-1}.")
+                raise ValueError(
+                    f"{where}: bcs[{t}] names component(s) {bad} outside 0..{dim - 1}."
+                )
     return bcs
 
 

@@ -77,8 +77,11 @@ def classify(cloud, bcs: dict) -> RowPlan:
         slots: list = [None] * dim
         for t, _ in faces:  # 1. displacement components
             bc = bcs[t]
-            comps = range(dim) if isinstance(bc, Displacement) else (
-                bc.displacement if isinstance(bc, Mixed) else ())
+            comps = (
+                range(dim)
+                if isinstance(bc, Displacement)
+                else (bc.displacement if isinstance(bc, Mixed) else ())
+            )
             for c in comps:
                 if slots[c] is None:
                     slots[c] = ("v", eye[c], None, t, c)
@@ -125,8 +128,11 @@ def classify(cloud, bcs: dict) -> RowPlan:
         if not rows:
             z = np.zeros((0,), np.int64)
             zz = np.zeros((0, dim))
-            return (z, z, zz, zz, np.zeros((0, 2), np.int64)) if with_normal else (
-                z, z, zz, np.zeros((0, 2), np.int64))
+            return (
+                (z, z, zz, zz, np.zeros((0, 2), np.int64))
+                if with_normal
+                else (z, z, zz, np.zeros((0, 2), np.int64))
+            )
         p = np.array([r[0] for r in rows], np.int64)
         s = np.array([r[1] for r in rows], np.int64)
         d = np.array([r[2] for r in rows], float)
@@ -144,8 +150,11 @@ def _check_value_rows(V, dim):
     by_particle: dict = {}
     for r in V:
         by_particle.setdefault(r[0], []).append(r[2])
-    bad = [i for i, rows in by_particle.items()
-           if np.linalg.matrix_rank(np.array(rows), tol=1e-8) < len(rows)]  # fmt: skip
+    bad = [
+        i
+        for i, rows in by_particle.items()
+        if np.linalg.matrix_rank(np.array(rows), tol=1e-8) < len(rows)
+    ]
     if bad:
         raise ValueError(
             f"bcs: particle(s) {head(bad)} get dependent displacement/symmetry rows (e.g. two "

@@ -116,15 +116,19 @@ class Sharded:
         dim = self.disc.dim
         sent = sum(self.tables[f"sendI{k}"].shape[1] for k in self.rounds_I)
         sent += sum(self.tables[f"sendB{k}"].shape[1] for k in self.rounds_B)
-        return {"exact_per_shard": ((self.halo_I + self.halo_B) * dim * itemsize).tolist(),
-                "padded_per_shard": sent * dim * itemsize}  # fmt: skip
+        return {
+            "exact_per_shard": ((self.halo_I + self.halo_B) * dim * itemsize).tolist(),
+            "padded_per_shard": sent * dim * itemsize,
+        }
 
     def put(self, arrays: dict) -> dict:
         """numpy ``[P, ...]`` arrays -> global arrays sharded over the mesh's axis (each
         process materialises only its own devices' blocks)."""
         spec = NamedSharding(self.mesh, P(self.axis))
-        return {k: jax.make_array_from_callback(v.shape, spec, lambda i, v=v: v[i])
-                for k, v in arrays.items()}  # fmt: skip
+        return {
+            k: jax.make_array_from_callback(v.shape, spec, lambda i, v=v: v[i])
+            for k, v in arrays.items()
+        }
 
     def replicate(self, tree):
         """A pytree of numpy arrays -> global arrays replicated on every device of the mesh."""
@@ -154,11 +158,15 @@ def shard(problem_or_disc, mesh: Mesh, owner=None) -> Sharded:
     """
     disc = as_discretization(problem_or_disc)
     if not isinstance(mesh, Mesh):
-        raise ValueError(f"shard: `mesh` is a {type(mesh).__name__}; pass a "
-                         f"jax.sharding.Mesh(devices, ('particles',)) with one axis.")
+        raise ValueError(
+            f"shard: `mesh` is a {type(mesh).__name__}; pass a "
+            f"jax.sharding.Mesh(devices, ('particles',)) with one axis."
+        )
     if len(mesh.axis_names) != 1:
-        raise ValueError(f"shard: `mesh` has axes {mesh.axis_names}; the particle partition "
-                         f"needs a mesh with exactly one axis, e.g. Mesh(jax.devices(), ('p',)).")
+        raise ValueError(
+            f"shard: `mesh` has axes {mesh.axis_names}; the particle partition "
+            f"needs a mesh with exactly one axis, e.g. Mesh(jax.devices(), ('p',))."
+        )
     axis = mesh.axis_names[0]
     n_parts = int(mesh.devices.size)
     s, dim = disc.structure, disc.dim
@@ -169,21 +177,28 @@ def shard(problem_or_disc, mesh: Mesh, owner=None) -> Sharded:
     is_int = np.zeros(n, bool)
     is_int[interior] = True
     if owner is None:
-        owner = rcb_partition(np.asarray(disc.problem.cloud.points), n_parts,
-                              np.where(is_int, 1.0, BOUNDARY_WEIGHT))  # fmt: skip
+        owner = rcb_partition(
+            np.asarray(disc.problem.cloud.points), n_parts, np.where(is_int, 1.0, BOUNDARY_WEIGHT)
+        )
     else:
         owner = np.asarray(owner)
         if owner.shape != (n,) or not np.issubdtype(owner.dtype, np.integer):
-            raise ValueError(f"shard: `owner` has shape {owner.shape} and dtype {owner.dtype}; "
-                             f"expected an int array of shape ({n},).")
+            raise ValueError(
+                f"shard: `owner` has shape {owner.shape} and dtype {owner.dtype}; "
+                f"expected an int array of shape ({n},)."
+            )
         if owner.min() < 0 or owner.max() >= n_parts:
-            raise ValueError(f"shard: `owner` values lie in [{owner.min()}, {owner.max()}]; "
-                             f"use blocks 0..{n_parts - 1} for a mesh of {n_parts} devices.")
+            raise ValueError(
+                f"shard: `owner` values lie in [{owner.min()}, {owner.max()}]; "
+                f"use blocks 0..{n_parts - 1} for a mesh of {n_parts} devices."
+            )
         owner = owner.astype(np.int64)
     empty = np.setdiff1d(np.arange(n_parts), owner)
     if empty.size:
-        raise ValueError(f"shard: block(s) {empty.tolist()} own no particle; use fewer devices "
-                         f"or a different `owner`.")
+        raise ValueError(
+            f"shard: block(s) {empty.tolist()} own no particle; use fewer devices "
+            f"or a different `owner`."
+        )
 
     # rows of concatenate([s_I, s_B]).reshape(-1, dim): interior particles, then boundary ones
     nIp = len(interior)
@@ -272,5 +287,16 @@ def shard(problem_or_disc, mesh: Mesh, owner=None) -> Sharded:
         BI[q, : len(dofs)] = cols
     tables.update(I_rows=I_rows, B_rows=B_rows, I_valid=I_valid, B_valid=B_valid, nav=nav, BI=BI)
     count = lambda lists: np.array([len(a) for a in lists])
-    return Sharded(disc, mesh, axis, owner, count(I_s), count(B_s), tables, rounds["I"],
-                   rounds["B"], count(need_I), count(need_B))  # fmt: skip
+    return Sharded(
+        disc,
+        mesh,
+        axis,
+        owner,
+        count(I_s),
+        count(B_s),
+        tables,
+        rounds["I"],
+        rounds["B"],
+        count(need_I),
+        count(need_B),
+    )

@@ -39,8 +39,10 @@ def _initial(value, x, dim):
         return evaluate(lambda y, t: value(y), x, 0.0, dim)
     v = jnp.asarray(value, x.dtype)
     if v.shape != x.shape:
-        raise ValueError(f"simulate_sharded: an initial condition has shape {v.shape}; "
-                         f"expected [N, dim] = {x.shape}.")
+        raise ValueError(
+            f"simulate_sharded: an initial condition has shape {v.shape}; "
+            f"expected [N, dim] = {x.shape}."
+        )
     return v
 
 
@@ -99,8 +101,10 @@ def _device_data(sh: Sharded) -> dict:
     if key not in cache or cache[key][0] is not sh:
         disc = sh.disc
         host = lambda t: jax.tree_util.tree_map(np.asarray, t)
-        data = {"T": sh.put(sh.tables),
-                "d": sh.replicate((host(disc.d2), host(disc.d1), np.asarray(disc.points)))}
+        data = {
+            "T": sh.put(sh.tables),
+            "d": sh.replicate((host(disc.d2), host(disc.d1), np.asarray(disc.points))),
+        }
         cache.clear()  # one partition at a time: the device copies are operator-sized
         cache[key] = (sh, data)
     return cache[key][1]
@@ -150,13 +154,17 @@ def simulate_sharded(
     if isinstance(disc_or_sharded, Sharded):
         sh = disc_or_sharded
         if mesh is not None and mesh != sh.mesh:
-            raise ValueError("simulate_sharded: `mesh` differs from the mesh the Sharded "
-                             "partition was built on; pass one of them.")
+            raise ValueError(
+                "simulate_sharded: `mesh` differs from the mesh the Sharded "
+                "partition was built on; pass one of them."
+            )
     else:
         disc = as_discretization(disc_or_sharded)
         if mesh is None:
-            raise ValueError("simulate_sharded: pass `mesh=jax.sharding.Mesh(devices, ('p',))` "
-                             "or a partition from mf.shard(disc, mesh).")
+            raise ValueError(
+                "simulate_sharded: pass `mesh=jax.sharding.Mesh(devices, ('p',))` "
+                "or a partition from mf.shard(disc, mesh)."
+            )
         cache = disc._cache.setdefault("shard", {})
         if mesh not in cache:
             cache[mesh] = shard(disc, mesh)
@@ -173,16 +181,20 @@ def simulate_sharded(
     base = disc.problem.material
     res = resolve_stabilization(disc, base, stab)
     if res.kind == "hyperviscosity":
-        raise ValueError("simulate_sharded: stabilization='hyperviscosity' is not offered on a "
-                         "mesh; use the default 'caughey', 'rayleigh' or None.")
+        raise ValueError(
+            "simulate_sharded: stabilization='hyperviscosity' is not offered on a "
+            "mesh; use the default 'caughey', 'rayleigh' or None."
+        )
     dt_crit = critical_dt(disc, base, stab)
     dt = SAFETY * dt_crit if dt is None else float(dt)
     if not dt > 0:
         raise ValueError(f"simulate_sharded: `dt` = {dt}; use dt > 0 or dt=None.")
     if dt > dt_crit * (1 + 1e-9):
-        raise ValueError(f"simulate_sharded: `dt` = {dt:.4g} exceeds the critical step "
-                         f"{dt_crit:.4g} with stabilization={res.kind!r}; use dt <= "
-                         f"{dt_crit:.4g} or dt=None.")
+        raise ValueError(
+            f"simulate_sharded: `dt` = {dt:.4g} exceeds the critical step "
+            f"{dt_crit:.4g} with stabilization={res.kind!r}; use dt <= "
+            f"{dt_crit:.4g} or dt=None."
+        )
     n_steps = max(1, math.ceil(t_end / dt - 1e-9))
     dt = t_end / n_steps
     n_saves, rest = divmod(n_steps, save_every)
@@ -195,8 +207,12 @@ def simulate_sharded(
     bound = jnp.inf if scale is None else GROWTH_BOUND * scale
     lam, mu = material.lame(dim)
     dtype = x.dtype
-    params = (jnp.asarray(lam, dtype), jnp.asarray(mu, dtype), jnp.asarray(material.rho, dtype),
-              jnp.asarray(bound, dtype))  # fmt: skip
+    params = (
+        jnp.asarray(lam, dtype),
+        jnp.asarray(mu, dtype),
+        jnp.asarray(material.rho, dtype),
+        jnp.asarray(bound, dtype),
+    )
     traced = is_traced((U0, V0, params))
     start_fn, chunk_fn, frames_fn = _functions(sh, res, dt, save_every, bcs, body_force)
 
@@ -213,19 +229,26 @@ def simulate_sharded(
             return frames, status[0], failed[0]
 
         frames, status, failed = jax.jit(run)(params, U0, V0)
-        times = np.concatenate([np.arange(n_saves + 1) * save_every * dt,
-                                [n_steps * dt] if rest else []])  # fmt: skip
-        return _trajectory(Trajectory, disc, material, dt, n_steps, times, frames, observe,
-                           status, failed)  # fmt: skip
+        times = np.concatenate(
+            [np.arange(n_saves + 1) * save_every * dt, [n_steps * dt] if rest else []]
+        )
+        return _trajectory(
+            Trajectory, disc, material, dt, n_steps, times, frames, observe, status, failed
+        )
 
     dev = _device_data(sh)
     key = (id(bcs), id(body_force), dt, save_every, res.key)
     progs = disc._cache.setdefault("shard_programs", {})
     if key not in progs or progs[key][0] is not sh:
         rep = NamedSharding(sh.mesh, P())
-        progs[key] = (sh, bcs, body_force, jax.jit(start_fn),
-                      jax.jit(chunk_fn, static_argnums=(5, 6)),
-                      jax.jit(frames_fn, out_shardings=rep))  # fmt: skip
+        progs[key] = (
+            sh,
+            bcs,
+            body_force,
+            jax.jit(start_fn),
+            jax.jit(chunk_fn, static_argnums=(5, 6)),
+            jax.jit(frames_fn, out_shardings=rep),
+        )
         while len(progs) > PROGRAM_CACHE:
             progs.pop(next(iter(progs)))
     _, _, _, start_j, chunk_j, frames_j = progs[key]
@@ -256,15 +279,29 @@ def simulate_sharded(
     if status != 0:  # keep the frames saved before the failing step (all finite)
         keep = max(int(np.searchsorted(times, (failed - 0.5) * dt)), 1)
         frames, times = frames[:keep], times[:keep]
-    traj = _trajectory(Trajectory, disc, material, dt, n_steps, times, jnp.asarray(frames),
-                       observe, jnp.int32(status), jnp.int32(failed))  # fmt: skip
+    traj = _trajectory(
+        Trajectory,
+        disc,
+        material,
+        dt,
+        n_steps,
+        times,
+        jnp.asarray(frames),
+        observe,
+        jnp.int32(status),
+        jnp.int32(failed),
+    )
     if status != 0 and throw:
-        what = "a non-finite state" if status == 1 else (
-            f"the displacement grew past {GROWTH_BOUND:.0e} x its scale {scale:.3g}")
+        what = (
+            "a non-finite state"
+            if status == 1
+            else (f"the displacement grew past {GROWTH_BOUND:.0e} x its scale {scale:.3g}")
+        )
         err = RuntimeError(
             f"simulate_sharded: {what} at step {failed} (t = {failed * dt:.4g}) with dt = "
             f"{dt:.4g}; the critical step is {dt_crit:.4g}. The semi-discrete operator may "
-            f"have growing modes (mf.stability.spectrum); frames so far are in err.trajectory.")
+            f"have growing modes (mf.stability.spectrum); frames so far are in err.trajectory."
+        )
         err.trajectory = traj
         raise err
     return traj
@@ -294,8 +331,9 @@ def _functions(sh, res, dt, save_every, bcs, body_force):
     return start_fn, chunk_fn, frames_fn
 
 
-def compiled_chunk(sh: Sharded, dt: float, stabilization=DEFAULT_STABILIZATION,
-                   save_every: int = 1, m: int = 1):
+def compiled_chunk(
+    sh: Sharded, dt: float, stabilization=DEFAULT_STABILIZATION, save_every: int = 1, m: int = 1
+):
     """``(compiled, args)``: the jitted chunk of ``m`` saved groups on the problem's own
     material and loads, compiled, and arguments to call it with (for HLO checks and
     per-step timing; single process)."""
@@ -318,10 +356,18 @@ def compiled_chunk(sh: Sharded, dt: float, stabilization=DEFAULT_STABILIZATION,
 def _trajectory(cls, disc, material, dt, n_steps, times, frames, observe, status, failed):
     times = jnp.asarray(times)
     observed = None if observe is None else jax.vmap(observe)(times, frames)
-    return cls(times=times, displacement=frames if observe is None else None, observed=observed,
-               result=status, failed_step=failed, material=material, points=disc.points,
-               disc=disc, dt=dt, n_steps=n_steps)
-
+    return cls(
+        times=times,
+        displacement=frames if observe is None else None,
+        observed=observed,
+        result=status,
+        failed_step=failed,
+        material=material,
+        points=disc.points,
+        disc=disc,
+        dt=dt,
+        n_steps=n_steps,
+    )
 
 
 def _host(x):
@@ -377,8 +423,10 @@ def state_from_particles(sh: Sharded, saved: dict) -> State:
     n_int = len(sh.disc.plan.interior)
     for name in ("s_prev", "s_cur"):
         if np.shape(saved[name]) != (n_int, dim):
-            raise ValueError(f"state_from_particles: `{name}` has shape "
-                             f"{np.shape(saved[name])}; expected ({n_int}, {dim}).")
+            raise ValueError(
+                f"state_from_particles: `{name}` has shape "
+                f"{np.shape(saved[name])}; expected ({n_int}, {dim})."
+            )
     s_prev = place(saved["s_prev"], T["I_rows"], T["I_valid"], dim)
     s_cur = place(saved["s_cur"], T["I_rows"], T["I_valid"], dim)
     if saved.get("sB_prev") is None:
@@ -387,6 +435,7 @@ def state_from_particles(sh: Sharded, saved: dict) -> State:
     else:
         sB_prev = place(saved["sB_prev"], T["B_rows"], T["B_valid"], dim)
     ints = {k: np.full(sh.P, saved[k], np.int32) for k in ("status", "failed", "step")}
-    ints = {k: jax.make_array_from_callback(v.shape, spec, lambda i, v=v: v[i])
-            for k, v in ints.items()}  # fmt: skip
+    ints = {
+        k: jax.make_array_from_callback(v.shape, spec, lambda i, v=v: v[i]) for k, v in ints.items()
+    }
     return State(s_prev, s_cur, sB_prev, ints["status"], ints["failed"], ints["step"])

@@ -131,13 +131,19 @@ def program(sh, res, dt, save_every, bcs, body_force):
         """The per-shard kernels (inside shard_map: every leaf is one shard's block)."""
         here = types.SimpleNamespace(plan=plan, points=R["points"], dim=dim)
         xI = R["points"][plan.interior][T["I_rows"]]  # own interior points (padding: row 0)
-        own_dofs = jnp.where(jnp.repeat(T["B_valid"], dim), (T["B_rows"][:, None] * dim
-                             + jnp.arange(dim)).reshape(-1), len(bl.B))  # fmt: skip
+        own_dofs = jnp.where(
+            jnp.repeat(T["B_valid"], dim),
+            (T["B_rows"][:, None] * dim + jnp.arange(dim)).reshape(-1),
+            len(bl.B),
+        )
 
         def exchange(x, kind):
-            bufs = [jax.lax.ppermute(x[T[f"send{kind}{k}"]], axis,
-                                     [(q, (q + k) % Pn) for q in range(Pn)])
-                    for k in rounds[kind]]  # fmt: skip
+            bufs = [
+                jax.lax.ppermute(
+                    x[T[f"send{kind}{k}"]], axis, [(q, (q + k) % Pn) for q in range(Pn)]
+                )
+                for k in rounds[kind]
+            ]
             return jnp.concatenate(bufs) if bufs else jnp.zeros((0, dim), x.dtype)
 
         def g_own(t):
@@ -247,15 +253,23 @@ def program(sh, res, dt, save_every, bcs, body_force):
     frame_spec = P(None, axis)
 
     def start(V, T, R, U0, V0):
-        f = jax.shard_map(start_local, mesh=mesh, in_specs=(sp, sp, P(), sp, sp),
-                          out_specs=(state_spec, frame_spec, frame_spec), check_vma=False)
+        f = jax.shard_map(
+            start_local,
+            mesh=mesh,
+            in_specs=(sp, sp, P(), sp, sp),
+            out_specs=(state_spec, frame_spec, frame_spec),
+            check_vma=False,
+        )
         return f(_strip(V), _strip(T), R, U0, V0)
 
     def chunk(V, T, R, c, m, n_last=0):
-        f = jax.shard_map(lambda V, T, R, c: chunk_local(V, T, R, c, m, n_last), mesh=mesh,
-                          in_specs=(sp, sp, P(), state_spec),
-                          out_specs=(state_spec, frame_spec, frame_spec, P(), P()),
-                          check_vma=False)  # fmt: skip
+        f = jax.shard_map(
+            lambda V, T, R, c: chunk_local(V, T, R, c, m, n_last),
+            mesh=mesh,
+            in_specs=(sp, sp, P(), state_spec),
+            out_specs=(state_spec, frame_spec, frame_spec, P(), P()),
+            check_vma=False,
+        )
         return f(_strip(V), _strip(T), R, c)
 
     return start, chunk

@@ -63,8 +63,11 @@ def resolve(disc: Discretization, material=None, bcs=None, body_force=None):
             old = prob.bcs[t]
             same = type(bc) is type(old) and (
                 not isinstance(bc, Mixed)
-                or (set(bc.displacement) == set(old.displacement)
-                    and set(bc.traction) == set(old.traction)))  # fmt: skip
+                or (
+                    set(bc.displacement) == set(old.displacement)
+                    and set(bc.traction) == set(old.traction)
+                )
+            )
             if not same:
                 raise ValueError(
                     f"bcs override: tag {t} is {type(bc).__name__} but the discretisation was "
@@ -142,8 +145,7 @@ def _static_kernel(structure: Structure):
         # like 1. Any positive row scaling leaves the solution (and its derivatives) unchanged,
         # so the scale is held out of differentiation.
         rows = pattern.row_ids
-        r = jax.lax.stop_gradient(
-            jax.ops.segment_max(jnp.abs(data), rows, num_segments=f.shape[0]))
+        r = jax.lax.stop_gradient(jax.ops.segment_max(jnp.abs(data), rows, num_segments=f.shape[0]))
         return linear_solve(structure.solver, data / r[rows], f / r, pattern)
 
     arrays = {name: getattr(structure.pattern, name) for name in _PATTERN_ARRAYS}  # numpy
@@ -224,7 +226,8 @@ def check_rigid_motions(disc: Discretization):
     """
     st = disc.structure
     if isinstance(disc.d2, jax.core.Tracer) or any(
-        isinstance(v, jax.core.Tracer) for v in (*disc.d2.values(), *disc.d1.values())):
+        isinstance(v, jax.core.Tracer) for v in (*disc.d2.values(), *disc.d1.values())
+    ):
         return
     if st not in _RIGID_CHECKED:
         import scipy.sparse as sp
@@ -243,11 +246,13 @@ def check_rigid_motions(disc: Discretization):
             weight = np.sum(free**2, axis=0)  # share of each basis motion in the null space
             named = [nm for nm, w in zip(names, weight, strict=True) if w > 0.5]
             which = ", ".join(named) if named else "a combination of " + ", ".join(names)
-            msg = (f"solve_static: the boundary conditions leave {len(free)} rigid-body "
-                   f"motion(s) free ({which}), so the system is singular. Add a Displacement "
-                   f"(or Symmetry, or a Mixed displacement component) on boundary sets that "
-                   f"pin them, e.g. mf.Displacement on one edge or Symmetry on two "
-                   f"non-parallel edges.")  # fmt: skip
+            msg = (
+                f"solve_static: the boundary conditions leave {len(free)} rigid-body "
+                f"motion(s) free ({which}), so the system is singular. Add a Displacement "
+                f"(or Symmetry, or a Mixed displacement component) on boundary sets that "
+                f"pin them, e.g. mf.Displacement on one edge or Symmetry on two "
+                f"non-parallel edges."
+            )
         _RIGID_CHECKED[st] = msg
     if _RIGID_CHECKED[st] is not None:
         raise ValueError(_RIGID_CHECKED[st])
@@ -281,7 +286,8 @@ def solve_static(problem_or_disc, material=None, bcs=None, body_force=None) -> S
     lam, mu = material.lame(disc.dim)
     f = assemble_rhs(disc, bcs, body_force, 0.0)
     dtype = disc.points.dtype
-    s = _static_kernel(disc.structure)(disc.d2, disc.d1, jnp.asarray(lam, dtype),
-                                       jnp.asarray(mu, dtype), f)  # fmt: skip
+    s = _static_kernel(disc.structure)(
+        disc.d2, disc.d1, jnp.asarray(lam, dtype), jnp.asarray(mu, dtype), f
+    )
     u = s.reshape(disc.n, disc.dim)
     return StaticSolution(u, stress(disc, u, material))

@@ -56,8 +56,9 @@ def _material_key(material):
 
 def _concrete(material, func):
     if is_traced((material.E, material.nu, material.rho)):
-        raise ValueError(f"{func} is host-only: pass concrete material values (E, nu, rho), "
-                         "not JAX tracers.")
+        raise ValueError(
+            f"{func} is host-only: pass concrete material values (E, nu, rho), not JAX tracers."
+        )
 
 
 def condensed_matvec(disc, material):
@@ -140,8 +141,16 @@ def _arpack(matvec, n, k, which, v0, partial=False):
     A = spla.LinearOperator((n, n), matvec=matvec, dtype=np.float64)
     ncv = min(n - 1, max(2 * k + 1, ARPACK_NCV))
     try:
-        return spla.eigs(A, k=k, which=which, v0=v0, tol=ARPACK_TOL, ncv=ncv,
-                         maxiter=ARPACK_MAXITER, return_eigenvectors=False)
+        return spla.eigs(
+            A,
+            k=k,
+            which=which,
+            v0=v0,
+            tol=ARPACK_TOL,
+            ncv=ncv,
+            maxiter=ARPACK_MAXITER,
+            return_eigenvectors=False,
+        )
     except spla.ArpackNoConvergence as err:
         if partial:
             return err.eigenvalues
@@ -269,14 +278,21 @@ def _eigenvalues(disc, material, dense_max, n_extreme):
             # not converge in full; the converged ones are kept, so growth_rate is then a
             # lower bound.
             F = lambda w: np.concatenate([w[nI:], op(w[:nI])])  # noqa: E731
-            mu = _arpack(F, 2 * nI, min(n_extreme, 2 * nI - 2), "LR", np.concatenate([v0, v0]),
-                         partial=True)
+            mu = _arpack(
+                F, 2 * nI, min(n_extreme, 2 * nI - 2), "LR", np.concatenate([v0, v0]), partial=True
+            )
             ecache[ekey] = (np.concatenate([lam, mu**2]), False)
     return ecache[ekey]
 
 
-def spectrum(problem_or_disc, material=None, *, dense_max: int = 4000, n_extreme: int = 12,
-             stabilization=DEFAULT_STABILIZATION) -> Spectrum:
+def spectrum(
+    problem_or_disc,
+    material=None,
+    *,
+    dense_max: int = 4000,
+    n_extreme: int = 12,
+    stabilization=DEFAULT_STABILIZATION,
+) -> Spectrum:
     """Eigenvalues of the condensed operator (host-only) for the scheme ``simulate`` runs.
 
     Args:
@@ -314,8 +330,18 @@ def spectrum(problem_or_disc, material=None, *, dense_max: int = 4000, n_extreme
             top = float(np.max(first.real))
             growth, decay = max(top, 0.0), max(-top, 0.0)
         crit = critical_dt(disc, material, stabilization)
-    spec = Spectrum(lam, omega_max(disc, material), crit, growth, growth * L / c, off, dense,
-                    res.kind, first, decay)
+    spec = Spectrum(
+        lam,
+        omega_max(disc, material),
+        crit,
+        growth,
+        growth * L / c,
+        off,
+        dense,
+        res.kind,
+        first,
+        decay,
+    )
     # simulate() reads this to warn about runs that the spectrum says will grow
     disc._cache.setdefault("spectrum", {})[_material_key(material) + res.key] = spec
     return spec

@@ -94,8 +94,9 @@ class Stabilization:
             raise ValueError(f"stabilization: kind = {self.kind!r}; use one of {STABILIZATIONS}.")
         allowed = (1, 2, 3) if self.kind == "caughey" else (1, 2)
         if self.p not in allowed:
-            raise ValueError(f"stabilization: p = {self.p!r}; use one of {allowed} for "
-                             f"kind={self.kind!r}.")
+            raise ValueError(
+                f"stabilization: p = {self.p!r}; use one of {allowed} for kind={self.kind!r}."
+            )
 
 
 def as_stabilization(value) -> Stabilization:

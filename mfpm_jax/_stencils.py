@@ -31,10 +31,16 @@ __all__ = ["STENCIL_K", "COND_MAX", "Stencils", "default_k", "stencil_table", "g
 # (dim, order) -> (k inside, k on and next to the boundary), self included, chosen by
 # measurement (benchmarks/README.md, "High-order operators"). Order 2 is DEFAULT_K everywhere.
 STENCIL_K = {
-    (1, 2): (DEFAULT_K[1], DEFAULT_K[1]), (1, 3): (5, 7), (1, 4): (7, 9),
-    (2, 2): (DEFAULT_K[2], DEFAULT_K[2]), (2, 3): (21, 30), (2, 4): (30, 37),
-    (3, 2): (DEFAULT_K[3], DEFAULT_K[3]), (3, 3): (60, 80), (3, 4): (90, 110),
-}  # fmt: skip
+    (1, 2): (DEFAULT_K[1], DEFAULT_K[1]),
+    (1, 3): (5, 7),
+    (1, 4): (7, 9),
+    (2, 2): (DEFAULT_K[2], DEFAULT_K[2]),
+    (2, 3): (21, 30),
+    (2, 4): (30, 37),
+    (3, 2): (DEFAULT_K[3], DEFAULT_K[3]),
+    (3, 3): (60, 80),
+    (3, 4): (90, 110),
+}
 
 # Condition number of the Jacobi-scaled moment matrix above which a stencil is grown. The
 # weights lose about log10(cond) digits, so 1e8 still leaves 8 in float64.
@@ -131,8 +137,9 @@ def moment_conditions(points, nbr, mask, proj, *, variant: str, order: int, kern
     return np.where(np.isfinite(cond) & (ev[:, 0] > 0), cond, np.inf)
 
 
-def grow(tree, points, st: Stencils, rows, proj_of, *, variant, order, kernel, tie_rtol,
-         func: str) -> Stencils:
+def grow(
+    tree, points, st: Stencils, rows, proj_of, *, variant, order, kernel, tie_rtol, func: str
+) -> Stencils:
     """Grow the ill-conditioned stencils among ``rows`` until they pass :data:`COND_MAX`.
 
     Args:
@@ -154,8 +161,9 @@ def grow(tree, points, st: Stencils, rows, proj_of, *, variant, order, kernel, t
     dim = p.shape[1]
     rows = np.asarray(rows, dtype=np.int64)
     nbr, mask = st.neighbours[rows], st.mask[rows]
-    cond = moment_conditions(p, nbr, mask, proj_of(nbr, mask), variant=variant, order=order,
-                             kernel=kernel)  # fmt: skip
+    cond = moment_conditions(
+        p, nbr, mask, proj_of(nbr, mask), variant=variant, order=order, kernel=kernel
+    )
     bad = rows[cond > COND_MAX]
     if not bad.size:
         return st
@@ -165,8 +173,9 @@ def grow(tree, points, st: Stencils, rows, proj_of, *, variant, order, kernel, t
         k_rows[bad] = np.minimum(k_rows[bad] + GROW_STEP[dim], tree.n)
         dist, idx = _query(tree, p[bad], k_rows[bad], tie_rtol)
         nb, mk = _cut(dist, idx, k_rows[bad], tie_rtol, bad)
-        cond = moment_conditions(p, nb, mk, proj_of(nb, mk), variant=variant, order=order,
-                                 kernel=kernel)  # fmt: skip
+        cond = moment_conditions(
+            p, nb, mk, proj_of(nb, mk), variant=variant, order=order, kernel=kernel
+        )
         ok = cond <= COND_MAX
         for j in np.flatnonzero(ok):
             new[int(bad[j])] = (nb[j], mk[j])

@@ -83,8 +83,10 @@ def voronoi_volumes(points, normals=None, *, boundary=None, bounds=None) -> np.n
     p = check_points(points, _FN)
     n, dim = p.shape
     if dim > 1 and n < dim + 2:
-        raise ValueError(f"{_FN}: `points` holds {n} particles; a {dim}D Voronoi diagram "
-                         f"needs at least {dim + 2}. Add particles.")
+        raise ValueError(
+            f"{_FN}: `points` holds {n} particles; a {dim}D Voronoi diagram "
+            f"needs at least {dim + 2}. Add particles."
+        )
     if bounds is None:
         lo, hi = p.min(axis=0), p.max(axis=0)
     else:
@@ -95,13 +97,17 @@ def voronoi_volumes(points, normals=None, *, boundary=None, bounds=None) -> np.n
                 raise
             raise ValueError(f"{_FN}: `bounds` must be a pair (lo, hi) of [dim] arrays.") from None
         if lo.shape != (dim,) or hi.shape != (dim,) or not np.all(np.isfinite([lo, hi])):
-            raise ValueError(f"{_FN}: `bounds` must be (lo, hi), two finite arrays of shape "
-                             f"({dim},); got shapes {lo.shape}, {hi.shape}.")
+            raise ValueError(
+                f"{_FN}: `bounds` must be (lo, hi), two finite arrays of shape "
+                f"({dim},); got shapes {lo.shape}, {hi.shape}."
+            )
     ext = hi - lo
     if np.any(ext <= 0):
-        raise ValueError(f"{_FN}: the box has zero extent along axis "
-                         f"{head(np.flatnonzero(ext <= 0))} (hi <= lo, or all points on a "
-                         f"plane); pass `bounds` with hi > lo and a non-degenerate cloud.")
+        raise ValueError(
+            f"{_FN}: the box has zero extent along axis "
+            f"{head(np.flatnonzero(ext <= 0))} (hi <= lo, or all points on a "
+            f"plane); pass `bounds` with hi > lo and a non-degenerate cloud."
+        )
     scale = float(ext.max())
     out = np.flatnonzero(np.any((p < lo - _TOL * scale) | (p > hi + _TOL * scale), axis=1))
     if out.size:
@@ -116,8 +122,10 @@ def voronoi_volumes(points, normals=None, *, boundary=None, bounds=None) -> np.n
     dup = np.flatnonzero(dist[:, 1] <= _TOL)
     if dup.size:
         i = dup[0]
-        raise ValueError(f"{_FN}: `points` has duplicate particles, e.g. {i} and {idx[i, 1]} "
-                         f"(indices {head(dup)}); remove duplicates (np.unique(points, axis=0)).")
+        raise ValueError(
+            f"{_FN}: `points` has duplicate particles, e.g. {i} and {idx[i, 1]} "
+            f"(indices {head(dup)}); remove duplicates (np.unique(points, axis=0))."
+        )
     if dim == 1:
         return _volumes_1d(x[:, 0], nrm[..., 0], lo[0], hi[0]) * scale
     return _volumes_nd(x, nrm, lo, hi, _MIRROR * dist[:, -1]) * scale**dim
@@ -131,8 +139,10 @@ def _normals(normals, boundary, n, dim) -> np.ndarray:
     if nr.ndim == 2:
         nr = nr[:, None, :]
     if nr.ndim != 3 or nr.shape[0] != n or nr.shape[2] != dim:
-        raise ValueError(f"{_FN}: `normals` has shape {np.shape(normals)}; expected [N, dim] = "
-                         f"({n}, {dim}) or [N, m, dim] = ({n}, m, {dim}).")
+        raise ValueError(
+            f"{_FN}: `normals` has shape {np.shape(normals)}; expected [N, dim] = "
+            f"({n}, {dim}) or [N, m, dim] = ({n}, m, {dim})."
+        )
     if not np.all(np.isfinite(nr)):
         raise ValueError(f"{_FN}: `normals` has NaN or inf entries; fix them.")
     if boundary is not None:
@@ -168,8 +178,9 @@ def _volumes_nd(x, nrm, lo, hi, cut) -> np.ndarray:
     on = np.stack([dlo <= _ON_FACE, dhi <= _ON_FACE], axis=-1).reshape(n, faces)
     # Particles in (_ON_FACE, _NEAR] of a face are neither mirrored nor "on" it: their cells
     # (and their face neighbours' cells, which lose their symmetry) are clipped explicitly.
-    mir = np.stack([(dlo > _NEAR) & (dlo < cut[:, None]),
-                    (dhi > _NEAR) & (dhi < cut[:, None])], axis=-1).reshape(n, faces)
+    mir = np.stack(
+        [(dlo > _NEAR) & (dlo < cut[:, None]), (dhi > _NEAR) & (dhi < cut[:, None])], axis=-1
+    ).reshape(n, faces)
     bit = 1 << np.arange(faces)
     # has_mirror bits: R_f(w) is in the augmented set (trivially so for on-face points).
     pts, mbits = [x], [((on | mir) * bit).sum(axis=1)]
@@ -198,15 +209,19 @@ def _volumes_nd(x, nrm, lo, hi, cut) -> np.ndarray:
     try:
         vor = Voronoi(aug)
     except QhullError as err:
-        raise ValueError(f"{_FN}: Qhull could not build the Voronoi diagram of `points` (are "
-                         f"they all on one line/plane?): {str(err).splitlines()[0]}") from None
+        raise ValueError(
+            f"{_FN}: Qhull could not build the Voronoi diagram of `points` (are "
+            f"they all on one line/plane?): {str(err).splitlines()[0]}"
+        ) from None
     V = vor.vertices
 
     rp = vor.ridge_points
     lost = np.flatnonzero(np.bincount(rp[rp < n], minlength=n) == 0)
     if lost.size:  # Qhull merged a particle into a neighbour it could not resolve
-        raise ValueError(f"{_FN}: particle(s) {head(lost)} are too close to another particle "
-                         f"(below ~1e-8 of the box size) for Qhull to separate; merge them.")
+        raise ValueError(
+            f"{_FN}: particle(s) {head(lost)} are too close to another particle "
+            f"(below ~1e-8 of the box size) for Qhull to separate; merge them."
+        )
     keep = (rp < n).any(axis=1)
     rv = [r for r, kp in zip(vor.ridge_vertices, keep) if kp]
     rp = rp[keep]
@@ -214,8 +229,10 @@ def _volumes_nd(x, nrm, lo, hi, cut) -> np.ndarray:
     flat = np.fromiter(itertools.chain.from_iterable(rv), np.int64, lens.sum())
     start = np.concatenate([[0], np.cumsum(lens)[:-1]])
     # Per vertex: which box faces it lies beyond (bit `faces` = vertex at infinity).
-    vb = (((V < lo - _TOL)[:, :, None] & np.array([True, False]))
-          | ((V > hi + _TOL)[:, :, None] & np.array([False, True]))).reshape(-1, faces)
+    vb = (
+        ((V < lo - _TOL)[:, :, None] & np.array([True, False]))
+        | ((V > hi + _TOL)[:, :, None] & np.array([False, True]))
+    ).reshape(-1, faces)
     vbits = np.append((vb * bit).sum(axis=1), 1 << faces)
     rbits = np.bitwise_or.reduceat(vbits[flat], start)
     cbits = np.zeros(n, np.int64)
@@ -256,8 +273,10 @@ def _volumes_nd(x, nrm, lo, hi, cut) -> np.ndarray:
         region = vor.regions[vor.point_region[i]]
         if -1 in region or not region:  # cannot happen with the ghosts; fail loudly
             raise RuntimeError(f"{_FN}: unbounded Voronoi cell for particle {i}.")
-        planes = [(axis_n[f], (lo[f // 2], hi[f // 2])[f % 2] * (1 if f % 2 else -1))
-                  for f in range(faces)]
+        planes = [
+            (axis_n[f], (lo[f // 2], hi[f // 2])[f % 2] * (1 if f % 2 else -1))
+            for f in range(faces)
+        ]
         planes += [(c, c @ x[i]) for c in nrm[i][live[i]]]
         vol[i] = _clipped_volume(V[region], x[i], planes)
     return vol

@@ -99,8 +99,16 @@ class FitResult:
     seconds: float
 
 
-def fit(loss: Callable, params, optimizer, n_steps: int = 200, *, tol: float | None = None,
-        jit: bool = True, callback: Callable | None = None) -> FitResult:  # fmt: skip
+def fit(
+    loss: Callable,
+    params,
+    optimizer,
+    n_steps: int = 200,
+    *,
+    tol: float | None = None,
+    jit: bool = True,
+    callback: Callable | None = None,
+) -> FitResult:
     """Minimise ``loss(params)`` with an optax optimiser.
 
     Args:
@@ -144,7 +152,8 @@ def fit(loss: Callable, params, optimizer, n_steps: int = 200, *, tol: float | N
         if callback is not None:
             callback(i, params, value)
         finite = np.isfinite(value) and all(
-            bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grad))  # fmt: skip
+            bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grad)
+        )
         if not finite:
             err = FloatingPointError(
                 f"fit: the loss or its gradient is not finite at iteration {i} (loss {value}); "

@@ -34,8 +34,13 @@ def _save(fig, path) -> None:
 def scatter(ax, points, values, *, s=4, cmap="viridis", label=None):
     """Particles coloured by a field (2D, or the first two coordinates)."""
     p = np.asarray(points)
-    sc = ax.scatter(p[:, 0], p[:, 1] if p.shape[1] > 1 else np.zeros(len(p)),
-                    c=np.asarray(values), s=s, cmap=cmap)  # fmt: skip
+    sc = ax.scatter(
+        p[:, 0],
+        p[:, 1] if p.shape[1] > 1 else np.zeros(len(p)),
+        c=np.asarray(values),
+        s=s,
+        cmap=cmap,
+    )
     ax.set_aspect("equal")
     ax.figure.colorbar(sc, ax=ax, label=label)
     return sc
@@ -90,8 +95,9 @@ def plot_scene(scene, disc, sol, path) -> None:
         th = np.arctan2(x[on, 1], x[on, 0])
         o = np.argsort(th)
         tt = np.linspace(0, np.pi / 2, 200)
-        ex = np.asarray(scene.exact_stress(np.stack([r.min() * np.cos(tt), r.min() * np.sin(tt)],
-                                                    1)))[:, 0, 0]  # fmt: skip
+        ex = np.asarray(
+            scene.exact_stress(np.stack([r.min() * np.cos(tt), r.min() * np.sin(tt)], 1))
+        )[:, 0, 0]
         a1.plot(np.degrees(tt), ex, "k-", label="exact")
         a1.plot(np.degrees(th[o]), sxx[on][o], "o", ms=3, label="MFPM")
         a1.set_xlabel("theta [deg]")

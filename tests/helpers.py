@@ -11,8 +11,9 @@ def dense_blocks(disc):
     """``(K_II, K_IB, K_BI, K_BB)`` of the assembled collocation matrix, dense numpy."""
     mat, dim = disc.problem.material, disc.dim
     lam, mu = mat.lame(dim)
-    data = np.asarray(matrix_values(disc.structure.pattern, disc.plan, disc.d2, disc.d1,
-                                    lam, mu, dim))  # fmt: skip
+    data = np.asarray(
+        matrix_values(disc.structure.pattern, disc.plan, disc.d2, disc.d1, lam, mu, dim)
+    )
     p = disc.structure.pattern
     K = sp.csr_matrix((data, p.indices, p.indptr), shape=p.shape).toarray()
     bl = blocks(disc.structure)

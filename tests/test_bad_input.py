@@ -42,55 +42,91 @@ CASES = {
     "rho = 0": (lambda: mf.Material(rho=0.0), "the density must be finite and > 0"),
     # Cloud and Problem
     "1D points": (lambda: mf.Cloud(np.zeros(5)), "For a 1D cloud pass points[:, None]"),
-    "NaN point": (lambda: mf.Cloud(np.array([[0.0, 0], [np.nan, 1], [1, 1]])),
-                  "NaN or inf coordinates at particle(s) 1"),
-    "no normals": (lambda: mf.Cloud(_grid_points(), tags=(_grid_points()[:, 0] == 0) * 1),
-                   "`normals` is None but some particles carry boundary tags"),
-    "tag without bc": (lambda: _square({1: mf.Displacement(0.0)}),
-                       "boundary tag(s) [2] have no entry in `bcs`"),
-    "bc without tag": (lambda: _square({1: mf.Displacement(0.0), 2: mf.Traction(0.0),
-                                        7: mf.Traction(0.0)}),
-                       "`bcs` has tag(s) [7] that no particle carries"),
+    "NaN point": (
+        lambda: mf.Cloud(np.array([[0.0, 0], [np.nan, 1], [1, 1]])),
+        "NaN or inf coordinates at particle(s) 1",
+    ),
+    "no normals": (
+        lambda: mf.Cloud(_grid_points(), tags=(_grid_points()[:, 0] == 0) * 1),
+        "`normals` is None but some particles carry boundary tags",
+    ),
+    "tag without bc": (
+        lambda: _square({1: mf.Displacement(0.0)}),
+        "boundary tag(s) [2] have no entry in `bcs`",
+    ),
+    "bc without tag": (
+        lambda: _square({1: mf.Displacement(0.0), 2: mf.Traction(0.0), 7: mf.Traction(0.0)}),
+        "`bcs` has tag(s) [7] that no particle carries",
+    ),
     # discretize
     "problem type": (lambda: mf.discretize("x"), "`problem` must be an mf.Problem"),
     "weights": (lambda: mf.discretize(_rod(), weights="vor"), "`weights` = 'vor'; use one of"),
     "variant": (lambda: mf.discretize(_rod(), variant="x"), "`variant` = 'x'; use 'mfpm'"),
     "knn k": (lambda: mf.knn(_grid_points(), 0), "`k` = 0; it counts the particle itself"),
     # solve_static overrides and values
-    "material type": (lambda: mf.solve_static(_rod(), material="steel"),
-                      "`material` must be an mf.Material"),
-    "bc kind changed": (lambda: mf.solve_static(_rod(), bcs={1: mf.Traction(0.0),
-                                                             2: mf.Traction(0.0)}),
-                        "tag 1 is Traction but the discretisation was built for Displacement"),
-    "NaN traction": (lambda: mf.solve_static(_rod(), bcs={1: mf.Displacement(0.0),
-                                                          2: mf.Traction(np.nan)}),
-                     "boundary tag 2 (Traction value) is NaN or inf at particle(s) 19"),
-    "inf displacement fn": (lambda: mf.solve_static(_square({
-        1: mf.Displacement(lambda x, t: jnp.where(x[:, 1:] > 0.5, jnp.inf, 0.0) * jnp.ones(2)),
-        2: mf.Traction(0.0)})),
-        "boundary tag 1 (Displacement value) is NaN or inf at particle(s) 3, 4, 5"),
-    "NaN mixed component": (lambda: mf.solve_static(_square({
-        1: mf.Displacement(0.0), 2: mf.Mixed(displacement={0: np.nan}, traction={1: 0.0})})),
-        "boundary tag 2 (Mixed displacement component 0) is NaN or inf"),
-    "inf body force": (lambda: mf.solve_static(_rod(), body_force=lambda x, t: 1 / (x - x)),
-                       "`body_force` is NaN or inf at particle(s) 1, 2, 3"),
-    "stress shape": (lambda: mf.stress(mf.discretize(_rod()), np.zeros((3, 1))),
-                     "`u` has shape (3, 1); expected (20, 1)"),
+    "material type": (
+        lambda: mf.solve_static(_rod(), material="steel"),
+        "`material` must be an mf.Material",
+    ),
+    "bc kind changed": (
+        lambda: mf.solve_static(_rod(), bcs={1: mf.Traction(0.0), 2: mf.Traction(0.0)}),
+        "tag 1 is Traction but the discretisation was built for Displacement",
+    ),
+    "NaN traction": (
+        lambda: mf.solve_static(_rod(), bcs={1: mf.Displacement(0.0), 2: mf.Traction(np.nan)}),
+        "boundary tag 2 (Traction value) is NaN or inf at particle(s) 19",
+    ),
+    "inf displacement fn": (
+        lambda: mf.solve_static(
+            _square(
+                {
+                    1: mf.Displacement(
+                        lambda x, t: jnp.where(x[:, 1:] > 0.5, jnp.inf, 0.0) * jnp.ones(2)
+                    ),
+                    2: mf.Traction(0.0),
+                }
+            )
+        ),
+        "boundary tag 1 (Displacement value) is NaN or inf at particle(s) 3, 4, 5",
+    ),
+    "NaN mixed component": (
+        lambda: mf.solve_static(
+            _square(
+                {1: mf.Displacement(0.0), 2: mf.Mixed(displacement={0: np.nan}, traction={1: 0.0})}
+            )
+        ),
+        "boundary tag 2 (Mixed displacement component 0) is NaN or inf",
+    ),
+    "inf body force": (
+        lambda: mf.solve_static(_rod(), body_force=lambda x, t: 1 / (x - x)),
+        "`body_force` is NaN or inf at particle(s) 1, 2, 3",
+    ),
+    "stress shape": (
+        lambda: mf.stress(mf.discretize(_rod()), np.zeros((3, 1))),
+        "`u` has shape (3, 1); expected (20, 1)",
+    ),
     # simulate
     "t_end": (lambda: mf.simulate(_rod(), -1.0), "`t_end` = -1.0; use a finite time > 0"),
     "save_every": (lambda: mf.simulate(_rod(), 1.0, save_every=0), "`save_every` = 0"),
     "dt too large": (lambda: mf.simulate(_rod(), 1.0, dt=10.0), "exceeds the critical step"),
-    "NaN traction, simulate": (lambda: mf.simulate(_rod(), 0.1, bcs={1: mf.Displacement(0.0),
-                                                                     2: mf.Traction(np.inf)}),
-                               "boundary tag 2 (Traction value) is NaN or inf"),
+    "NaN traction, simulate": (
+        lambda: mf.simulate(_rod(), 0.1, bcs={1: mf.Displacement(0.0), 2: mf.Traction(np.inf)}),
+        "boundary tag 2 (Traction value) is NaN or inf",
+    ),
     # initial values (the check simulate's u0 / v0 go through)
-    "NaN u0": (lambda: check_finite_initial(np.full((4, 2), np.nan), np.zeros((4, 2)), "u0"),
-               "`u0` is NaN or inf at particle(s) 0, 1, 2, 3"),
-    "inf v0 fn": (lambda: check_finite_initial(lambda x: x + jnp.inf, np.eye(2), "v0"),
-                  "`v0` is NaN or inf at particle(s) 0, 1"),
+    "NaN u0": (
+        lambda: check_finite_initial(np.full((4, 2), np.nan), np.zeros((4, 2)), "u0"),
+        "`u0` is NaN or inf at particle(s) 0, 1, 2, 3",
+    ),
+    "inf v0 fn": (
+        lambda: check_finite_initial(lambda x: x + jnp.inf, np.eye(2), "v0"),
+        "`v0` is NaN or inf at particle(s) 0, 1",
+    ),
     # output
-    "vtu field rows": (lambda: mf.io.write_vtu("never.vtu", _grid_points(), {"u": np.zeros(3)}),
-                       "field 'u' has 3 rows; expected 25"),
+    "vtu field rows": (
+        lambda: mf.io.write_vtu("never.vtu", _grid_points(), {"u": np.zeros(3)}),
+        "field 'u' has 3 rows; expected 25",
+    ),
 }
 
 
@@ -117,7 +153,12 @@ def test_traced_material_values_have_the_documented_outcome():
     assert float(lam) == pytest.approx(0.6 / (1.6 * -0.2)) and float(mu) == pytest.approx(1 / 3.2)
     assert np.isinf(float(lame(1.0, 0.5)[0]))
     disc = mf.discretize(mf.scenes.impulse_bar(n=60).problem, k=9)
-    run = jax.jit(lambda nu: mf.simulate(disc, 0.2, material=mf.Material(
-        E=100.0, nu=nu, rho=100.0), save_every=1000).result)  # fmt: skip
+    run = jax.jit(
+        lambda nu: (
+            mf.simulate(
+                disc, 0.2, material=mf.Material(E=100.0, nu=nu, rho=100.0), save_every=1000
+            ).result
+        )
+    )
     assert int(run(0.0)) == 0
     assert int(run(0.5)) == 1  # non-finite state, recorded instead of a traceback

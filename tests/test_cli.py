@@ -16,8 +16,20 @@ import mfpm_jax as mf
 from mfpm_jax import _cli
 from mfpm_jax._cli import main
 
-API_KEYS = {"scene", "dim", "n_particles", "k", "weights", "errors", "quantities", "timings",
-            "dt", "n_steps", "stable", "growth_rate"}  # fmt: skip
+API_KEYS = {
+    "scene",
+    "dim",
+    "n_particles",
+    "k",
+    "weights",
+    "errors",
+    "quantities",
+    "timings",
+    "dt",
+    "n_steps",
+    "stable",
+    "growth_rate",
+}
 
 
 @pytest.fixture(autouse=True)
@@ -38,8 +50,23 @@ def _fake_report(n=4):
 
     disc = types.SimpleNamespace(points=np.arange(2.0 * n).reshape(n, 2), dim=2, n=n)
     sol = types.SimpleNamespace(displacement=np.ones((n, 2)), stress=np.ones((n, 2, 2)))
-    return Report("kirsch", 2, n, 3, "kernel", {"sif_error": 0.25}, {"sif": 2.25},
-                  {"solve": 0.1}, None, 0, True, None, {"K": 3}, disc, sol)
+    return Report(
+        "kirsch",
+        2,
+        n,
+        3,
+        "kernel",
+        {"sif_error": 0.25},
+        {"sif": 2.25},
+        {"solve": 0.1},
+        None,
+        0,
+        True,
+        None,
+        {"K": 3},
+        disc,
+        sol,
+    )
 
 
 @pytest.fixture
@@ -76,8 +103,9 @@ BAD = [
 
 
 @pytest.mark.parametrize("argv,phrase", BAD)
-def test_bad_arguments_exit_2_with_one_line_before_any_work(argv, phrase, tmp_path, capsys,
-                                                            monkeypatch):  # fmt: skip
+def test_bad_arguments_exit_2_with_one_line_before_any_work(
+    argv, phrase, tmp_path, capsys, monkeypatch
+):
     (tmp_path / "afile").write_text("")
     argv = [a.format(tmp=tmp_path, file=tmp_path / "afile") for a in argv]
     # nothing may be computed: a scene run here fails the test
@@ -89,8 +117,11 @@ def test_bad_arguments_exit_2_with_one_line_before_any_work(argv, phrase, tmp_pa
 @pytest.mark.parametrize("flag,module", [("--vtk", "meshio"), ("--plot", "matplotlib")])
 def test_missing_extra_is_refused_before_the_run(flag, module, tmp_path, capsys, monkeypatch):
     find_spec = _cli.importlib.util.find_spec
-    monkeypatch.setattr(_cli.importlib.util, "find_spec",
-                        lambda name, *a: None if name == module else find_spec(name, *a))
+    monkeypatch.setattr(
+        _cli.importlib.util,
+        "find_spec",
+        lambda name, *a: None if name == module else find_spec(name, *a),
+    )
     monkeypatch.setattr(_cli, "_run", lambda args: pytest.fail("ran despite a missing extra"))
     suffix = ".vtu" if flag == "--vtk" else ".png"
     assert main(["kirsch", flag, str(tmp_path / f"out{suffix}")]) == 2
@@ -136,8 +167,7 @@ def test_full_disk_on_stdout_is_one_line(fake_kirsch, capsys, monkeypatch):
     _one_line_error(capsys, "the disk is full")
 
 
-def test_full_disk_while_writing_vtu_keeps_the_old_file(fake_kirsch, tmp_path, capsys,
-                                                         monkeypatch):  # fmt: skip
+def test_full_disk_while_writing_vtu_keeps_the_old_file(fake_kirsch, tmp_path, capsys, monkeypatch):
     import meshio
 
     def write_half(self, path, file_format=None):
@@ -158,8 +188,10 @@ def test_kirsch_writes_json_vtu_and_png(tmp_path, capsys):
     import meshio
 
     out, vtu, png = tmp_path / "r.json", tmp_path / "r.vtu", tmp_path / "r.png"
-    assert main(["kirsch", "--n", "300", "--json", str(out), "--vtk", str(vtu),
-                 "--plot", str(png)]) == 0  # fmt: skip
+    assert (
+        main(["kirsch", "--n", "300", "--json", str(out), "--vtk", str(vtu), "--plot", str(png)])
+        == 0
+    )
     rep = json.loads(out.read_text())
     assert API_KEYS <= set(rep)
     assert set(rep["errors"]) >= {"sif_error", "displacement_l2", "stress_l2"}
@@ -174,8 +206,22 @@ def test_dynamic_blow_up_exits_1_and_writes_the_last_good_frame(tmp_path, capsys
     import meshio
 
     vtu = tmp_path / "bar.vtu"
-    argv = ["impulse_bar", "--n", "150", "--jitter", "0.3", "--k", "9", "--stabilization",
-            "none", "--t-end", "2", "--json", "--vtk", str(vtu)]  # fmt: skip
+    argv = [
+        "impulse_bar",
+        "--n",
+        "150",
+        "--jitter",
+        "0.3",
+        "--k",
+        "9",
+        "--stabilization",
+        "none",
+        "--t-end",
+        "2",
+        "--json",
+        "--vtk",
+        str(vtu),
+    ]
     assert main(argv) == 1
     cap = capsys.readouterr()
     rep = json.loads(cap.out)

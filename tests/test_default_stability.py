@@ -40,8 +40,11 @@ def box_problem(n, dim, mix, jitter=0.0, seed=0):
     normals = np.take_along_axis(normals, order[..., None], 1)
     m = int((tags > 0).sum(1).max())
     cloud = mf.Cloud(g, tags=tags[:, :m], normals=normals[:, :m])
-    kinds = {"D": lambda: mf.Displacement(np.zeros(dim)), "T": lambda: mf.Traction(np.zeros(dim)),
-             "S": mf.Symmetry}  # fmt: skip
+    kinds = {
+        "D": lambda: mf.Displacement(np.zeros(dim)),
+        "T": lambda: mf.Traction(np.zeros(dim)),
+        "S": mf.Symmetry,
+    }
     bcs = {j + 1: kinds[c]() for j, c in enumerate(mix)}
     return mf.Problem(cloud, mf.Material(E=1.0, nu=0.3, rho=1.0, plane="strain"), bcs)
 
@@ -55,8 +58,9 @@ def rod_problem(n, jitter=0.0, seed=0):
     normals = np.zeros((n, 1))
     normals[0], normals[-1] = -1.0, 1.0
     cloud = mf.Cloud(x[:, None], tags=tags, normals=normals)
-    return mf.Problem(cloud, mf.Material(E=1.0, nu=0.0, rho=1.0),
-                      {1: mf.Displacement(0.0), 2: mf.Traction(0.0)})  # fmt: skip
+    return mf.Problem(
+        cloud, mf.Material(E=1.0, nu=0.0, rho=1.0), {1: mf.Displacement(0.0), 2: mf.Traction(0.0)}
+    )
 
 
 # (id, problem factory). DTDT is the square (x = 0 and y = 0 fixed, tractions on the

@@ -91,8 +91,9 @@ def test_pure_displacement_boundaries_skip_the_boundary_solve():
     prob = mf.Problem(p.cloud, p.material, {t: mf.Displacement(0.0) for t in (1, 2, 3)})
     disc = mf.discretize(prob, k=9)
     assert blocks(disc.structure).block_local
-    u0 = lambda x: jnp.stack([jnp.sin(np.pi * x[:, 0]) * x[:, 1] * (0.2 - x[:, 1]),
-                              0 * x[:, 0]], axis=1)  # fmt: skip
+    u0 = lambda x: jnp.stack(
+        [jnp.sin(np.pi * x[:, 0]) * x[:, 1] * (0.2 - x[:, 1]), 0 * x[:, 0]], axis=1
+    )
     traj = mf.simulate(disc, 0.3, u0=u0)
     assert int(traj.result) == 0 and np.all(np.isfinite(np.asarray(traj.displacement)))
 
@@ -116,8 +117,9 @@ def test_critical_dt_matches_dense_spectrum():
     from mfpm_jax._dynamics import dense_condensed
 
     lam = np.linalg.eigvals(dense_condensed(disc))
-    np.testing.assert_allclose(mf.critical_dt(disc, stabilization=None),
-                               2 / np.sqrt(np.max(np.abs(lam))), rtol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(
+        mf.critical_dt(disc, stabilization=None), 2 / np.sqrt(np.max(np.abs(lam))), rtol=1e-6
+    )
 
 
 def test_impulse_bar_before_reflection_converges_and_stays_bounded_after():
@@ -179,17 +181,25 @@ def test_grad_through_simulate_wrt_E_and_load_amplitude():
     dt = 0.5 * mf.critical_dt(disc)
 
     def loss(E, amp):
-        bcs = {**sc.problem.bcs, 3: mf.Traction(
-            lambda x, t: jnp.broadcast_to(jnp.array([amp * jnp.exp(-100 * (t - 0.3) ** 2), 0.0]),
-                                          x.shape))}  # fmt: skip
-        tr = mf.simulate(disc, 0.4, dt=dt, save_every=5, bcs=bcs,
-                         material=mf.Material(E=E, nu=0.0, rho=100.0))  # fmt: skip
+        bcs = {
+            **sc.problem.bcs,
+            3: mf.Traction(
+                lambda x, t: jnp.broadcast_to(
+                    jnp.array([amp * jnp.exp(-100 * (t - 0.3) ** 2), 0.0]), x.shape
+                )
+            ),
+        }
+        tr = mf.simulate(
+            disc, 0.4, dt=dt, save_every=5, bcs=bcs, material=mf.Material(E=E, nu=0.0, rho=100.0)
+        )
         return jnp.sum(tr.displacement[-1] ** 2)
 
     g = jax.grad(loss, argnums=(0, 1))(100.0, -100.0)
     eps = (1e-4, 1e-4)
-    fd = [(loss(100.0 + eps[0], -100.0) - loss(100.0 - eps[0], -100.0)) / (2 * eps[0]),
-          (loss(100.0, -100.0 + eps[1]) - loss(100.0, -100.0 - eps[1])) / (2 * eps[1])]  # fmt: skip
+    fd = [
+        (loss(100.0 + eps[0], -100.0) - loss(100.0 - eps[0], -100.0)) / (2 * eps[0]),
+        (loss(100.0, -100.0 + eps[1]) - loss(100.0, -100.0 - eps[1])) / (2 * eps[1]),
+    ]
     np.testing.assert_allclose(g, fd, rtol=1e-5)
 
 
@@ -257,9 +267,14 @@ def test_growth_bound_sees_a_short_pulse_in_a_long_run():
     assert 0.9 < scale <= 1.0 + 1e-9, scale
 
 
-@pytest.mark.parametrize("scene,n,k", [(mf.scenes.impulse_bar, 150, 9),
-                                       (mf.scenes.impulse_bar, 150, 13),
-                                       (mf.scenes.lame_sphere, 300, 27)])  # fmt: skip
+@pytest.mark.parametrize(
+    "scene,n,k",
+    [
+        (mf.scenes.impulse_bar, 150, 9),
+        (mf.scenes.impulse_bar, 150, 13),
+        (mf.scenes.lame_sphere, 300, 27),
+    ],
+)
 def test_matrix_free_force_equals_assembled_rows(scene, n, k):
     # The condensed force gathers particle blocks in compacted neighbour slots. The 2D bar
     # with k = 9 has 9 neighbours at every interior particle but 11 slots (boundary ties), so
@@ -296,8 +311,12 @@ def bar150():
 def test_trajectory_of_a_jitted_run_with_traced_material_gives_stress(bar150):
     # material is pytree data of the Trajectory, so it leaves the jit as values
     dt = 0.5 * mf.critical_dt(bar150)
-    run = lambda E: mf.simulate(bar150, 10 * dt, dt=dt,  # noqa: E731
-                                material=mf.Material(E=E, nu=0.0, rho=100.0))
+    run = lambda E: mf.simulate(
+        bar150,
+        10 * dt,
+        dt=dt,  # noqa: E731
+        material=mf.Material(E=E, nu=0.0, rho=100.0),
+    )
     traj = jax.jit(run)(100.0)
     sig = traj.stress(1)
     ref = mf.simulate(bar150, 10 * dt, dt=dt, material=mf.Material(E=100.0, nu=0.0, rho=100.0))
@@ -317,12 +336,18 @@ def test_second_call_with_new_material_values_does_not_recompile(bar150):
     import jax.monitoring
 
     dt = 0.5 * mf.critical_dt(bar150)
-    run = lambda E: mf.simulate(bar150, 12 * dt, dt=dt, save_every=4,  # noqa: E731
-                                material=mf.Material(E=E, nu=0.0, rho=100.0))
+    run = lambda E: mf.simulate(
+        bar150,
+        12 * dt,
+        dt=dt,
+        save_every=4,  # noqa: E731
+        material=mf.Material(E=E, nu=0.0, rho=100.0),
+    )
     run(100.0)
     compiles = []
     jax.monitoring.register_event_duration_secs_listener(
-        lambda name, *a, **k: compiles.append(name) if "backend_compile" in name else None)
+        lambda name, *a, **k: compiles.append(name) if "backend_compile" in name else None
+    )
     try:
         b = run(120.0)
     finally:
@@ -352,8 +377,9 @@ def test_interrupted_and_resumed_run_is_bit_identical(bar150, tmp_path, stabiliz
     ref = mf.simulate(bar150, t_end, **kw)
     d = tmp_path / "ck"
     with pytest.raises(KeyboardInterrupt, match="resume=True") as info:
-        mf.simulate(bar150, t_end, checkpoint_dir=d, progress=_stop_after(3, KeyboardInterrupt),
-                    **kw)
+        mf.simulate(
+            bar150, t_end, checkpoint_dir=d, progress=_stop_after(3, KeyboardInterrupt), **kw
+        )
     assert str(d / "manifest.json") in str(info.value)
     assert len(info.value.trajectory.times) == 16  # frames so far: 1 + 3 chunks of 5
     got = mf.simulate(bar150, t_end, checkpoint_dir=d, resume=True, **kw)
@@ -370,8 +396,9 @@ def test_resume_after_a_crash_continues_from_the_last_checkpoint(bar150, tmp_pat
     ref = mf.simulate(bar150, 60 * dt, **kw)
     d = tmp_path / "ck"
     with pytest.raises(RuntimeError, match="crash"):  # after chunk 3; checkpoint at chunk 2
-        mf.simulate(bar150, 60 * dt, checkpoint_dir=d, progress=_stop_after(
-            3, RuntimeError("crash")), **kw)
+        mf.simulate(
+            bar150, 60 * dt, checkpoint_dir=d, progress=_stop_after(3, RuntimeError("crash")), **kw
+        )
     got = mf.simulate(bar150, 60 * dt, checkpoint_dir=d, resume=True, **kw)
     leaves = jax.tree_util.tree_leaves
     for a, b in zip(leaves(got.observed), leaves(ref.observed), strict=True):

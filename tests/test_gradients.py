@@ -49,7 +49,7 @@ def test_static_gradients_match_central_differences(kirsch_disc):
     grads = jax.grad(f, argnums=(0, 1, 2, 3))(*args)
     steps = (1e-4 * E, 1e-5, 1e-5, 1e-3)
     for i, (g, eps) in enumerate(zip(grads, steps)):
-        fd = central(lambda v: f(*(args[:i] + (v,) + args[i + 1:])), args[i], eps)
+        fd = central(lambda v: f(*(args[:i] + (v,) + args[i + 1 :])), args[i], eps)
         assert float(g) == pytest.approx(float(fd), rel=RTOL), f"argument {i}"
 
 
@@ -89,14 +89,16 @@ def test_position_gradient_of_the_hole_stress(kirsch_disc):
 def bar_loss(disc, E=BAR["E"], rho=BAR["rho"], amp=1.0, v_scale=0.0, checkpoint=True):
     def load(x, t):
         e0 = jnp.asarray([1.0, 0.0], x.dtype)
-        return jnp.broadcast_to(e0 * amp * _exact.bar_load(t, BAR["sigma0"], BAR["b"], BAR["t0"]),
-                                x.shape)  # fmt: skip
+        return jnp.broadcast_to(
+            e0 * amp * _exact.bar_load(t, BAR["sigma0"], BAR["b"], BAR["t0"]), x.shape
+        )
 
     bcs = {1: mf.Displacement(0.0), 2: mf.Traction(0.0), 3: mf.Traction(load)}
     mat = mf.Material(E=E, nu=0.0, rho=rho, plane="strain")
     v0 = lambda x: jnp.stack([v_scale * jnp.sin(jnp.pi * x[:, 0]), 0 * x[:, 1]], -1)
-    tr = mf.simulate(disc, 0.6, dt=0.01, save_every=5, material=mat, bcs=bcs, v0=v0,
-                     checkpoint=checkpoint)  # fmt: skip
+    tr = mf.simulate(
+        disc, 0.6, dt=0.01, save_every=5, material=mat, bcs=bcs, v0=v0, checkpoint=checkpoint
+    )
     return 1e6 * jnp.sum(tr.displacement[-5:] ** 2)
 
 
@@ -105,7 +107,7 @@ def test_dynamic_gradients_match_central_differences(bar_disc):
     f = jax.jit(lambda *a: bar_loss(bar_disc, *a))
     grads = jax.grad(f, argnums=(0, 1, 2, 3))(*args)
     for i, (g, eps) in enumerate(zip(grads, (1e-3, 1e-3, 1e-5, 1e-5))):
-        fd = central(lambda v: f(*(args[:i] + (v,) + args[i + 1:])), args[i], eps)
+        fd = central(lambda v: f(*(args[:i] + (v,) + args[i + 1 :])), args[i], eps)
         assert float(g) == pytest.approx(float(fd), rel=RTOL), f"argument {i}"
 
 
@@ -134,8 +136,7 @@ def test_identify_E_and_nu_of_the_kirsch_plate_from_a_50_percent_off_start(kirsc
     data = mf.inverse.noisy(scene.exact_displacement(disc.points[idx]), 0.01, seed=0)
 
     def loss(theta):
-        mat = mf.Material(E=0.5e5 * jnp.exp(theta[0]), nu=0.165 * jnp.exp(theta[1]),
-                          plane="stress")  # fmt: skip
+        mat = mf.Material(E=0.5e5 * jnp.exp(theta[0]), nu=0.165 * jnp.exp(theta[1]), plane="stress")
         return mf.inverse.misfit(mf.solve_static(disc, material=mat).displacement[idx], data)
 
     res = mf.inverse.fit(loss, jnp.zeros(2), optax.lbfgs(), n_steps=10)
@@ -163,10 +164,12 @@ def test_checkpointed_gradient_memory_grows_like_the_square_root_of_the_steps(ba
     s = int(mf.inverse.nearest(bar_disc, [[0.5, 0.1]])[0])
     temp = []
     for n_steps in (100, 1600):
+
         def loss(E, n_steps=n_steps):
             mat = mf.Material(E=E, nu=0.0, rho=BAR["rho"], plane="strain")
-            tr = mf.simulate(bar_disc, 0.001 * n_steps, dt=0.001, material=mat,
-                             observe=lambda t, u: u[s, 0])  # fmt: skip
+            tr = mf.simulate(
+                bar_disc, 0.001 * n_steps, dt=0.001, material=mat, observe=lambda t, u: u[s, 0]
+            )
             return jnp.sum(tr.observed**2)
 
         compiled = jax.jit(jax.grad(loss)).lower(BAR["E"]).compile()

@@ -12,8 +12,11 @@ from mfpm_jax._operators import unknowns
 from mfpm_jax._stencils import COND_MAX, STENCIL_K
 
 AX = "xyz"
-NAMES = {1: ("x", "xx"), 2: ("x", "y", "xx", "yy", "xy"),
-         3: ("x", "y", "z", "xx", "yy", "zz", "xy", "yz", "xz")}  # fmt: skip
+NAMES = {
+    1: ("x", "xx"),
+    2: ("x", "y", "xx", "yy", "xy"),
+    3: ("x", "y", "z", "xx", "yy", "zz", "xy", "yz", "xz"),
+}
 
 
 def cloud(n, dim, jitter, seed=0):
@@ -49,21 +52,33 @@ def polynomial(dim, degree, seed=3):
     c = np.random.default_rng(seed).normal(size=len(exps))
 
     def f(x):
-        return sum(ci * jnp.prod(jnp.stack([x[:, a] ** e[a] for a in range(dim)]), axis=0)
-                   for ci, e in zip(c, exps))  # fmt: skip
+        return sum(
+            ci * jnp.prod(jnp.stack([x[:, a] ** e[a] for a in range(dim)]), axis=0)
+            for ci, e in zip(c, exps)
+        )
 
     return f
 
 
 def test_unknowns_count_every_monomial():
     counts = {(d, p): len(unknowns(d, "mfpm", p)) for d in (1, 2, 3) for p in (2, 3, 4)}
-    assert counts == {(1, 2): 2, (1, 3): 3, (1, 4): 4, (2, 2): 5, (2, 3): 9, (2, 4): 14,
-                      (3, 2): 9, (3, 3): 19, (3, 4): 34}  # fmt: skip
+    assert counts == {
+        (1, 2): 2,
+        (1, 3): 3,
+        (1, 4): 4,
+        (2, 2): 5,
+        (2, 3): 9,
+        (2, 4): 14,
+        (3, 2): 9,
+        (3, 3): 19,
+        (3, 4): 34,
+    }
     assert unknowns(2, "mfpm", 4)[:5] == mf.derivative_names(2)
 
 
-@pytest.mark.parametrize(("dim", "order", "n"),
-                         [(1, 3, 25), (1, 4, 25), (2, 3, 11), (2, 4, 11), (3, 3, 7), (3, 4, 8)])
+@pytest.mark.parametrize(
+    ("dim", "order", "n"), [(1, 3, 25), (1, 4, 25), (2, 3, 11), (2, 4, 11), (3, 3, 7), (3, 4, 8)]
+)
 def test_polynomial_exactness(dim, order, n):
     """At order p every derivative is exact for polynomials of degree p, at every particle:
     interior and one-sided boundary stencils, on a cloud jittered by 0.3 h."""
@@ -95,8 +110,9 @@ def _rates(dim, order, sizes, jitter):
         first = [r for r in NAMES[dim] if len(r) == 1]
         second = [r for r in NAMES[dim] if len(r) == 2]
         if jitter:  # random stencils scatter the max norm; the RMS keeps the rate visible
-            err = lambda names: max(float(jnp.sqrt(jnp.mean((got[r] - want[r]) ** 2)))
-                                    for r in names)  # fmt: skip
+            err = lambda names: max(
+                float(jnp.sqrt(jnp.mean((got[r] - want[r]) ** 2))) for r in names
+            )
         else:
             err = lambda names: max(float(jnp.max(jnp.abs(got[r] - want[r]))) for r in names)
         hs.append(h), e1.append(err(first)), e2.append(err(second))
@@ -104,9 +120,15 @@ def _rates(dim, order, sizes, jitter):
     return slope(e1), slope(e2)
 
 
-@pytest.mark.parametrize(("dim", "order", "sizes"),
-                         [(1, 3, (21, 41, 81, 161)), (1, 4, (21, 41, 81, 161)),
-                          (2, 3, (9, 17, 33)), (2, 4, (9, 17, 33))])
+@pytest.mark.parametrize(
+    ("dim", "order", "sizes"),
+    [
+        (1, 3, (21, 41, 81, 161)),
+        (1, 4, (21, 41, 81, 161)),
+        (2, 3, (9, 17, 33)),
+        (2, 4, (9, 17, 33)),
+    ],
+)
 @pytest.mark.parametrize("jitter", [0.0, 0.2])
 def test_convergence_rates(dim, order, sizes, jitter):
     """Errors over every particle, boundaries included (max norm on grids, RMS on clouds
@@ -126,8 +148,9 @@ def test_order_two_is_the_default_and_order_validated():
     with pytest.raises(ValueError, match="`order` = 5; use 2"):
         mf.discretize(sc.problem, order=5)
     with pytest.raises(ValueError, match="`order` = 2.5"):
-        mf.operators(np.linspace(0, 1, 10)[:, None], mf.knn(np.linspace(0, 1, 10)[:, None], 5),
-                     order=2.5)
+        mf.operators(
+            np.linspace(0, 1, 10)[:, None], mf.knn(np.linspace(0, 1, 10)[:, None], 5), order=2.5
+        )
     with pytest.raises(ValueError, match="k_boundary` applies at orders 3 and 4"):
         mf.discretize(sc.problem, k_boundary=9)
     with pytest.raises(ValueError, match=r"`k` = 4 is below the 5 neighbours"):
@@ -163,8 +186,15 @@ def test_ill_conditioned_stencils_grow_or_fail_clearly():
     from mfpm_jax._stencils import moment_conditions
 
     s = grown.structure
-    cond = moment_conditions(np.asarray(grown.points), s.neighbours[g], s.mask[g],
-                             s.proj_weights[g], variant="mfpm", order=4, kernel=True)
+    cond = moment_conditions(
+        np.asarray(grown.points),
+        s.neighbours[g],
+        s.mask[g],
+        s.proj_weights[g],
+        variant="mfpm",
+        order=4,
+        kernel=True,
+    )
     assert np.all(cond <= COND_MAX)
     # A thin strip two particles wide: no stencil in it can fit y^3 and y^4.
     x = np.linspace(0, 1, 60)

@@ -61,10 +61,16 @@ SPHERE_FACES = [
     _plane(5, 2, 0.0, -1),
 ]
 ANNULUS_FACES = [
-    _sphere(1, 1.0, -1), _sphere(2, 2.0, +1), _plane(3, 0, 0.0, -1), _plane(4, 1, 0.0, -1)
+    _sphere(1, 1.0, -1),
+    _sphere(2, 2.0, +1),
+    _plane(3, 0, 0.0, -1),
+    _plane(4, 1, 0.0, -1),
 ]
 BAR2_FACES = [
-    _plane(1, 0, 0.0, -1), _plane(3, 0, 1.0, +1), _plane(2, 1, 0.0, -1), _plane(2, 1, 0.2, +1)
+    _plane(1, 0, 0.0, -1),
+    _plane(3, 0, 1.0, +1),
+    _plane(2, 1, 0.0, -1),
+    _plane(2, 1, 0.2, +1),
 ]
 BAR3_FACES = BAR2_FACES + [_plane(2, 2, 0.0, -1), _plane(2, 2, 0.2, +1)]
 ROD_FACES = [_plane(1, 0, 0.0, -1), _plane(2, 0, 1.0, +1)]
@@ -73,21 +79,48 @@ ROD_FACES = [_plane(1, 0, 0.0, -1), _plane(2, 0, 1.0, +1)]
 CASES = [
     ("kirsch-ogrid", _layouts.kirsch_layout, {"layout": "ogrid"}, 4000, _kirsch_faces(), 2, 2),
     ("kirsch-default", _layouts.kirsch_layout, {}, 4000, _kirsch_faces(), 2, 2),
-    ("kirsch-ogrid-a0.35-g0.5", _layouts.kirsch_layout,
-     {"layout": "ogrid", "a": 0.35, "grading": 0.5}, 4000, _kirsch_faces(0.35), 2, 2),
+    (
+        "kirsch-ogrid-a0.35-g0.5",
+        _layouts.kirsch_layout,
+        {"layout": "ogrid", "a": 0.35, "grading": 0.5},
+        4000,
+        _kirsch_faces(0.35),
+        2,
+        2,
+    ),
     ("kirsch-polar", _layouts.kirsch_layout, {"layout": "polar"}, 4000, _kirsch_faces(), 2, 2),
-    ("kirsch-cartesian", _layouts.kirsch_layout, {"layout": "cartesian"}, 4000,
-     _kirsch_faces(), 2, 2),
+    (
+        "kirsch-cartesian",
+        _layouts.kirsch_layout,
+        {"layout": "cartesian"},
+        4000,
+        _kirsch_faces(),
+        2,
+        2,
+    ),
     ("sphere-shells", _layouts.lame_sphere_layout, {}, 20000, SPHERE_FACES, 3, 3),
-    ("sphere-graded", _layouts.lame_sphere_layout, {"layout": "graded"}, 20000,
-     SPHERE_FACES, 3, 3),
-    ("sphere-cubesphere", _layouts.lame_sphere_layout, {"layout": "cubesphere"}, 20000,
-     SPHERE_FACES, 3, 3),
+    ("sphere-graded", _layouts.lame_sphere_layout, {"layout": "graded"}, 20000, SPHERE_FACES, 3, 3),
+    (
+        "sphere-cubesphere",
+        _layouts.lame_sphere_layout,
+        {"layout": "cubesphere"},
+        20000,
+        SPHERE_FACES,
+        3,
+        3,
+    ),
     ("bar-2d", _layouts.bar_layout, {"dim": 2}, 2000, BAR2_FACES, 2, 2),
     ("bar-3d", _layouts.bar_layout, {"dim": 3}, 20000, BAR3_FACES, 3, 3),
     ("annulus-polar", _layouts.annulus_layout, {}, 4000, ANNULUS_FACES, 2, 2),
-    ("annulus-structured", _layouts.annulus_layout, {"layout": "structured"}, 4000,
-     ANNULUS_FACES, 2, 2),
+    (
+        "annulus-structured",
+        _layouts.annulus_layout,
+        {"layout": "structured"},
+        4000,
+        ANNULUS_FACES,
+        2,
+        2,
+    ),
     ("rod-uniform", _layouts.rod_layout, {}, 200, ROD_FACES, 1, 1),
     ("rod-chebyshev", _layouts.rod_layout, {"layout": "chebyshev"}, 200, ROD_FACES, 1, 1),
 ]
@@ -188,8 +221,13 @@ def test_interior_inside_and_spacing(case):
 
 def test_kirsch_corner_tags():
     a = 0.2
-    corners = {(0.0, a): (1, 2), (a, 0.0): (1, 3), (1.0, 0.0): (3, 4), (1.0, 1.0): (4, 5),
-               (0.0, 1.0): (2, 5)}
+    corners = {
+        (0.0, a): (1, 2),
+        (a, 0.0): (1, 3),
+        (1.0, 0.0): (3, 4),
+        (1.0, 1.0): (4, 5),
+        (0.0, 1.0): (2, 5),
+    }
     for layout in ("ogrid", "polar", "cartesian"):
         p, tags, normals = _layouts.kirsch_layout(n=1000, layout=layout)
         for c, want in corners.items():
@@ -226,13 +264,20 @@ def test_other_corner_tags():
     assert tuple(tags[i]) == (2, 2, 3)
     assert {tuple(v) for v in normals[i, :2]} == {(0.0, 1.0, 0.0), (0.0, 0.0, -1.0)}
     p, tags, _ = _layouts.lame_sphere_layout(n=5000)
-    for c, want in {(0.0, 0.0, 1.0): (1, 3, 4), (2.0, 0.0, 0.0): (2, 4, 5),
-                    (0.0, 2.0, 0.0): (2, 3, 5)}.items():
+    for c, want in {
+        (0.0, 0.0, 1.0): (1, 3, 4),
+        (2.0, 0.0, 0.0): (2, 4, 5),
+        (0.0, 2.0, 0.0): (2, 3, 5),
+    }.items():
         i = np.flatnonzero(np.all(p == np.array(c), axis=1))
         assert i.size == 1 and tuple(tags[i[0]]) == want, (c, tags[i])
     p, tags, _ = _layouts.annulus_layout(n=1000)
-    for c, want in {(0.0, 1.0): (1, 3), (1.0, 0.0): (1, 4), (0.0, 2.0): (2, 3),
-                    (2.0, 0.0): (2, 4)}.items():
+    for c, want in {
+        (0.0, 1.0): (1, 3),
+        (1.0, 0.0): (1, 4),
+        (0.0, 2.0): (2, 3),
+        (2.0, 0.0): (2, 4),
+    }.items():
         i = np.flatnonzero(np.all(p == np.array(c), axis=1))
         assert i.size == 1 and tuple(tags[i[0]]) == want, (c, tags[i])
     p, tags, normals = _layouts.rod_layout(n=50)
@@ -268,8 +313,13 @@ def test_jitter(case):
 
 @pytest.mark.parametrize(
     "fn",
-    [_layouts.kirsch_layout, _layouts.lame_sphere_layout, _layouts.bar_layout,
-     _layouts.annulus_layout, _layouts.rod_layout],
+    [
+        _layouts.kirsch_layout,
+        _layouts.lame_sphere_layout,
+        _layouts.bar_layout,
+        _layouts.annulus_layout,
+        _layouts.rod_layout,
+    ],
 )
 def test_bad_arguments(fn):
     with pytest.raises(ValueError, match="layout"):
@@ -387,9 +437,11 @@ def test_bar_exact():
     eps = 1e-6
     du = (_exact.bar_displacement_x(x + eps, T) - _exact.bar_displacement_x(x - eps, T)) / (2 * eps)
     np.testing.assert_allclose(E * du, _exact.bar_stress_xx(x, T), atol=1e-5)
+
     # wave equation u_tt = c^2 u_xx (autodiff, smooth region)
     def u1(x_, t_):
         return _exact.bar_displacement_x(x_, t_, n_terms=3)
+
     u_tt = jax.grad(jax.grad(u1, 1), 1)(0.37, 1.72)
     u_xx = jax.grad(jax.grad(u1, 0), 0)(0.37, 1.72)
     assert abs(u_xx) > 1.0

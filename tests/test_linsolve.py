@@ -33,11 +33,19 @@ def cantilever_problem(nx=41, ny=11):
     p = np.stack([X.ravel(), Y.ravel()], 1)
     tags = np.zeros(len(p), int)
     nrm = np.zeros_like(p)
-    for t, sel, n in ((3, p[:, 1] == 1, (0, 1)), (4, p[:, 1] == 0, (0, -1)),
-                      (1, p[:, 0] == 0, (-1, 0)), (2, p[:, 0] == 4, (1, 0))):  # fmt: skip
+    for t, sel, n in (
+        (3, p[:, 1] == 1, (0, 1)),
+        (4, p[:, 1] == 0, (0, -1)),
+        (1, p[:, 0] == 0, (-1, 0)),
+        (2, p[:, 0] == 4, (1, 0)),
+    ):
         tags[sel], nrm[sel] = t, n
-    bcs = {1: mf.Displacement([0.0, 0.0]), 2: mf.Traction([0.0, -1.0]),
-           3: mf.Traction([0.0, 0.0]), 4: mf.Traction([0.0, 0.0])}  # fmt: skip
+    bcs = {
+        1: mf.Displacement([0.0, 0.0]),
+        2: mf.Traction([0.0, -1.0]),
+        3: mf.Traction([0.0, 0.0]),
+        4: mf.Traction([0.0, 0.0]),
+    }
     return mf.Problem(mf.Cloud(p, tags=tags, normals=nrm), mf.Material(E=100.0, nu=0.3), bcs)
 
 
@@ -130,13 +138,16 @@ ITERATIVE = [s for s in SOLVERS if s in ("ilu_gmres", "block_jacobi", "amg")]
 @pytest.mark.parametrize("solver", ITERATIVE)
 def test_non_converging_iterative_solve_names_solver_iterations_and_residual(solver):
     disc, data = _system("kirsch")
-    host = HostSolver(disc.structure.pattern, solver, 2, points=np.asarray(disc.points),
-                      cache=FactorCache())  # fmt: skip
+    host = HostSolver(
+        disc.structure.pattern, solver, 2, points=np.asarray(disc.points), cache=FactorCache()
+    )
     host.rtol, host.maxiter, host.restart = 1e-30, 1, 3
     b = np.ones(host.pattern.shape[0])
-    with pytest.raises(_linsolve.ConvergenceError,
-                       match=rf"GMRES \({solver}\) did not converge: 3 iterations .*relative "
-                             r"residual [0-9.e+-]+ > rtol 1e-30"):  # fmt: skip
+    with pytest.raises(
+        _linsolve.ConvergenceError,
+        match=rf"GMRES \({solver}\) did not converge: 3 iterations .*relative "
+        r"residual [0-9.e+-]+ > rtol 1e-30",
+    ):
         host.solve(data, b)
     with pytest.raises(_linsolve.ConvergenceError, match=rf"\({solver}, transposed\)"):
         host.solve(data, b, trans=True)
@@ -145,8 +156,9 @@ def test_non_converging_iterative_solve_names_solver_iterations_and_residual(sol
 
 def test_block_jacobi_groups_partition_compact_particle_blocks(monkeypatch):
     monkeypatch.setattr(_host, "BLOCK_PARTICLES", 300)
-    disc = mf.discretize(mf.scenes.lame_sphere(n=1183).problem, k=60, weights="kernel",
-                         solver="block_jacobi")  # fmt: skip
+    disc = mf.discretize(
+        mf.scenes.lame_sphere(n=1183).problem, k=60, weights="kernel", solver="block_jacobi"
+    )
     host = disc.structure.solver
     assert host.method == "block_jacobi" and len(host.groups) == 4
     dofs = np.concatenate(host.groups)
@@ -221,12 +233,15 @@ def test_superlu_falls_back_to_colamd_when_the_check_fails(monkeypatch):
     # The fast ordering (minimum degree on A + A^T, diagonal pivoting) is checked on a random
     # right-hand side; a backward error above SPLU_CHECK_RTOL redoes it with COLAMD.
     disc, data = _system("kirsch")
-    A = sp.csr_matrix((data, disc.structure.pattern.indices, disc.structure.pattern.indptr),
-                      shape=disc.structure.pattern.shape)  # fmt: skip
+    A = sp.csr_matrix(
+        (data, disc.structure.pattern.indices, disc.structure.pattern.indptr),
+        shape=disc.structure.pattern.shape,
+    )
     specs = []
     splu = _superlu.spla.splu
-    monkeypatch.setattr(_superlu.spla, "splu",
-                        lambda M, **k: specs.append(k["permc_spec"]) or splu(M, **k))  # fmt: skip
+    monkeypatch.setattr(
+        _superlu.spla, "splu", lambda M, **k: specs.append(k["permc_spec"]) or splu(M, **k)
+    )
     b = np.linspace(1.0, 2.0, A.shape[0])
     for rtol, expect in ((1e-10, ["MMD_AT_PLUS_A"]), (0.0, ["MMD_AT_PLUS_A", "COLAMD"])):
         specs.clear()
@@ -305,8 +320,9 @@ def test_cache_fast_path_on_equal_values_and_not_on_a_change(monkeypatch):
     f = cache.get(o, data, Fake)
     hashed = []
     blake = _cache.hashlib.blake2b
-    monkeypatch.setattr(_cache.hashlib, "blake2b",
-                        lambda *a, **k: hashed.append(1) or blake(*a, **k))  # fmt: skip
+    monkeypatch.setattr(
+        _cache.hashlib, "blake2b", lambda *a, **k: hashed.append(1) or blake(*a, **k)
+    )
     assert cache.get(o, data.copy(), Fake) is f and hashed == []  # equal values: no hash
     changed = data.copy()
     changed[7] *= 1.5
@@ -379,8 +395,11 @@ def test_under_constrained_statics_raise_naming_the_free_motions():
     free = {t: mf.Traction([0.0, 0.0]) for t in (1, 2, 3)}
     loads = {4: mf.Traction([1.0, 0.0]), 5: mf.Traction([0.0, 1.0])}
     cloud = mf.Cloud(p, tags=tags, normals=nrm)
-    with pytest.raises(ValueError, match=r"3 rigid-body motion\(s\) free \(translation along x, "
-                                         r"translation along y, rotation about z\)"):  # fmt: skip
+    with pytest.raises(
+        ValueError,
+        match=r"3 rigid-body motion\(s\) free \(translation along x, "
+        r"translation along y, rotation about z\)",
+    ):
         mf.solve_static(mf.Problem(cloud, mat, {**free, **loads}))
     one = {**free, 2: mf.Symmetry(), **loads}  # x = 0 rolls: u_x and the rotation pinned
     with pytest.raises(ValueError, match=r"1 rigid-body motion\(s\) free \(translation along y\)"):
@@ -401,13 +420,30 @@ def test_under_constrained_3d_names_the_rotations():
 # -- both ways in CI -------------------------------------------------------------------------
 
 
-@pytest.mark.skipif(os.environ.get(_linsolve.ENV) == "superlu" or not HAVE_PARDISO,
-                    reason="already the fallback run")  # fmt: skip
+@pytest.mark.skipif(
+    os.environ.get(_linsolve.ENV) == "superlu" or not HAVE_PARDISO,
+    reason="already the fallback run",
+)
 @pytest.mark.slow  # .ci/run runs this file with MFPM_JAX_SOLVER=superlu instead
 def test_the_file_passes_with_the_superlu_fallback():
     env = dict(os.environ, **{_linsolve.ENV: "superlu"})
-    run = subprocess.run([sys.executable, "-m", "pytest", __file__, "-n", "0", "-q", "-x",
-                          "-k", "agrees or gradients or auto or non_converging or under"],
-                         env=env, capture_output=True, text=True, timeout=900)  # fmt: skip
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            __file__,
+            "-n",
+            "0",
+            "-q",
+            "-x",
+            "-k",
+            "agrees or gradients or auto or non_converging or under",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
     assert " passed" in run.stdout and "failed" not in run.stdout

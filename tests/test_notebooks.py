@@ -41,7 +41,9 @@ def test_notebook_runs(path, monkeypatch, tmp_path):
     # kernel "python3": jupyter_client launches a kernelspec whose argv[0] is "python" with
     # sys.executable, so the kernel runs in this interpreter's environment.
     client = nbclient.NotebookClient(
-        nb, kernel_name="python3", timeout=1800,
+        nb,
+        kernel_name="python3",
+        timeout=1800,
         resources={"metadata": {"path": str(NOTEBOOKS_DIR)}},
     )
     # The kernel's own stderr goes to a file: at shutdown it is interrupted, and its
@@ -52,5 +54,7 @@ def test_notebook_runs(path, monkeypatch, tmp_path):
         try:
             client.execute(stderr=err_file, stdout=subprocess.DEVNULL)
         except nbclient.exceptions.CellExecutionError as err:
-            pytest.fail(f"{path.name}: a cell raised:\n{err}\nkernel stderr:\n{log.read_text()}",
-                        pytrace=False)
+            pytest.fail(
+                f"{path.name}: a cell raised:\n{err}\nkernel stderr:\n{log.read_text()}",
+                pytrace=False,
+            )

@@ -49,8 +49,9 @@ def quadratic(dim, seed=1):
 
     def f(x):
         terms = [jnp.ones_like(x[:, 0])] + [x[:, a] for a in range(dim)]
-        terms += [x[:, a] * x[:, b] for a, b in itertools.combinations_with_replacement(
-            range(dim), 2)]
+        terms += [
+            x[:, a] * x[:, b] for a, b in itertools.combinations_with_replacement(range(dim), 2)
+        ]
         return sum(ci * t for ci, t in zip(c, terms))
 
     return f
@@ -201,6 +202,7 @@ def test_no_recompilation_on_same_shapes():
     assert build_weights._cache_size() == before
     ops.apply(np.ones(len(p)))
     from mfpm_jax._operators import _apply
+
     n_apply = _apply._cache_size()
     ops.apply(np.zeros(len(p)))
     assert _apply._cache_size() == n_apply

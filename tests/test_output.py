@@ -25,6 +25,7 @@ def test_convergence_plot_reports_the_fitted_order():
 
 def test_write_vtu_round_trip(tmp_path):
     import meshio  # in the test extra
+
     pts = np.random.default_rng(0).random((20, 2))
     u = np.random.default_rng(1).random((20, 2))
     path = tmp_path / "cloud.vtu"
@@ -100,11 +101,14 @@ def test_compilation_cache_is_opt_in_and_can_be_turned_off(tmp_path, monkeypatch
     assert enable_compilation_cache(str(tmp_path / "c")) is None
     assert jax.config.jax_compilation_cache_dir == before and not (tmp_path / "c").exists()
     # importing the library (and building a scene) sets no cache directory
-    code = ("import jax, mfpm_jax as mf; mf.scenes.rod_1d(n=20); "
-            "print(jax.config.jax_compilation_cache_dir)")  # fmt: skip
+    code = (
+        "import jax, mfpm_jax as mf; mf.scenes.rod_1d(n=20); "
+        "print(jax.config.jax_compilation_cache_dir)"
+    )
     env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path)}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
-                         check=True)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
+    )
     assert out.stdout.strip() == "None"
     monkeypatch.delenv("MFPM_JAX_NO_CACHE")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))

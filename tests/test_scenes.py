@@ -8,8 +8,20 @@ import pytest
 import mfpm_jax as mf
 from mfpm_jax.scenes import exact
 
-API_KEYS = ["scene", "dim", "n_particles", "k", "weights", "errors", "quantities", "timings",
-            "dt", "n_steps", "stable", "growth_rate"]  # fmt: skip
+API_KEYS = [
+    "scene",
+    "dim",
+    "n_particles",
+    "k",
+    "weights",
+    "errors",
+    "quantities",
+    "timings",
+    "dt",
+    "n_steps",
+    "stable",
+    "growth_rate",
+]
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +45,11 @@ def test_kirsch_hole_stress_max_is_the_hoop_error_on_the_hole(kirsch_report):
     hole = np.flatnonzero(np.isclose(np.hypot(x[:, 0], x[:, 1]), exact.KIRSCH["a"]))
     th = np.arctan2(x[hole, 1], x[hole, 0])
     S = np.asarray(sol.stress)[hole]
-    hoop = S[:, 0, 0] * np.sin(th) ** 2 + S[:, 1, 1] * np.cos(th) ** 2 - 2 * S[:, 0, 1] * (
-        np.sin(th) * np.cos(th))  # fmt: skip
+    hoop = (
+        S[:, 0, 0] * np.sin(th) ** 2
+        + S[:, 1, 1] * np.cos(th) ** 2
+        - 2 * S[:, 0, 1] * (np.sin(th) * np.cos(th))
+    )
     s0 = exact.KIRSCH["sigma0"]
     want = np.max(np.abs(hoop - s0 * (1 - 2 * np.cos(2 * th)))) / s0  # Kirsch on r = a
     assert rep.errors["hole_stress_max"] == pytest.approx(want, rel=1e-9)
@@ -59,8 +74,7 @@ def test_bar_series_has_enough_terms_past_t_16():
     x = np.linspace(0.0, 1.0, 11)[:, None] * np.array([1.0, 0.0]) + np.array([0.0, 0.1])
     for t in (3.0, 17.3, 40.1):
         full = exact.bar_stress_xx(x[:, 0], t, n_terms=60)
-        np.testing.assert_allclose(np.asarray(scene.exact_stress(x, t))[:, 0, 0], full,
-                                   atol=1e-12)  # fmt: skip
+        np.testing.assert_allclose(np.asarray(scene.exact_stress(x, t))[:, 0, 0], full, atol=1e-12)
     assert exact.bar_n_terms(40.0) == 21 and exact.bar_n_terms(1.0) == 1
     # 8 terms are exact only up to t = 16: the check above would catch a fixed count
     assert np.abs(exact.bar_stress_xx(x[:, 0], 40.1, n_terms=8) - full).max() > 1.0

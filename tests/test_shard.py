@@ -61,12 +61,22 @@ def uneven(disc, n_parts):
 
 
 def run_body(body: str, devices: int = 4, timeout: int = 600, env_extra=None) -> dict:
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
-               PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")  # fmt: skip
+    env = dict(
+        os.environ,
+        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+        PYTHONPATH=str(ROOT),
+        JAX_PLATFORMS="cpu",
+    )
     env.update(env_extra or {})
     code = PRELUDE + textwrap.dedent(body)
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True,
-                         text=True, timeout=timeout)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
     assert out.returncode == 0, out.stderr[-4000:]
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -86,8 +96,9 @@ CASES = {
 SLOW = pytest.mark.slow
 
 
-@pytest.mark.parametrize("case", [c if c == "traction_bar" else pytest.param(c, marks=SLOW)
-                                  for c in sorted(CASES)])  # fmt: skip
+@pytest.mark.parametrize(
+    "case", [c if c == "traction_bar" else pytest.param(c, marks=SLOW) for c in sorted(CASES)]
+)
 def test_sharded_equals_single_device(case):
     make, _, kwargs, runs = CASES[case]
     out = run_body(f"""
@@ -211,15 +222,35 @@ if process_id >= 0:
 @SLOW
 def test_two_processes_equal_one_process(tmp_path):
     port = _free_port()
-    env = lambda pid, devices, name: dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu",
-        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", MFPM_PROCESS=str(pid),
-        MFPM_PORT=str(port), MFPM_OUT=str(tmp_path / name))  # fmt: skip
+    env = lambda pid, devices, name: dict(
+        os.environ,
+        PYTHONPATH=str(ROOT),
+        JAX_PLATFORMS="cpu",
+        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+        MFPM_PROCESS=str(pid),
+        MFPM_PORT=str(port),
+        MFPM_OUT=str(tmp_path / name),
+    )
     code = PRELUDE + DISTRIBUTED
-    procs = [subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env(i, 2, f"p{i}.npy"),
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for i in range(2)]  # fmt: skip
-    one = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env(-1, 4, "one.npy"),
-                         capture_output=True, text=True, timeout=300)  # fmt: skip
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code],
+            cwd=ROOT,
+            env=env(i, 2, f"p{i}.npy"),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    one = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        env=env(-1, 4, "one.npy"),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     outs = []
     for p in procs:
         try:

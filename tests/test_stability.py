@@ -32,8 +32,12 @@ def test_spectrum_agrees_with_explicit_condensation(small_bar):
     A = explicit_condensed(small_bar)
     lam = np.linalg.eigvals(A)
     spec = mf.stability.spectrum(small_bar, stabilization=None)
-    np.testing.assert_allclose(np.sort_complex(spec.eigenvalues), np.sort_complex(lam),
-                               rtol=1e-7, atol=1e-9 * np.abs(lam).max())  # fmt: skip
+    np.testing.assert_allclose(
+        np.sort_complex(spec.eigenvalues),
+        np.sort_complex(lam),
+        rtol=1e-7,
+        atol=1e-9 * np.abs(lam).max(),
+    )
     np.testing.assert_allclose(spec.growth_rate, np.abs(np.sqrt(lam + 0j).real).max(), rtol=1e-6)
 
 
@@ -43,8 +47,11 @@ def test_damped_spectrum_agrees_with_first_order_block_matrix(small_bar, kind):
     A = explicit_condensed(disc)
     res = resolve_stabilization(disc, disc.problem.material, kind)
     nI = len(A)
-    C = np.asarray(jax.vmap(damping_matvec(disc, disc.problem.material, res), in_axes=1,
-                            out_axes=1)(jnp.eye(nI)))  # fmt: skip
+    C = np.asarray(
+        jax.vmap(damping_matvec(disc, disc.problem.material, res), in_axes=1, out_axes=1)(
+            jnp.eye(nI)
+        )
+    )
     if kind == "rayleigh":
         np.testing.assert_allclose(C, -res.beta * A, atol=1e-9 * np.abs(A).max() * res.beta)
     if kind == "caughey":  # the default: C = beta A^2
@@ -60,16 +67,20 @@ def test_damped_spectrum_agrees_with_first_order_block_matrix(small_bar, kind):
     assert spec.growth_rate == 0.0 and spec.decay_rate > 0  # both remove the growth here
     # the damped explicit limit is below the plain one and matches critical_dt
     assert spec.critical_dt < mf.critical_dt(disc, stabilization=None)
-    np.testing.assert_allclose(spec.critical_dt, mf.critical_dt(disc, stabilization=kind),
-                               rtol=1e-3)  # fmt: skip
+    np.testing.assert_allclose(
+        spec.critical_dt, mf.critical_dt(disc, stabilization=kind), rtol=1e-3
+    )
 
 
 # The issue's criterion: with the default stabilisation (Caughey, C = beta A^2) and each
 # scene's default k and weights, max Re mu <= 1e-6 on every dynamic scene, structured and
 # 0.2-jittered, at two resolutions. Measured: 0 (every mode decays) in all 12 cases, while the
 # plain scheme grows at 0.08-1.2 per unit time; the damped step is 0.45-0.69 of the plain one.
-DEFAULT_CASES = [(mf.scenes.impulse_bar, (150, 300)), (mf.scenes.annulus, (150, 270)),
-                 (mf.scenes.impulse_bar_3d, (300, 500))]  # fmt: skip
+DEFAULT_CASES = [
+    (mf.scenes.impulse_bar, (150, 300)),
+    (mf.scenes.annulus, (150, 270)),
+    (mf.scenes.impulse_bar_3d, (300, 500)),
+]
 
 
 @pytest.mark.parametrize("scene,ns", DEFAULT_CASES, ids=["bar", "annulus", "bar3d"])
@@ -94,15 +105,21 @@ def test_rod_default_k_has_no_growing_mode(jitter):
     from mfpm_jax.scenes._scene import _cloud
 
     p, tags, nrm = _layouts.rod_layout(100, None, jitter, 0)
-    prob = mf.Problem(_cloud(p, tags, nrm), mf.Material(E=1.0, nu=0.0, rho=1.0),
-                      {1: mf.Displacement(0.0), 2: mf.Traction(0.0)})  # fmt: skip
-    plain = lambda k: mf.stability.spectrum(mf.discretize(prob, k=k, weights="voronoi"),
-                                            stabilization=None)  # fmt: skip
+    prob = mf.Problem(
+        _cloud(p, tags, nrm),
+        mf.Material(E=1.0, nu=0.0, rho=1.0),
+        {1: mf.Displacement(0.0), 2: mf.Traction(0.0)},
+    )
+    plain = lambda k: mf.stability.spectrum(
+        mf.discretize(prob, k=k, weights="voronoi"), stabilization=None
+    )
     assert plain(3).growth_rate <= 1e-6
     assert plain(5).growth_rate > 1.0
     # and rod_frequencies' default is that k = 3 operator
-    np.testing.assert_array_equal(mf.scenes.rod_frequencies(100, jitter=jitter)[0],
-                                  mf.scenes.rod_frequencies(100, jitter=jitter, k=3)[0])
+    np.testing.assert_array_equal(
+        mf.scenes.rod_frequencies(100, jitter=jitter)[0],
+        mf.scenes.rod_frequencies(100, jitter=jitter, k=3)[0],
+    )
 
 
 def test_rayleigh_removes_growing_modes_at_k13():
@@ -114,8 +131,7 @@ def test_rayleigh_removes_growing_modes_at_k13():
 
 
 def test_k9_jittered_has_positive_real_eigenvalues_that_damping_cannot_remove():
-    disc = mf.discretize(mf.scenes.impulse_bar(n=150, jitter=0.2).problem, k=9,
-                         weights="voronoi")  # fmt: skip
+    disc = mf.discretize(mf.scenes.impulse_bar(n=150, jitter=0.2).problem, k=9, weights="voronoi")
     spec = mf.stability.spectrum(disc, stabilization=None)
     lam = spec.eigenvalues
     tol = 1e-8 * np.abs(lam).max()
@@ -165,8 +181,9 @@ def test_long_free_vibration_keeps_energy():
     disc = _free_bar(300, 9, "kernel")
     dt = 0.9 * mf.critical_dt(disc, stabilization="caughey")
     u0 = lambda x: jnp.stack([jnp.sin(jnp.pi * x[:, 0] / 2), 0 * x[:, 0]], axis=1)
-    tr = mf.simulate(disc, 20000 * dt, dt=dt, u0=u0, save_every=1,
-                     observe=_observer()(disc), chunk=5000)  # fmt: skip
+    tr = mf.simulate(
+        disc, 20000 * dt, dt=dt, u0=u0, save_every=1, observe=_observer()(disc), chunk=5000
+    )
     assert tr.n_steps == 20000 and int(tr.result) == 0
     W = np.asarray(tr.observed)
     win = int(round(16 / tr.dt))
@@ -189,13 +206,23 @@ def test_long_annulus_run_keeps_energy_history():
     sc = mf.scenes.annulus(n=510)
     disc = mf.discretize(sc.problem, k=sc.defaults["k"], weights=sc.defaults["weights"])
     W_of = _observer()(disc)
-    vol = jnp.asarray(mf.voronoi_volumes(np.asarray(disc.points), np.asarray(disc.normals))
-                      if disc.volumes is None else disc.volumes)  # fmt: skip
+    vol = jnp.asarray(
+        mf.voronoi_volumes(np.asarray(disc.points), np.asarray(disc.normals))
+        if disc.volumes is None
+        else disc.volumes
+    )
     rho = float(disc.problem.material.rho)
     dt = 0.9 * mf.critical_dt(disc, stabilization="caughey")
     v0 = lambda x: _exact.annulus_velocity(x, 0.0)
-    tr = mf.simulate(disc, 20000 * dt, dt=dt, save_every=1, v0=v0,
-                     observe=lambda t, u: (W_of(t, u), u), chunk=5000)  # fmt: skip
+    tr = mf.simulate(
+        disc,
+        20000 * dt,
+        dt=dt,
+        save_every=1,
+        v0=v0,
+        observe=lambda t, u: (W_of(t, u), u),
+        chunk=5000,
+    )
     assert tr.n_steps == 20000 and int(tr.result) == 0
     W, U = (np.asarray(a) for a in tr.observed)
     V = (U[2:] - U[:-2]) / (2 * tr.dt)

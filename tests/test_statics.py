@@ -52,8 +52,13 @@ def test_patch_2d_symmetry_rows():
     G = np.diag([1e-2, -3e-3])  # u.n = 0 and no shear on both symmetry edges
     u, sig = linear_field(G, mat, 2)
     u0 = lambda x, t=0.0: x @ jnp.asarray(G).T
-    bcs = {1: mf.Traction(lambda x, t: -unit(x) @ sig.T), 2: mf.Symmetry(), 3: mf.Symmetry(),
-           4: mf.Traction(sig[:, 0]), 5: mf.Traction(sig[:, 1])}  # fmt: skip
+    bcs = {
+        1: mf.Traction(lambda x, t: -unit(x) @ sig.T),
+        2: mf.Symmetry(),
+        3: mf.Symmetry(),
+        4: mf.Traction(sig[:, 0]),
+        5: mf.Traction(sig[:, 1]),
+    }
     sol = mf.solve_static(mf.Problem(mf.Cloud(p, tags=tags, normals=nrm), mat, bcs))
     assert float(jnp.max(jnp.abs(sol.displacement - u0(jnp.asarray(p))))) <= 1e-13
 
@@ -64,9 +69,13 @@ def test_patch_3d_every_condition_kind():
     G = np.diag([1e-3, 2e-3, -1e-3])
     _, sig = linear_field(G, mat, 3)
     u0 = lambda x, t=0.0: x @ jnp.asarray(G).T
-    bcs = {1: mf.Traction(lambda x, t: -unit(x) @ sig.T), 2: mf.Traction(lambda x, t: unit(x) @ sig.T),
-           3: mf.Symmetry(), 4: mf.Displacement(u0),
-           5: mf.Mixed(displacement={2: 0.0}, traction={0: 0.0, 1: 0.0})}  # fmt: skip
+    bcs = {
+        1: mf.Traction(lambda x, t: -unit(x) @ sig.T),
+        2: mf.Traction(lambda x, t: unit(x) @ sig.T),
+        3: mf.Symmetry(),
+        4: mf.Displacement(u0),
+        5: mf.Mixed(displacement={2: 0.0}, traction={0: 0.0, 1: 0.0}),
+    }
     sol = mf.solve_static(mf.Problem(mf.Cloud(p, tags=tags, normals=nrm), mat, bcs))
     assert float(jnp.max(jnp.abs(sol.displacement - u0(jnp.asarray(p))))) <= 1e-13
 
@@ -90,8 +99,10 @@ def test_kirsch_sif_error_at_16k_particles():
 
 @pytest.mark.parametrize("seed", range(5))
 def test_kirsch_jittered_still_converges(seed):
-    errs = [mf.scenes.kirsch(n=n, jitter=0.2, seed=seed).run(order=2, timing=False)["errors"]
-            for n in (1000, 4000)]  # fmt: skip
+    errs = [
+        mf.scenes.kirsch(n=n, jitter=0.2, seed=seed).run(order=2, timing=False)["errors"]
+        for n in (1000, 4000)
+    ]
     assert errs[1]["displacement_l2"] < 0.6 * errs[0]["displacement_l2"], errs
     assert errs[1]["stress_l2"] < 0.6 * errs[0]["stress_l2"], errs
 
@@ -207,11 +218,29 @@ def test_cli_json_reports_one_object(capsys):
 
     assert main(["rod_1d", "--n", "60", "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
-    for key in ("scene", "dim", "n_particles", "k", "weights", "errors", "quantities",
-                "timings", "dt", "n_steps", "stable", "growth_rate"):  # fmt: skip
+    for key in (
+        "scene",
+        "dim",
+        "n_particles",
+        "k",
+        "weights",
+        "errors",
+        "quantities",
+        "timings",
+        "dt",
+        "n_steps",
+        "stable",
+        "growth_rate",
+    ):
         assert key in rep
-    assert set(rep["timings"]) >= {"neighbours", "operators", "assemble", "solve", "compile",
-                                   "total"}  # fmt: skip
+    assert set(rep["timings"]) >= {
+        "neighbours",
+        "operators",
+        "assemble",
+        "solve",
+        "compile",
+        "total",
+    }
     assert rep["errors"]["displacement_l2"] < 1e-3
 
 

@@ -39,8 +39,9 @@ def box_cloud(n, dim, jitter=0.0, seed=0):
     normals = []
     for lo_row, hi_row in zip(on_lo, on_hi):
         eye = np.eye(dim)
-        normals.append([-eye[k] for k in np.flatnonzero(lo_row)]
-                       + [eye[k] for k in np.flatnonzero(hi_row)])
+        normals.append(
+            [-eye[k] for k in np.flatnonzero(lo_row)] + [eye[k] for k in np.flatnonzero(hi_row)]
+        )
     return p, _pack(normals, dim), on_lo.sum(1) + on_hi.sum(1)
 
 
@@ -175,8 +176,12 @@ def _brute_force(p, normals, lo, hi):
         b.append(live @ p[i])
         a, b = np.concatenate(a), np.concatenate(b)
         # Chebyshev centre: a strictly interior point for HalfspaceIntersection.
-        res = linprog(np.r_[np.zeros(dim), -1.0], A_ub=np.c_[a, np.linalg.norm(a, axis=1)],
-                      b_ub=b, bounds=[(None, None)] * dim + [(0, None)])
+        res = linprog(
+            np.r_[np.zeros(dim), -1.0],
+            A_ub=np.c_[a, np.linalg.norm(a, axis=1)],
+            b_ub=b,
+            bounds=[(None, None)] * dim + [(0, None)],
+        )
         if res.x[-1] > 1e-12:
             hs = HalfspaceIntersection(np.c_[a, -b], res.x[:dim])
             out[i] = ConvexHull(hs.intersections).volume

@@ -50,6 +50,20 @@ from ._host import (
 from ._jax import linear_solve
 from ._krylov import ConvergenceError
 
-__all__ = ["HostSolver", "linear_solve", "FactorCache", "ConvergenceError", "choose",
-           "available", "SOLVERS", "ALIASES", "CACHE", "CACHE_BYTES", "ENV", "DIRECT_MAX_DOFS",
-           "DIRECT_MAX_DOFS_3D", "PARDISO_MAX_DOFS_3D", "BLOCK_PARTICLES"]  # fmt: skip
+__all__ = [
+    "HostSolver",
+    "linear_solve",
+    "FactorCache",
+    "ConvergenceError",
+    "choose",
+    "available",
+    "SOLVERS",
+    "ALIASES",
+    "CACHE",
+    "CACHE_BYTES",
+    "ENV",
+    "DIRECT_MAX_DOFS",
+    "DIRECT_MAX_DOFS_3D",
+    "PARDISO_MAX_DOFS_3D",
+    "BLOCK_PARTICLES",
+]

@@ -25,7 +25,11 @@ def _hierarchy(A, dim):
     n = A.shape[0]
     B = np.kron(np.ones((n // dim, 1)), np.eye(dim)) if n % dim == 0 else None
     return pyamg.smoothed_aggregation_solver(
-        A.tocsr(), B=B, symmetry="nonsymmetric", strength="evolution", max_coarse=500,
+        A.tocsr(),
+        B=B,
+        symmetry="nonsymmetric",
+        strength="evolution",
+        max_coarse=500,
     )
 
 

@@ -32,8 +32,7 @@ def groups_of(points, n: int, dim: int, size: int):
     if points is None:
         points = np.arange(n, dtype=np.float64)[:, None]
     points = np.asarray(points, np.float64).reshape(n, -1)
-    return [(g[:, None] * dim + np.arange(dim)).ravel()
-            for g in bisect(points, np.arange(n), size)]  # fmt: skip
+    return [(g[:, None] * dim + np.arange(dim)).ravel() for g in bisect(points, np.arange(n), size)]
 
 
 class BlockJacobiFactor(KrylovFactor):

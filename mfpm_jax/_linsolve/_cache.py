@@ -186,8 +186,11 @@ class FactorCache:
 
         def run():
             with self._lock:
-                owners = (list(self._owners.items()) if owner is None
-                          else [(id(owner), self._owners[id(owner)])])  # fmt: skip
+                owners = (
+                    list(self._owners.items())
+                    if owner is None
+                    else [(id(owner), self._owners[id(owner)])]
+                )
                 for oid, o in owners:
                     for key in list(o.entries):
                         self._drop(oid, o, key)

@@ -39,9 +39,11 @@ CACHE = FactorCache()  # the process's factor cache (all solvers)
 
 @functools.cache
 def _notice():
-    print(f"mfpm_jax: PARDISO unavailable ({_pardiso.load_error()}); using SuperLU, "
-          f"which is several times slower. On x86-64 Linux: pip install mkl.",
-          file=sys.stderr)  # fmt: skip
+    print(
+        f"mfpm_jax: PARDISO unavailable ({_pardiso.load_error()}); using SuperLU, "
+        f"which is several times slower. On x86-64 Linux: pip install mkl.",
+        file=sys.stderr,
+    )
 
 
 def available(name: str) -> bool:
@@ -75,8 +77,11 @@ def choose(name: str, dim: int, ndof: int) -> str:
         limit = PARDISO_MAX_DOFS_3D if direct == "pardiso" else DIRECT_MAX_DOFS_3D
         return direct if ndof <= limit else "block_jacobi"
     if not available(name):
-        why = (_pardiso.load_error() or f"{ENV} = {os.environ.get(ENV)!r}"
-               if name == "pardiso" else "pyamg is not installed (pip install pyamg)")  # fmt: skip
+        why = (
+            _pardiso.load_error() or f"{ENV} = {os.environ.get(ENV)!r}"
+            if name == "pardiso"
+            else "pyamg is not installed (pip install pyamg)"
+        )
         raise ValueError(f"solver: {name!r} is not available here: {why}; use 'auto'.")
     return name
 
@@ -101,8 +106,16 @@ class HostSolver:
             resolved).
     """
 
-    def __init__(self, pattern, method: str = "auto", dim: int = 2, rtol=1e-12,
-                 cache_size: int = 4, points=None, cache: FactorCache | None = None):  # fmt: skip
+    def __init__(
+        self,
+        pattern,
+        method: str = "auto",
+        dim: int = 2,
+        rtol=1e-12,
+        cache_size: int = 4,
+        points=None,
+        cache: FactorCache | None = None,
+    ):
         self.pattern, self.dim, self.rtol = pattern, dim, rtol
         self.method = choose(method, dim, pattern.shape[0])
         self.restart, self.maxiter = 200, 50  # GMRES: Krylov size, restarts
@@ -122,8 +135,9 @@ class HostSolver:
         # Own index arrays: scipy sorts a non-canonical CSR's indices in place (max(axis),
         # sum_duplicates), and shared ones would corrupt the pattern for every later matrix.
         p = self.pattern
-        return sp.csr_matrix((np.asarray(data, np.float64), np.array(p.indices),
-                              np.array(p.indptr)), shape=p.shape)  # fmt: skip
+        return sp.csr_matrix(
+            (np.asarray(data, np.float64), np.array(p.indices), np.array(p.indptr)), shape=p.shape
+        )
 
     def _make(self, data):
         if not np.all(np.isfinite(data)):

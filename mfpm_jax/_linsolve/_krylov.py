@@ -36,8 +36,9 @@ class KrylovFactor:
             self._AT = self.A.T.tocsr()
         op = self._AT if transpose else self.A
         b64 = np.asarray(b, np.float64)
-        M = spla.LinearOperator(op.shape, lambda v: self.precondition(v, transpose),
-                                dtype=np.float64)  # fmt: skip
+        M = spla.LinearOperator(
+            op.shape, lambda v: self.precondition(v, transpose), dtype=np.float64
+        )
         cols = b64.reshape(b64.shape[0], -1)
         out = np.empty_like(cols)
         self.iterations = 0
@@ -47,9 +48,17 @@ class KrylovFactor:
             def step(_, count=count):
                 count[0] += 1
 
-            x, info = spla.gmres(op, cols[:, j], M=M, rtol=self.rtol, atol=0.0,
-                                 restart=self.restart, maxiter=self.maxiter,
-                                 callback=step, callback_type="pr_norm")  # fmt: skip
+            x, info = spla.gmres(
+                op,
+                cols[:, j],
+                M=M,
+                rtol=self.rtol,
+                atol=0.0,
+                restart=self.restart,
+                maxiter=self.maxiter,
+                callback=step,
+                callback_type="pr_norm",
+            )
             self.iterations += count[0]
             if info != 0:
                 res = np.linalg.norm(op @ x - cols[:, j]) / max(np.linalg.norm(cols[:, j]), 1e-300)

@@ -69,10 +69,24 @@ def _load():
         lib.MKL_Set_Interface_Layer(0)
         p = ctypes.POINTER
         i32 = ctypes.c_int32
-        lib.pardiso.argtypes = [ctypes.c_void_p, p(i32), p(i32), p(i32), p(i32), p(i32),
-                                ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
-                                ctypes.c_void_p, p(i32), ctypes.c_void_p, p(i32),
-                                ctypes.c_void_p, ctypes.c_void_p, p(i32)]  # fmt: skip
+        lib.pardiso.argtypes = [
+            ctypes.c_void_p,
+            p(i32),
+            p(i32),
+            p(i32),
+            p(i32),
+            p(i32),
+            ctypes.c_void_p,
+            ctypes.c_void_p,
+            ctypes.c_void_p,
+            ctypes.c_void_p,
+            p(i32),
+            ctypes.c_void_p,
+            p(i32),
+            ctypes.c_void_p,
+            ctypes.c_void_p,
+            p(i32),
+        ]
         lib.pardiso.restype = None
         _LIB = lib
         return lib
@@ -97,12 +111,19 @@ def set_threads(n: int) -> None:
         lib.MKL_Set_Num_Threads(ctypes.c_int(int(n)))
 
 
-_ERRORS = {-1: "input inconsistent", -2: "not enough memory", -3: "reordering problem",
-           -4: "zero pivot, numerical factorization or iterative refinement problem",
-           -5: "unclassified (internal) error", -6: "reordering failed",
-           -7: "diagonal matrix is singular", -8: "32-bit integer overflow problem",
-           -9: "not enough memory for OOC", -10: "error opening OOC files",
-           -11: "read/write error with OOC files"}  # fmt: skip
+_ERRORS = {
+    -1: "input inconsistent",
+    -2: "not enough memory",
+    -3: "reordering problem",
+    -4: "zero pivot, numerical factorization or iterative refinement problem",
+    -5: "unclassified (internal) error",
+    -6: "reordering failed",
+    -7: "diagonal matrix is singular",
+    -8: "32-bit integer overflow problem",
+    -9: "not enough memory for OOC",
+    -10: "error opening OOC files",
+    -11: "read/write error with OOC files",
+}
 
 
 class PardisoError(RuntimeError):
@@ -179,15 +200,23 @@ class PardisoFactor:
         err = i32(0)
         null = ctypes.c_void_p()
         self._lib.pardiso(
-            self._pt.ctypes.data_as(ctypes.c_void_p), ctypes.byref(i32(1)), ctypes.byref(i32(1)),
-            ctypes.byref(i32(self.MTYPE)), ctypes.byref(i32(phase)), ctypes.byref(i32(self.n)),
-            self._a.ctypes.data_as(ctypes.c_void_p), self._ia.ctypes.data_as(ctypes.c_void_p),
-            self._ja.ctypes.data_as(ctypes.c_void_p), self._perm.ctypes.data_as(ctypes.c_void_p),
-            ctypes.byref(i32(nrhs)), self._iparm.ctypes.data_as(ctypes.c_void_p),
+            self._pt.ctypes.data_as(ctypes.c_void_p),
+            ctypes.byref(i32(1)),
+            ctypes.byref(i32(1)),
+            ctypes.byref(i32(self.MTYPE)),
+            ctypes.byref(i32(phase)),
+            ctypes.byref(i32(self.n)),
+            self._a.ctypes.data_as(ctypes.c_void_p),
+            self._ia.ctypes.data_as(ctypes.c_void_p),
+            self._ja.ctypes.data_as(ctypes.c_void_p),
+            self._perm.ctypes.data_as(ctypes.c_void_p),
+            ctypes.byref(i32(nrhs)),
+            self._iparm.ctypes.data_as(ctypes.c_void_p),
             ctypes.byref(i32(0)),
             null if b is None else b.ctypes.data_as(ctypes.c_void_p),
-            null if x is None else x.ctypes.data_as(ctypes.c_void_p), ctypes.byref(err),
-        )  # fmt: skip
+            null if x is None else x.ctypes.data_as(ctypes.c_void_p),
+            ctypes.byref(err),
+        )
         if err.value != 0:
             if phase in (11, 22, 12):
                 self.close()
@@ -220,12 +249,23 @@ class PardisoFactor:
             err = i32(0)
             null = ctypes.c_void_p()
             self._lib.pardiso(
-                self._pt.ctypes.data_as(ctypes.c_void_p), ctypes.byref(i32(1)),
-                ctypes.byref(i32(1)), ctypes.byref(i32(self.MTYPE)), ctypes.byref(i32(-1)),
-                ctypes.byref(i32(self.n)), null, null, null, null, ctypes.byref(i32(1)),
-                self._iparm.ctypes.data_as(ctypes.c_void_p), ctypes.byref(i32(0)), null, null,
+                self._pt.ctypes.data_as(ctypes.c_void_p),
+                ctypes.byref(i32(1)),
+                ctypes.byref(i32(1)),
+                ctypes.byref(i32(self.MTYPE)),
+                ctypes.byref(i32(-1)),
+                ctypes.byref(i32(self.n)),
+                null,
+                null,
+                null,
+                null,
+                ctypes.byref(i32(1)),
+                self._iparm.ctypes.data_as(ctypes.c_void_p),
+                ctypes.byref(i32(0)),
+                null,
+                null,
                 ctypes.byref(err),
-            )  # fmt: skip
+            )
 
     def __del__(self):
         try:

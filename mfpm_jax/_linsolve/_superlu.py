@@ -42,8 +42,9 @@ def splu(A: sp.csr_matrix):
     row_max = abs(A).max(axis=1).toarray().ravel()
     if not row_max.max() <= ROW_SPREAD_MAX * row_max.min():
         return spla.splu(Ac, permc_spec="COLAMD")
-    fac = spla.splu(Ac, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.1,
-                    options={"SymmetricMode": True})  # fmt: skip
+    fac = spla.splu(
+        Ac, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.1, options={"SymmetricMode": True}
+    )
     b = np.random.default_rng(0).standard_normal(A.shape[0])
     if not backward_error(A, fac.solve(b), b) <= SPLU_CHECK_RTOL:
         del fac

@@ -19,11 +19,17 @@ def default_k(name: str, jitter: float = 0.0):
     if name in ("impulse_bar", "impulse_bar_3d"):
         dim = 2 if name == "impulse_bar" else 3
         return (_bar.BAR_K_JITTERED if jitter else _bar.BAR_K)[dim]
-    table = {"kirsch": _kirsch.KIRSCH_DEFAULTS, "lame_sphere": _lame.LAME_DEFAULTS,
-             "rod_1d": _rod.ROD_DEFAULTS, "annulus": _annulus.ANNULUS_DEFAULTS}  # fmt: skip
+    table = {
+        "kirsch": _kirsch.KIRSCH_DEFAULTS,
+        "lame_sphere": _lame.LAME_DEFAULTS,
+        "rod_1d": _rod.ROD_DEFAULTS,
+        "annulus": _annulus.ANNULUS_DEFAULTS,
+    }
     if name not in table:
-        raise ValueError(f"default_k: unknown scene {name!r}; choose from {sorted(table)} or "
-                         f"impulse_bar, impulse_bar_3d.")  # fmt: skip
+        raise ValueError(
+            f"default_k: unknown scene {name!r}; choose from {sorted(table)} or "
+            f"impulse_bar, impulse_bar_3d."
+        )
     from .._stencils import STENCIL_K
     from ._base import resolve_k
 

@@ -15,9 +15,15 @@ __all__ = ["annulus", "ANNULUS_DEFAULTS"]
 
 # k = 13 with kernel weights and the default Caughey damping: second order at fixed CFL, and
 # better than k = 9 / voronoi (benchmarks/README.md, Stability).
-ANNULUS_DEFAULTS = {"k": 13, "weights": "kernel", "order": None, "t_end": 1.0, "dt": None,
-                    "save_every": None, "stabilization": DEFAULT_STABILIZATION}  # fmt: skip
-
+ANNULUS_DEFAULTS = {
+    "k": 13,
+    "weights": "kernel",
+    "order": None,
+    "t_end": 1.0,
+    "dt": None,
+    "save_every": None,
+    "stabilization": DEFAULT_STABILIZATION,
+}
 
 
 def annulus(n=4000, layout=None, jitter=0.0, seed=0) -> Scene:
@@ -30,26 +36,40 @@ def annulus(n=4000, layout=None, jitter=0.0, seed=0) -> Scene:
     E, nu, rho = 1.0, 0.25, 1.0
     p, tags, nrm = _layouts.annulus_layout(n, layout, jitter, seed)
     unit = lambda x: x / jnp.linalg.norm(x, axis=1, keepdims=True)
-    trac = lambda x, t: jnp.einsum("nab,nb->na", _exact.annulus_stress(x, t, E, nu, "strain"),
-                                   unit(x))  # fmt: skip
-    bcs = {1: Displacement(lambda x, t: _exact.annulus_displacement(x, t)), 2: Traction(trac),
-           3: Symmetry(), 4: Symmetry()}  # fmt: skip
+    trac = lambda x, t: jnp.einsum(
+        "nab,nb->na", _exact.annulus_stress(x, t, E, nu, "strain"), unit(x)
+    )
+    bcs = {
+        1: Displacement(lambda x, t: _exact.annulus_displacement(x, t)),
+        2: Traction(trac),
+        3: Symmetry(),
+        4: Symmetry(),
+    }
     body = lambda x, t: _exact.annulus_body_force(x, t, E, nu, rho, "strain")
     problem = Problem(cloud(p, tags, nrm), Material(E=E, nu=nu, rho=rho), bcs, body)
     return Scene(
-        "annulus", problem,
+        "annulus",
+        problem,
         lambda x, t=0.0: _exact.annulus_displacement(jnp.asarray(x), t),
         lambda x, t=0.0: _exact.annulus_stress(jnp.asarray(x), t, E, nu, "strain"),
         dict(ANNULUS_DEFAULTS),
-        _annulus_report, dynamic=True,
-    )  # fmt: skip
+        _annulus_report,
+        dynamic=True,
+    )
 
 
 def _annulus_report(scene, disc, opts):
     v0 = lambda x: _exact.annulus_velocity(x, 0.0)
-    traj = simulate(disc, opts["t_end"], dt=opts.get("dt"), save_every=opts.get("save_every") or 1,
-                    v0=v0, throw=False, progress=opts.get("progress", False),
-                    stabilization=opts.get("stabilization"))  # fmt: skip
+    traj = simulate(
+        disc,
+        opts["t_end"],
+        dt=opts.get("dt"),
+        save_every=opts.get("save_every") or 1,
+        v0=v0,
+        throw=False,
+        progress=opts.get("progress", False),
+        stabilization=opts.get("stabilization"),
+    )
     x = np.asarray(disc.points)
     t = np.asarray(traj.times)
     u = np.asarray(traj.displacement)
@@ -61,5 +81,3 @@ def _annulus_report(scene, disc, opts):
     errors = {"displacement_l2": errs[-1], "displacement_l2_max": max(errs)}
     quantities = {"critical_dt": critical_dt(disc, stabilization=opts.get("stabilization"))}
     return traj, errors, quantities, {"t": t[1:], "err": np.array(errs)}
-
-

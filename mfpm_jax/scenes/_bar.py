@@ -25,8 +25,15 @@ __all__ = ["impulse_bar", "impulse_bar_3d", "BAR_K", "BAR_K_JITTERED", "BAR_DEFA
 # throughout: they cut the undamped growth 2-5x.
 BAR_K = {2: 9, 3: 27}
 BAR_K_JITTERED = {2: 13, 3: 27}
-BAR_DEFAULTS = {"weights": "kernel", "order": None, "t_end": 3.0, "dt": None,
-                "save_every": None, "stabilization": DEFAULT_STABILIZATION}  # fmt: skip
+BAR_DEFAULTS = {
+    "weights": "kernel",
+    "order": None,
+    "t_end": 3.0,
+    "dt": None,
+    "save_every": None,
+    "stabilization": DEFAULT_STABILIZATION,
+}
+
 
 def _bar_scene(name, n, layout, jitter, seed, dim):
     B = BAR
@@ -45,19 +52,22 @@ def _bar_scene(name, n, layout, jitter, seed, dim):
     def exact_u(x, t=0.0):
         x = jnp.asarray(x)
         # n_terms=None: as many series terms as t needs (t concrete)
-        ux = _exact.bar_displacement_x(x[:, 0], t, B["E"], B["L"], c, B["sigma0"], B["b"],
-                                       B["t0"], n_terms=None)  # fmt: skip
+        ux = _exact.bar_displacement_x(
+            x[:, 0], t, B["E"], B["L"], c, B["sigma0"], B["b"], B["t0"], n_terms=None
+        )
         return jnp.zeros_like(x).at[:, 0].set(ux)
 
     def exact_s(x, t=0.0):
         x = jnp.asarray(x)
-        sxx = _exact.bar_stress_xx(x[:, 0], t, B["L"], c, B["sigma0"], B["b"], B["t0"],
-                                   n_terms=None)  # fmt: skip
+        sxx = _exact.bar_stress_xx(
+            x[:, 0], t, B["L"], c, B["sigma0"], B["b"], B["t0"], n_terms=None
+        )
         return jnp.zeros((len(x), dim, dim), x.dtype).at[:, 0, 0].set(sxx)
 
     k = (BAR_K_JITTERED if jitter else BAR_K)[dim]
-    return Scene(name, problem, exact_u, exact_s, {"k": k, **BAR_DEFAULTS},
-                 _bar_report, dynamic=True)  # fmt: skip
+    return Scene(
+        name, problem, exact_u, exact_s, {"k": k, **BAR_DEFAULTS}, _bar_report, dynamic=True
+    )
 
 
 def impulse_bar(n=2000, layout=None, jitter=0.0, seed=0) -> Scene:
@@ -88,8 +98,15 @@ def _sigma_xx_observer(disc, material, rows):
     names = ("x", "y", "z")[: disc.dim]
     x = disc.points
     w = jnp.asarray(s.proj_weights[rows], x.dtype)
-    D, _, _ = build_weights(x[rows], x[s.neighbours[rows]], w, names=names, variant=s.variant,
-                            kernel=s.weights == "kernel", order=s.order)  # fmt: skip
+    D, _, _ = build_weights(
+        x[rows],
+        x[s.neighbours[rows]],
+        w,
+        names=names,
+        variant=s.variant,
+        kernel=s.weights == "kernel",
+        order=s.order,
+    )
     nbr = s.neighbours[rows]
     lam, mu = material.lame(disc.dim)
 
@@ -108,25 +125,39 @@ def _bar_report(scene, disc, opts):
     if opts.get("keep_frames"):  # the frames too, for a field output of the last one
         sigma = observe
         observe = lambda t, u: (sigma(t, u), u)
-    traj = simulate(disc, opts["t_end"], dt=opts.get("dt"), save_every=opts.get("save_every") or 1,
-                    observe=observe, throw=False,
-                    progress=opts.get("progress", False),
-                    stabilization=opts.get("stabilization"))  # fmt: skip
+    traj = simulate(
+        disc,
+        opts["t_end"],
+        dt=opts.get("dt"),
+        save_every=opts.get("save_every") or 1,
+        observe=observe,
+        throw=False,
+        progress=opts.get("progress", False),
+        stabilization=opts.get("stabilization"),
+    )
     x = np.asarray(disc.points)[rows, 0]
     t = np.asarray(traj.times)
     c = float(np.sqrt(BAR["E"] / BAR["rho"]))
-    ex = np.asarray(_exact.bar_stress_xx(x[None, :], t[:, None], BAR["L"], c, BAR["sigma0"],
-                                         BAR["b"], BAR["t0"],
-                                         n_terms=bar_n_terms(t[-1], BAR["L"], c)))  # fmt: skip
+    ex = np.asarray(
+        _exact.bar_stress_xx(
+            x[None, :],
+            t[:, None],
+            BAR["L"],
+            c,
+            BAR["sigma0"],
+            BAR["b"],
+            BAR["t0"],
+            n_terms=bar_n_terms(t[-1], BAR["L"], c),
+        )
+    )
     if opts.get("keep_frames"):
         sigma_rows, frames = traj.observed
         traj = dataclasses.replace(traj, displacement=frames, observed=sigma_rows)
     num = np.asarray(traj.observed)
     s0 = abs(BAR["sigma0"])
-    errors = {"stress_l2": float(np.sqrt(np.mean((num - ex) ** 2)) / s0),
-              "stress_max": float(np.max(np.abs(num - ex)) / s0)}  # fmt: skip
+    errors = {
+        "stress_l2": float(np.sqrt(np.mean((num - ex) ** 2)) / s0),
+        "stress_max": float(np.max(np.abs(num - ex)) / s0),
+    }
     crit = critical_dt(disc, stabilization=opts.get("stabilization"))
-    return traj, errors, {"critical_dt": crit}, {"x": x, "t": t, "num": num,
-                                                               "exact": ex}  # fmt: skip
-
-
+    return traj, errors, {"critical_dt": crit}, {"x": x, "t": t, "num": num, "exact": ex}

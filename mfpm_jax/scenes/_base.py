@@ -84,8 +84,12 @@ def discretize_kwargs(opts: dict) -> dict:
     measured for order 2 only); an order missing from it takes the library's default
     stencils for that order.
     """
-    kw = {"k": resolve_k(opts), "weights": opts.get("weights", "voronoi"),
-          "variant": opts.get("variant", "mfpm"), "solver": opts.get("solver", "auto")}  # fmt: skip
+    kw = {
+        "k": resolve_k(opts),
+        "weights": opts.get("weights", "voronoi"),
+        "variant": opts.get("variant", "mfpm"),
+        "solver": opts.get("solver", "auto"),
+    }
     if opts.get("order") is not None:
         kw["order"] = opts["order"]
     return kw
@@ -109,8 +113,12 @@ def run_static_scene(scene: Scene, opts: dict) -> Report:
     tim = dict(disc.timings)
     if opts.get("timing", True):
         # A second solve with fresh values times the warm path (no compile, no cached LU).
-        warm = solve_static(disc, material=dataclasses.replace(
-            scene.problem.material, E=scene.problem.material.E * (1 + 1e-12)))  # fmt: skip
+        warm = solve_static(
+            disc,
+            material=dataclasses.replace(
+                scene.problem.material, E=scene.problem.material.E * (1 + 1e-12)
+            ),
+        )
         jax.block_until_ready(warm.displacement)
         solve_t = time.perf_counter() - t2
         tim.update({"solve": solve_t, "compile": max(t2 - t1 - solve_t, 0.0)})
@@ -118,13 +126,27 @@ def run_static_scene(scene: Scene, opts: dict) -> Report:
         tim.update({"solve": t2 - t1, "compile": None})
     tim["total"] = t2 - t0
     errors, quantities = scene.report(scene, disc, sol, opts)
-    return Report(scene.name, disc.dim, disc.n, disc.k, opts["weights"], errors, quantities,
-                  tim, None, 0, True, None, disc.stencil_quality(), disc, sol)
+    return Report(
+        scene.name,
+        disc.dim,
+        disc.n,
+        disc.k,
+        opts["weights"],
+        errors,
+        quantities,
+        tim,
+        None,
+        0,
+        True,
+        None,
+        disc.stencil_quality(),
+        disc,
+        sol,
+    )
 
 
 def cloud(points, tags, normals):
     return Cloud(points, tags=tags, normals=normals)
-
 
 
 def run_dynamic_scene(scene: Scene, opts: dict) -> Report:
@@ -143,6 +165,21 @@ def run_dynamic_scene(scene: Scene, opts: dict) -> Report:
         growth = spectrum(disc, stabilization=opts.get("stabilization")).growth_rate
     crit = quantities.get("critical_dt")
     stable = int(traj.result) == 0 and (crit is None or traj.dt <= crit * (1 + 1e-9))
-    return Report(scene.name, disc.dim, disc.n, disc.k, opts.get("weights", "kernel"), errors,
-                  quantities, tim, traj.dt, traj.n_steps, bool(stable), growth,
-                  disc.stencil_quality(), disc, traj, series)  # fmt: skip
+    return Report(
+        scene.name,
+        disc.dim,
+        disc.n,
+        disc.k,
+        opts.get("weights", "kernel"),
+        errors,
+        quantities,
+        tim,
+        traj.dt,
+        traj.n_steps,
+        bool(stable),
+        growth,
+        disc.stencil_quality(),
+        disc,
+        traj,
+        series,
+    )

@@ -262,9 +262,7 @@ def _bar_stress_series(x1d, t, L, c, sigma0, b, t0, N):
     return jnp.sum(sign * (f(tau_m) + f(tau_p)), axis=-1)
 
 
-def bar_displacement_x(
-    x1d, t, E=100.0, L=1.0, c=1.0, sigma0=-100.0, b=100.0, t0=0.3, n_terms=None
-):
+def bar_displacement_x(x1d, t, E=100.0, L=1.0, c=1.0, sigma0=-100.0, b=100.0, t0=0.3, n_terms=None):
     """Exact axial displacement of the bar (METHOD.md), with ``u(0, t) = 0``.
 
     ``u = (c/E) sum_n (-1)^n [g(t - ((2n+1)L - x)/c) - g(t - ((2n+1)L + x)/c)]``, with

@@ -29,16 +29,23 @@ def kirsch(n=4000, layout=None, jitter=0.0, seed=0, *, plane="stress", grading=1
     """
     E, nu, s0, a = KIRSCH["E"], KIRSCH["nu"], KIRSCH["sigma0"], KIRSCH["a"]
     p, tags, nrm = _layouts.kirsch_layout(n, layout, jitter, seed, a=a, grading=grading)
-    face = lambda n_: (lambda x, t: _exact.kirsch_stress(x, s0, a) @ jnp.asarray(n_, x.dtype))
-    bcs = {1: Traction(0.0), 2: Symmetry(), 3: Symmetry(),
-           4: Traction(face([1.0, 0.0])), 5: Traction(face([0.0, 1.0]))}  # fmt: skip
+    face = lambda n_: lambda x, t: _exact.kirsch_stress(x, s0, a) @ jnp.asarray(n_, x.dtype)
+    bcs = {
+        1: Traction(0.0),
+        2: Symmetry(),
+        3: Symmetry(),
+        4: Traction(face([1.0, 0.0])),
+        5: Traction(face([0.0, 1.0])),
+    }
     problem = Problem(cloud(p, tags, nrm), Material(E=E, nu=nu, rho=1.0, plane=plane), bcs)
     return Scene(
-        "kirsch", problem,
+        "kirsch",
+        problem,
         lambda x, t=0.0: _exact.kirsch_displacement(jnp.asarray(x), E, nu, s0, a, plane),
         lambda x, t=0.0: _exact.kirsch_stress(jnp.asarray(x), s0, a),
-        dict(KIRSCH_DEFAULTS), _kirsch_report,
-    )  # fmt: skip
+        dict(KIRSCH_DEFAULTS),
+        _kirsch_report,
+    )
 
 
 def _kirsch_report(scene, disc, sol, opts):
@@ -58,5 +65,3 @@ def _kirsch_report(scene, disc, sol, opts):
         "stress_l2": rel_l2(sol.stress, scene.exact_stress(x)),
     }
     return errors, {"sif": sif}
-
-

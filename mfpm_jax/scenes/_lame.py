@@ -43,17 +43,20 @@ def lame_sphere(n=4000, layout=None, jitter=0.0, seed=0, *, radial_refinement=1.
     """
     E, nu, pr = 1.0, 0.3, 1.0
     layout = "cubesphere" if layout is None else layout
-    p, tags, nrm = _layouts.lame_sphere_layout(n, layout, jitter, seed,
-                                               radial_refinement=radial_refinement)
+    p, tags, nrm = _layouts.lame_sphere_layout(
+        n, layout, jitter, seed, radial_refinement=radial_refinement
+    )
     inner = lambda x, t: pr * x / jnp.linalg.norm(x, axis=1, keepdims=True)  # -p n, n = -x/r
     bcs = {1: Traction(inner), 2: Traction(0.0), 3: Symmetry(), 4: Symmetry(), 5: Symmetry()}
     problem = Problem(cloud(p, tags, nrm), Material(E=E, nu=nu, rho=1.0), bcs)
     return Scene(
-        "lame_sphere", problem,
+        "lame_sphere",
+        problem,
         lambda x, t=0.0: _exact.lame_displacement(jnp.asarray(x), E, nu, pr),
         lambda x, t=0.0: _exact.lame_stress(jnp.asarray(x), pr),
-        dict(LAME_DEFAULTS), _l2_report,
-    )  # fmt: skip
+        dict(LAME_DEFAULTS),
+        _l2_report,
+    )
 
 
 def _l2_report(scene, disc, sol, opts):
@@ -62,5 +65,3 @@ def _l2_report(scene, disc, sol, opts):
         "displacement_l2": rel_l2(sol.displacement, scene.exact_displacement(x)),
         "stress_l2": rel_l2(sol.stress, scene.exact_stress(x)),
     }, {}
-
-

@@ -514,8 +514,9 @@ def _cubesphere_pattern(M: int) -> np.ndarray:
     t[0], t[-1] = 0.0, 1.0
     a, b = (g.ravel() for g in np.meshgrid(t, t, indexing="ij"))
     one = np.ones_like(a)
-    p = np.concatenate([np.stack([a, b, one], 1), np.stack([one, a, b], 1),
-                        np.stack([b, one, a], 1)])  # fmt: skip
+    p = np.concatenate(
+        [np.stack([a, b, one], 1), np.stack([one, a, b], 1), np.stack([b, one, a], 1)]
+    )
     p /= np.linalg.norm(p, axis=1, keepdims=True)
     _, first = np.unique(np.round(p * 1e12).astype(np.int64), axis=0, return_index=True)
     return p[np.sort(first)]

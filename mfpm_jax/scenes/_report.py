@@ -57,8 +57,21 @@ class Report:
     solution: object = dataclasses.field(default=None, repr=False)
     series: dict | None = dataclasses.field(default=None, repr=False)
 
-    _KEYS = ("scene", "dim", "n_particles", "k", "weights", "errors", "quantities", "timings",
-             "dt", "n_steps", "stable", "growth_rate", "stencils")  # fmt: skip
+    _KEYS = (
+        "scene",
+        "dim",
+        "n_particles",
+        "k",
+        "weights",
+        "errors",
+        "quantities",
+        "timings",
+        "dt",
+        "n_steps",
+        "stable",
+        "growth_rate",
+        "stencils",
+    )
 
     def to_dict(self) -> dict:
         """The JSON-able report (plain Python numbers)."""

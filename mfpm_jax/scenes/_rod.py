@@ -32,18 +32,22 @@ def rod_1d(n=200, layout=None, jitter=0.0, seed=0) -> Scene:
     bcs = {1: Displacement(u0), 2: Traction(tr)}
     problem = Problem(cloud(p, tags, nrm), Material(E=1.0, nu=0.0, rho=1.0), bcs, body)
     return Scene(
-        "rod_1d", problem,
+        "rod_1d",
+        problem,
         lambda x, t=0.0: _exact.rod_displacement(jnp.asarray(x)),
         lambda x, t=0.0: _exact.rod_strain(jnp.asarray(x))[..., None],
-        dict(ROD_DEFAULTS), _rod_report,
-    )  # fmt: skip
+        dict(ROD_DEFAULTS),
+        _rod_report,
+    )
 
 
 def _rod_report(scene, disc, sol, opts):
     x = np.asarray(disc.points)
     omega, ferr = rod_frequencies(disc.n, k=opts.get("k"))
-    return {"displacement_l2": rel_l2(sol.displacement, scene.exact_displacement(x)),
-            "frequency_error": ferr}, {"frequencies": [float(w) for w in omega]}  # fmt: skip
+    return {
+        "displacement_l2": rel_l2(sol.displacement, scene.exact_displacement(x)),
+        "frequency_error": ferr,
+    }, {"frequencies": [float(w) for w in omega]}
 
 
 def rod_frequencies(n=200, layout=None, jitter=0.0, seed=0, k=None, n_modes=5):
@@ -57,12 +61,13 @@ def rod_frequencies(n=200, layout=None, jitter=0.0, seed=0, k=None, n_modes=5):
     """
     k = 3 if k is None else k
     p, tags, nrm = _layouts.rod_layout(n, layout, jitter, seed)
-    prob = Problem(cloud(p, tags, nrm), Material(E=1.0, nu=0.0, rho=1.0),
-                   {1: Displacement(0.0), 2: Traction(0.0)})  # fmt: skip
+    prob = Problem(
+        cloud(p, tags, nrm),
+        Material(E=1.0, nu=0.0, rho=1.0),
+        {1: Displacement(0.0), 2: Traction(0.0)},
+    )
     A = dense_condensed(discretize(prob, k=k))
     lam = np.linalg.eigvals(A)
     omega = np.sort(np.sqrt(np.abs(lam)))[:n_modes]
     exact = np.asarray(_exact.rod_frequencies(n_modes))
     return omega, float(np.max(np.abs(omega - exact) / exact))
-
-

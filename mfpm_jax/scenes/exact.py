@@ -11,8 +11,16 @@ from ._report import rel_l2
 KIRSCH = {"E": 1e5, "nu": 0.33, "sigma0": 100.0, "a": 0.2}
 """Kirsch plate: Young's modulus, Poisson's ratio, remote stress, hole radius (plane stress)."""
 
-BAR = {"E": 100.0, "rho": 100.0, "nu": 0.0, "sigma0": -100.0, "b": 100.0, "t0": 0.3,
-       "L": 1.0, "H": 0.2}  # fmt: skip
+BAR = {
+    "E": 100.0,
+    "rho": 100.0,
+    "nu": 0.0,
+    "sigma0": -100.0,
+    "b": 100.0,
+    "t0": 0.3,
+    "L": 1.0,
+    "H": 0.2,
+}
 """Impulse bar: material, load amplitude sigma0, load shape b and t0, length L, height H."""
 
 __all__ = [*_names, "rel_l2", "KIRSCH", "BAR", "bar_n_terms"]
