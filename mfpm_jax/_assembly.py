@@ -23,6 +23,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.sparse as sp
 
 from ._rows import RowPlan
 
@@ -96,9 +97,7 @@ def build_pattern(nbr: np.ndarray, mask: np.ndarray, plan: RowPlan, dim: int) ->
     t_keep = np.flatnonzero(keep_t.ravel())
     rows = np.concatenate([rows_n.ravel()[n_keep], rows_t.ravel()[t_keep], rows_v.ravel()])
     cols = np.concatenate([cols_n.ravel()[n_keep], cols_t.ravel()[t_keep], cols_v.ravel()])
-    key = rows.astype(np.int64) * ndof + cols
-    uniq, to_csr = np.unique(key, return_inverse=True)
-    r_u, c_u = uniq // ndof, uniq % ndof
+    r_u, c_u, to_csr = _coo_to_csr(rows.astype(np.int64), cols.astype(np.int64), ndof)
     counts = np.bincount(r_u, minlength=ndof)
     if np.any(counts == 0):
         missing = np.flatnonzero(counts == 0)[:5]
@@ -115,6 +114,27 @@ def build_pattern(nbr: np.ndarray, mask: np.ndarray, plan: RowPlan, dim: int) ->
         to_csr.astype(np.int64),
         t_unique,
     )
+
+
+def _coo_to_csr(rows, cols, ndof):
+    """Unique ``(row, col)`` pairs in CSR order and the CSR position of every COO entry.
+
+    scipy's compiled COO -> CSR conversion does the sorting; each COO entry carries its own
+    index as data, which reads back as the permutation when no pair repeats (the usual case:
+    a row's neighbours are distinct). Repeated pairs fall back to ``np.unique``.
+    """
+    n = len(rows)
+    ids = np.arange(1, n + 1, dtype=np.float64)  # exact in float64 below 2^53
+    a = sp.csr_matrix((ids, (rows, cols)), shape=(ndof, ndof))
+    a.sum_duplicates()
+    if a.nnz == n:
+        a.sort_indices()
+        to_csr = np.empty(n, dtype=np.int64)
+        to_csr[a.data.astype(np.int64) - 1] = np.arange(n)
+        r_u = np.repeat(np.arange(ndof), np.diff(a.indptr))
+        return r_u, a.indices.astype(np.int64), to_csr
+    uniq, to_csr = np.unique(rows * ndof + cols, return_inverse=True)
+    return uniq // ndof, uniq % ndof, to_csr
 
 
 def matrix_values(pattern: Pattern, plan: RowPlan, d2: dict, d1: dict, lam, mu, dim: int):

@@ -148,9 +148,9 @@ class Discretization:
             return self._d1_all
 
         def build():
-            names = first_names(self.dim)
-            w, _, _ = _weights(self.structure, self.points, np.arange(self.n), names)
-            return jnp.stack([w[a] for a in names], axis=-1)
+            # The same kernel calls as discretize's, so their compiled programs are reused.
+            w, _ = _all_weights(self.structure, self.points)
+            return jnp.stack([w[a] for a in first_names(self.dim)], axis=-1)
 
         return self._cached("d1_all", build)
 
@@ -201,12 +201,16 @@ class Discretization:
         }
 
 
-def _weights(structure: Structure, points, rows, names):
+def _weights(structure: Structure, points, rows, names, width=None):
+    """Weights of ``names`` at ``rows``, computed on the first ``width`` table columns.
+
+    Padding comes last, so by default the rows' own widest stencil bounds the columns worth
+    computing; the result is padded with zeros to the table's width.
+    """
     x = jnp.asarray(points)
     K = structure.neighbours.shape[1]
-    # Padding comes last, so the rows' own widest stencil bounds the columns worth computing
-    # (interior rows are narrower than the boundary rows at orders 3 and 4); the rest is 0.
-    width = max(int(structure.mask[rows].sum(axis=1).max()), 2) if len(rows) else K
+    if width is None:
+        width = max(int(structure.mask[rows].sum(axis=1).max()), 2) if len(rows) else K
     nbr = structure.neighbours[rows, :width]
     w = jnp.asarray(structure.proj_weights[rows, :width], x.dtype)
     out, h, pivot = build_weights_on_table(
@@ -223,8 +227,52 @@ def _weights(structure: Structure, points, rows, names):
     return out, h, pivot
 
 
-def _operator_weights(structure: Structure, points):
-    """What the rows and the stresses need, from one kernel call over every particle.
+def _base_width(structure: Structure) -> int:
+    """Columns that every stencil but the grown ones fits in (the table before growth)."""
+    grown = structure.grown
+    if grown is None or not len(grown):
+        return max(int(structure.mask.sum(axis=1).max()), 2)
+    keep = np.ones(structure.n, dtype=bool)
+    keep[grown] = False
+    return max(int(structure.mask[keep].sum(axis=1).max()), 2)
+
+
+def _bucket(rows: np.ndarray) -> np.ndarray:
+    """``rows`` padded (repeating the last) to a power of two of at least 16, so that the
+    grown rows of clouds of different sizes share one compiled kernel."""
+    size = max(16, 1 << int(np.ceil(np.log2(max(len(rows), 1)))))
+    return np.concatenate([rows, np.full(size - len(rows), rows[-1], dtype=rows.dtype)])
+
+
+def _all_weights(structure: Structure, points, base=None):
+    """Every first and second derivative at every particle: ``({name: [N, K]}, [N] pivot)``.
+
+    All stencils but the grown ones fit in the table's width before growth, so one kernel call
+    on that width serves them (the shape, and the compiled kernel, that discretize's first pass
+    already used), and a second call on the few grown rows adds theirs. ``base`` is a result
+    of that first call on the table before growth, whose ungrown rows are the same.
+    """
+    names = first_names(structure.dim) + second_names(structure.dim)
+    if base is None:
+        w, _, pivot = _weights(
+            structure, points, np.arange(structure.n), names, width=_base_width(structure)
+        )
+    else:
+        w, pivot = base
+    grown = structure.grown
+    K = structure.neighbours.shape[1]
+    if w[names[0]].shape[1] < K:
+        w = {r: jnp.pad(v, ((0, 0), (0, K - v.shape[1]))) for r, v in w.items()}
+    if grown is not None and len(grown):
+        wg, _, pg = _weights(structure, points, _bucket(grown), names)
+        g = len(grown)
+        w = {r: v.at[grown].set(wg[r][:g]) for r, v in w.items()}
+        pivot = pivot.at[grown].set(pg[:g])
+    return w, pivot
+
+
+def _operator_weights(structure: Structure, points, base=None):
+    """What the rows and the stresses need, from the kernel calls of :func:`_all_weights`.
 
     Interior rows need second derivatives, traction rows and stresses first derivatives at
     every particle. One call for all of them compiles the kernel once, which at orders 3 and 4
@@ -236,7 +284,7 @@ def _operator_weights(structure: Structure, points):
     """
     dim, plan = structure.dim, structure.plan
     first, second = first_names(dim), second_names(dim)
-    w, _, pivot = _weights(structure, points, np.arange(structure.n), first + second)
+    w, pivot = _all_weights(structure, points, base)
     d2 = {r: w[r][plan.interior] for r in second} if len(plan.interior) else {}
     tp = plan.traction_particles
     d1 = {r: w[r][tp] for r in first} if len(tp) else {}
@@ -334,13 +382,13 @@ def discretize(
     plan = classify(cloud, problem.bcs)
     points = jnp.asarray(cloud.points, dtype=jnp.result_type(float))
     structure = _structure(cloud, st, int(k_in), weights, variant, volumes, plan, order)
-    weights_ = jax.block_until_ready(_operator_weights(structure, points))
+    base = jax.block_until_ready(_all_weights(structure, points))
     if order > 2:
-        grown = _grow(tree, cloud.points, st, structure, weights_[2], tie_rtol)
+        grown = _grow(tree, cloud.points, st, structure, base[1], tie_rtol)
         if grown is not st:
             st = grown
             structure = _structure(cloud, st, int(k_in), weights, variant, volumes, plan, order)
-            weights_ = jax.block_until_ready(_operator_weights(structure, points))
+    weights_ = jax.block_until_ready(_operator_weights(structure, points, base))
     timings["operators"] = lap()
     # The rows' own stencils must be regular; a value row's stencil only serves its stress.
     rows = np.concatenate([plan.interior, plan.traction_particles])

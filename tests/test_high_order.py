@@ -196,6 +196,16 @@ def test_ill_conditioned_stencils_grow_or_fail_clearly():
         kernel=True,
     )
     assert np.all(cond <= COND_MAX)
+    # Only the grown rows are rebuilt; the result is one build on the final table.
+    ops = grown.ops
+    inner, tp = grown.plan.interior, grown.plan.traction_particles
+    for r, v in grown.d2.items():
+        np.testing.assert_allclose(v, ops.weights[r][inner], rtol=1e-9, atol=1e-9)
+    for r, v in grown.d1.items():
+        np.testing.assert_allclose(v, ops.weights[r][tp], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(grown.pivot, ops.pivot, rtol=1e-9)
+    moved = grown.with_points(grown.points)
+    np.testing.assert_allclose(moved.d1["x"], grown.d1["x"], rtol=1e-12, atol=1e-12)
     # A thin strip two particles wide: no stencil in it can fit y^3 and y^4.
     x = np.linspace(0, 1, 60)
     pts = np.concatenate([np.stack([x, 0 * x], 1), np.stack([x + 0.004, 0.01 + 0 * x], 1)])

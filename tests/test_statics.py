@@ -256,3 +256,19 @@ def test_cli_kirsch_summary_plot_and_vtk(tmp_path, capsys):
 
     m = meshio.read(vtu)
     assert m.point_data["displacement"].shape == (m.points.shape[0], 3)
+
+
+@pytest.mark.parametrize("repeats", [False, True])
+def test_csr_pattern_maps_every_coo_entry(repeats):
+    """The COO -> CSR map that assembly sums through, with and without repeated pairs."""
+    from mfpm_jax._assembly import _coo_to_csr
+
+    rng = np.random.default_rng(3)
+    ndof = 40
+    pairs = rng.choice(ndof * ndof, size=300, replace=repeats)
+    rows, cols = pairs // ndof, pairs % ndof
+    r_u, c_u, to_csr = _coo_to_csr(rows, cols, ndof)
+    key = r_u * ndof + c_u
+    assert np.all(np.diff(key) > 0)  # unique pairs in CSR (row-major, sorted) order
+    np.testing.assert_array_equal(key[to_csr], pairs)  # every entry lands on its own pair
+    assert (len(key) < len(pairs)) == repeats
