@@ -311,6 +311,7 @@ def solve_kirsch_fem(
         sxx_vals.append(lam_star * (exx + eyy) + 2.0 * mu * exx)
     sif = float(np.mean(sxx_vals)) / sigma0
     sif_error = abs(3.0 - sif) / 3.0
+    hole_stress_max = _hole_stress_max(mesh, elem, u, pv, a, sigma0, lam_star, mu)
 
     # displacement error over all displacement nodes
     comp = np.zeros(basis.N, dtype=int)
@@ -330,6 +331,7 @@ def solve_kirsch_fem(
         "n_nodes": int(basis.N // 2),
         "sif": sif,
         "sif_error": float(sif_error),
+        "hole_stress_max": hole_stress_max,
         "displacement_l2": disp_l2,
         "timings": {
             "mesh": t_mesh,
@@ -346,6 +348,42 @@ def solve_kirsch_fem(
         "solver": solver_name,
         "skfem_version": getattr(skfem, "__version__", "?"),
     }
+
+
+def _hole_stress_max(mesh, elem, u, pv, a, sigma0, lam_star, mu):
+    """max over the hole vertices of |sigma_tt - exact| / sigma0, MFPM's ``hole_stress_max``.
+
+    The stress at a vertex is the average over the elements that share it of the element's
+    own (discontinuous) stress there, as for the SIF point.
+    """
+    from skfem import Basis
+
+    on_hole = np.abs(np.hypot(pv[0], pv[1]) - a) < 1e-9 * max(a, 1.0)
+    hole = np.flatnonzero(on_hole)
+    elems = np.flatnonzero(np.any(np.isin(mesh.t, hole), axis=0))
+    # One quadrature point at each reference vertex: gradients at all three corners.
+    ref = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    cb = Basis(mesh, elem, elements=elems, quadrature=(ref, np.full(3, 1.0 / 6.0)))
+    G = cb.interpolate(u).grad  # [2 (u_i), 2 (x_j), elements, 3 corners]
+    tr = G[0, 0] + G[1, 1]
+    sxx = lam_star * tr + 2.0 * mu * G[0, 0]
+    syy = lam_star * tr + 2.0 * mu * G[1, 1]
+    sxy = mu * (G[0, 1] + G[1, 0])
+    node = mesh.t[:, elems].T  # [elements, 3 corners], corner order as the reference's
+    sel = on_hole[node]
+    acc = np.zeros((3, len(on_hole)))
+    cnt = np.zeros(len(on_hole))
+    for c, v in enumerate((sxx, syy, sxy)):
+        np.add.at(acc[c], node[sel], v[sel])
+    np.add.at(cnt, node[sel], 1.0)
+    sxx, syy, sxy = acc[:, hole] / cnt[hole]
+    x, y = pv[0, hole], pv[1, hole]
+    th = np.arctan2(y, x)
+    c, s = np.cos(th), np.sin(th)
+    ex, ey, exy = kirsch_stress_np(x, y, sigma0, a)
+    stt = sxx * s**2 + syy * c**2 - 2.0 * sxy * s * c
+    ett = ex * s**2 + ey * c**2 - 2.0 * exy * s * c
+    return float(np.max(np.abs(stt - ett)) / sigma0)
 
 
 def _pardiso_module():

@@ -211,6 +211,7 @@ def sweep_fem(rows, dofs, deadline):
                 "n": float(r["n_dofs"]) / 2,
                 "n_dofs": float(r["n_dofs"]),
                 "sif_error": float(r["sif_error"]),
+                "hole_stress_max": float(r["hole_stress_max"]),
                 "displacement_l2": float(r["displacement_l2"]),
                 "stress_l2": nan,
                 "t_cold": float(tm["total"]),
@@ -337,8 +338,8 @@ def analyse(rows):
             f"{o_t['stress_l2']:5.2f})"
         )
 
-    print("\n== Time to reach a hole-edge stress error (MFPM warm; FEM has no such column)")
-    for method in MFPM_METHODS:
+    print("\n== Time to reach a hole-edge stress error (warm; FEM: its total)")
+    for method in list(MFPM_METHODS) + [m for m, _, _ in FEM_METHODS]:
         c = curve(rows, method, "kirsch")
         if c and all(math.isfinite(r["hole_stress_max"]) for r in c):
             e = [r["hole_stress_max"] for r in c]

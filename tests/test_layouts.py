@@ -80,6 +80,15 @@ CASES = [
     ("kirsch-ogrid", _layouts.kirsch_layout, {"layout": "ogrid"}, 4000, _kirsch_faces(), 2, 2),
     ("kirsch-default", _layouts.kirsch_layout, {}, 4000, _kirsch_faces(), 2, 2),
     (
+        "kirsch-ogrid-exp1.25",
+        _layouts.kirsch_layout,
+        {"layout": "ogrid", "radial_exponent": 1.25},
+        4000,
+        _kirsch_faces(),
+        2,
+        2,
+    ),
+    (
         "kirsch-ogrid-a0.35-g0.5",
         _layouts.kirsch_layout,
         {"layout": "ogrid", "a": 0.35, "grading": 0.5},
@@ -339,6 +348,9 @@ def test_bad_geometry_arguments():
         _layouts.kirsch_layout(a=1.5)
     with pytest.raises(ValueError, match="grading"):
         _layouts.kirsch_layout(grading=2.0)
+    for bad in (-0.5, 2.5, float("nan")):
+        with pytest.raises(ValueError, match="radial_exponent"):
+            _layouts.kirsch_layout(radial_exponent=bad)
     with pytest.raises(ValueError, match="ro="):
         _layouts.lame_sphere_layout(ri=2.0, ro=1.0)
     with pytest.raises(ValueError, match="dim"):
@@ -568,3 +580,17 @@ def test_float64_and_jit():
     # differentiable with respect to parameters
     g = jax.grad(lambda a: _exact.kirsch_stress(jnp.array([[0.0, 0.5]]), 100.0, a)[0, 0, 0])(0.2)
     assert np.isfinite(g) and g != 0
+
+
+@pytest.mark.parametrize("exponent", [0.0, 0.8, 1.0, 1.25, 2.0])
+def test_kirsch_radial_spacing_follows_its_exponent(exponent):
+    """Along the ray theta = 0 the radial step grows like r^exponent, and the first step at the
+    hole is a d(theta) / radial_refinement whatever the exponent."""
+    a, beta = 0.2, 1.5
+    p, _, _ = _layouts.kirsch_layout(4000, a=a, radial_exponent=exponent, radial_refinement=beta)
+    r = np.sort(np.hypot(*p[np.abs(p[:, 1]) < 1e-12].T))
+    dr = np.diff(r)
+    slope = np.polyfit(np.log(r[:-1]), np.log(dr), 1)[0]
+    assert abs(slope - exponent) < 0.05
+    n_theta = np.sum(np.abs(np.hypot(*p.T) - a) < 1e-12)
+    assert dr[0] == pytest.approx(a * (np.pi / 2) / (n_theta - 1) / beta, rel=0.1)

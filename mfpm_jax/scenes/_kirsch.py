@@ -21,14 +21,19 @@ __all__ = ["kirsch", "KIRSCH_DEFAULTS"]
 KIRSCH_DEFAULTS = {"k": {2: 21}, "weights": "kernel", "order": 4}
 
 
-def kirsch(n=4000, layout=None, jitter=0.0, seed=0, *, plane="stress", grading=1.0) -> Scene:
+def kirsch(
+    n=4000, layout=None, jitter=0.0, seed=0, *, plane="stress", grading=1.0, radial_exponent=1.0
+) -> Scene:
     """Quarter plate with a hole under remote tension (paper 4.1), plane stress by default.
 
     Tags: 1 hole (traction-free), 2 x=0 and 3 y=0 (symmetry), 4 x=1 and 5 y=1 (exact
-    traction). The default layout is the graded O-grid (``_layouts.kirsch_layout``).
+    traction). The default layout is the graded O-grid (``_layouts.kirsch_layout``), whose
+    radial spacing grows like ``r^radial_exponent`` (1: geometric).
     """
     E, nu, s0, a = KIRSCH["E"], KIRSCH["nu"], KIRSCH["sigma0"], KIRSCH["a"]
-    p, tags, nrm = _layouts.kirsch_layout(n, layout, jitter, seed, a=a, grading=grading)
+    p, tags, nrm = _layouts.kirsch_layout(
+        n, layout, jitter, seed, a=a, grading=grading, radial_exponent=radial_exponent
+    )
     face = lambda n_: lambda x, t: _exact.kirsch_stress(x, s0, a) @ jnp.asarray(n_, x.dtype)
     bcs = {
         1: Traction(0.0),

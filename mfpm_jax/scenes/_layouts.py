@@ -328,13 +328,17 @@ def _grid(axes) -> np.ndarray:
 _KIRSCH_LAYOUTS = ("ogrid", "polar", "cartesian")
 
 
-def _kirsch_ogrid_points(n: int, a: float, grading: float, beta: float = 1.5):
-    # Square cells at the hole on the ray theta = 0 need d(theta) = ln(1/a)/(n_r - 1).
-    log_ratio = math.log(1.0 / a)
+def _kirsch_ogrid_points(
+    n: int, a: float, grading: float, beta: float = 1.5, exponent: float = 1.0
+):
+    # Radial spacing h(r) = c r^exponent, with the first step at the hole a d(theta) / beta
+    # (cells near-square for beta = 1): n_r - 1 = int_a^1 dr / h(r).
+    e = 1.0 - exponent
+    span = math.log(1.0 / a) if abs(e) < 1e-12 else (a**-e - 1.0) / e
     cands = []
     nt = 3
     while True:
-        nr = max(3, int(round(beta * log_ratio * (nt - 1) / _HALF_PI)) + 1)
+        nr = max(3, int(round(beta * span * (nt - 1) / _HALF_PI)) + 1)
         cands.append((nt * nr, (nt, nr)))
         if nt * nr > 2 * n:
             break
@@ -343,10 +347,15 @@ def _kirsch_ogrid_points(n: int, a: float, grading: float, beta: float = 1.5):
     theta = np.linspace(0.0, _HALF_PI, nt)
     theta[(nt - 1) // 2] = 0.25 * np.pi
     theta[-1] = _HALF_PI
-    j = np.arange(nr)
-    q = (1.0 / a) ** (1.0 / (nr - 1))
-    s_geo = (q**j - 1.0) / (q ** (nr - 1) - 1.0)
-    s = grading * s_geo + (1.0 - grading) * j / (nr - 1)
+    t = np.arange(nr) / (nr - 1)
+    # r_j on the ray theta = 0 from equal steps of int dr / h(r), ends a and 1 exact.
+    if abs(e) < 1e-12:
+        q = (1.0 / a) ** (1.0 / (nr - 1))
+        j = np.arange(nr)
+        s_r = (q**j - 1.0) / (q ** (nr - 1) - 1.0)
+    else:
+        s_r = ((a**e + (1.0 - a**e) * t) ** (1.0 / e) - a) / (1.0 - a)
+    s = grading * s_r + (1.0 - grading) * t
     s[0], s[-1] = 0.0, 1.0
     R = 1.0 / np.maximum(np.cos(theta), np.sin(theta))
     r = a + (R[:, None] - a) * s[None, :]  # [nt, nr]
@@ -402,6 +411,7 @@ def kirsch_layout(
     grading: float = 1.0,
     ring_extent: float = 2.5,
     radial_refinement: float = 1.5,
+    radial_exponent: float = 1.0,
 ):
     """Particles for the Kirsch plate: the quarter plate ``[0, 1]^2`` minus the disc ``r < a``.
 
@@ -446,6 +456,11 @@ def kirsch_layout(
             the one-sided Navier rows of the first interior layers dominate the error; with
             k = 21 and kernel weights it cut the N = 16k SIF error from 1.8e-3 (factor 1) to
             7.7e-4. Do not combine factors > 1 with k = 13 (worse; 2 gives singular stencils).
+        radial_exponent: ``"ogrid"`` only, in ``[0, 2]``: radial spacing grows like
+            ``r^radial_exponent`` from the hole (1, the default: geometric, cells of one
+            shape everywhere; 0: uniform; above 1: coarser far from the hole, finer near it at
+            the same N). The first radial step at the hole stays ``a d(theta) /
+            radial_refinement``.
         ring_extent: ``"polar"`` only: rings run out to about ``ring_extent * a`` (capped at
             halfway between the hole and the square).
 
@@ -465,10 +480,17 @@ def kirsch_layout(
         raise ValueError(f"{func}: a={a!r} must be in (0, 0.9] (the hole must fit the plate).")
     if not (0.0 <= grading <= 1.0):
         raise ValueError(f"{func}: grading={grading!r} must be in [0, 1] (1 = geometric).")
+    if not (0.0 <= radial_exponent <= 2.0):
+        raise ValueError(
+            f"{func}: radial_exponent={radial_exponent!r} must be in [0, 2] (1 = geometric, "
+            f"0 = uniform radial spacing)."
+        )
     if not (ring_extent >= 1.0):
         raise ValueError(f"{func}: ring_extent={ring_extent!r} must be >= 1.")
     if layout == "ogrid":
-        pts = _kirsch_ogrid_points(n, a, float(grading), float(radial_refinement))
+        pts = _kirsch_ogrid_points(
+            n, a, float(grading), float(radial_refinement), float(radial_exponent)
+        )
     elif layout == "polar":
         pts = _kirsch_polar_points(n, a, float(ring_extent))
     else:
