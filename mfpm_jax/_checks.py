@@ -7,6 +7,7 @@ the argument, what was wrong, and the fix.
 from __future__ import annotations
 
 import contextlib
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -76,6 +77,16 @@ def _head(idx, n: int = 8) -> str:
 head = _head
 
 
+def under_trace() -> bool:
+    """True inside a ``jit``/``grad``/``vmap`` trace (or ``ensure_compile_time_eval``)."""
+    try:
+        from jax._src import core
+
+        return not core.trace_state_clean()
+    except (ImportError, AttributeError):  # an operation's result is a tracer inside a trace
+        return isinstance(jnp.zeros(()) + 0, jax.core.Tracer)
+
+
 def eager():
     """``jax.ensure_compile_time_eval()`` under an outer trace, else a no-op context.
 
@@ -83,9 +94,46 @@ def eager():
     jit/grad must run eagerly rather than be staged into the caller's trace. Outside a trace
     the context would only make jitted kernels run op by op, one compile per primitive.
     """
-    if isinstance(jnp.zeros(()) + 0, jax.core.Tracer):
+    if under_trace():
         return jax.ensure_compile_time_eval()
     return contextlib.nullcontext()
+
+
+# A jitted function cannot take a boundary function as an argument: the callables of a load
+# tree (bcs, body force) become static arguments, hashed by identity, and its arrays stay
+# traced arguments, so that one compiled program serves every value of the same shapes.
+
+
+def split_callables(tree):
+    """``(treedef, fns, arrays)``: ``fns`` holds the callable leaves (None elsewhere),
+    ``arrays`` the others (None where a callable was)."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    fns = tuple(v if callable(v) else None for v in leaves)
+    return treedef, fns, [None if callable(v) else v for v in leaves]
+
+
+def merge_callables(treedef, fns, arrays):
+    """The inverse of :func:`split_callables`."""
+    leaves = [f if f is not None else a for f, a in zip(fns, arrays, strict=True)]
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def hashable(*args) -> bool:
+    """Whether ``args`` can be static arguments of a jitted function."""
+    try:
+        hash(args)
+    except TypeError:
+        return False
+    return True
+
+
+# Errors that a boundary function written with numpy (not traceable) raises under jit; the
+# loads are then evaluated eagerly, as on the first call of such a function.
+NOT_TRACEABLE = (
+    jax.errors.ConcretizationTypeError,
+    jax.errors.TracerArrayConversionError,
+    jax.errors.TracerIntegerConversionError,
+)
 
 
 # Peak resident bytes per entry of the block pattern (N k dim^2 entries), and a fixed part for
@@ -121,39 +169,93 @@ def available_memory() -> float | None:
 def check_finite_loads(disc, bcs, body_force, t: float = 0.0) -> None:
     """Raise if a boundary or body-force value is NaN or inf, naming the tag and particles.
 
-    The values are evaluated at ``t`` (the statics' time, and a dynamic run's first step).
-    Traced values (inside ``jit``, ``grad`` or ``vmap``) cannot be checked on the host and are
+    The values are evaluated at ``t`` (the statics' time, and a dynamic run's first step) on
+    every particle of each tag and on the interior particles, in one jitted program. Traced
+    values (inside ``jit``, ``grad`` or ``vmap``) cannot be checked on the host and are
     skipped: there a non-finite value shows as a NaN result, or as ``result = 1`` of
     ``simulate``.
     """
-    from ._problem import Mixed, Symmetry, evaluate, evaluate_scalar
+    from ._problem import Symmetry
 
     x = disc.points
     if is_traced(x):
         return
-    dim = disc.dim
     tags = np.asarray(disc.problem.cloud.tags).reshape(disc.n, -1)
+    tag_idx = {
+        int(tag): np.flatnonzero((tags == tag).any(axis=1))
+        for tag, bc in bcs.items()
+        if not isinstance(bc, Symmetry)
+    }
+    interior = np.asarray(disc.plan.interior) if body_force is not None else None
+    checks = _checked_loads(bcs, body_force, tag_idx)
+    treedef, fns, arrays = split_callables((bcs, body_force))
+    flags = None
     with eager():
-        for tag, bc in bcs.items():
-            if isinstance(bc, Symmetry):
-                continue
-            idx = np.flatnonzero((tags == tag).any(axis=1))
-            if isinstance(bc, Mixed):
-                parts = [
-                    (f"{kind} component {c}", evaluate_scalar(v, x[idx], t))
-                    for kind, table in (
-                        ("displacement", bc.displacement),
-                        ("traction", bc.traction),
-                    )
-                    for c, v in table.items()
-                ]
-            else:
-                parts = [("value", evaluate(bc.value, x[idx], t, dim))]
-            for what, vals in parts:
-                _raise_if_not_finite(vals, idx, f"boundary tag {tag} ({type(bc).__name__} {what})")
-        if body_force is not None:
-            idx = np.asarray(disc.plan.interior)
-            _raise_if_not_finite(evaluate(body_force, x[idx], t, dim), idx, "`body_force`")
+        if isinstance(t, (int, float)) and hashable(treedef, fns) and not is_traced(arrays):
+            try:
+                flags = _finite_flags(
+                    x, arrays, tag_idx, interior, treedef=treedef, fns=fns, t=t, dim=disc.dim
+                )
+            except NOT_TRACEABLE:
+                flags = None
+        if flags is None:
+            flags = [
+                _finite_rows(_load_value(v, scalar, x[_at(key, tag_idx, interior)], t, disc.dim))
+                for _, key, v, scalar in checks
+            ]
+    for (what, key, _, _), ok in zip(checks, flags, strict=True):
+        if is_traced(ok):
+            continue
+        ok = np.asarray(ok)
+        if not ok.all():
+            idx = _at(key, tag_idx, interior)
+            raise ValueError(
+                f"{what} is NaN or inf at particle(s) {_head(idx[~ok])}; make the "
+                f"value (or the function at those points) finite."
+            )
+
+
+def _checked_loads(bcs, body_force, tag_idx):
+    """``[(what, key, value, scalar)]``: each value that :func:`check_finite_loads` checks, on
+    the particles ``tag_idx[key]`` (``key`` None: the interior); ``scalar`` for Mixed."""
+    from ._problem import Mixed
+
+    out = []
+    for tag in sorted(tag_idx):
+        bc = bcs[tag]
+        if isinstance(bc, Mixed):
+            for kind, table in (("displacement", bc.displacement), ("traction", bc.traction)):
+                for c, v in table.items():
+                    out.append((f"boundary tag {tag} (Mixed {kind} component {c})", tag, v, True))
+        else:
+            out.append((f"boundary tag {tag} ({type(bc).__name__} value)", tag, bc.value, False))
+    if body_force is not None:
+        out.append(("`body_force`", None, body_force, False))
+    return out
+
+
+def _at(key, tag_idx, interior):
+    return interior if key is None else tag_idx[key]
+
+
+def _load_value(value, scalar, x, t, dim):
+    from ._problem import evaluate, evaluate_scalar
+
+    return evaluate_scalar(value, x, t) if scalar else evaluate(value, x, t, dim)
+
+
+def _finite_rows(vals):
+    """``[n]`` whether each row of ``[n, ...]`` values is finite."""
+    return jnp.all(jnp.isfinite(vals).reshape(vals.shape[0], -1), axis=1)
+
+
+@functools.partial(jax.jit, static_argnames=("treedef", "fns", "t", "dim"))
+def _finite_flags(x, arrays, tag_idx, interior, *, treedef, fns, t, dim):
+    bcs, body_force = merge_callables(treedef, fns, arrays)
+    return [
+        _finite_rows(_load_value(v, scalar, x[_at(key, tag_idx, interior)], t, dim))
+        for _, key, v, scalar in _checked_loads(bcs, body_force, tag_idx)
+    ]
 
 
 def check_finite_initial(value, points, name: str) -> None:

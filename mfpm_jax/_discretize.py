@@ -283,12 +283,24 @@ def _operator_weights(structure: Structure, points, base=None):
         ``{name: [nU, K]}`` at the traction particles, ``[N]`` pivots, ``[N, K, dim]``.
     """
     dim, plan = structure.dim, structure.plan
-    first, second = first_names(dim), second_names(dim)
     w, pivot = _all_weights(structure, points, base)
-    d2 = {r: w[r][plan.interior] for r in second} if len(plan.interior) else {}
     tp = plan.traction_particles
-    d1 = {r: w[r][tp] for r in first} if len(tp) else {}
-    return d2, d1, pivot, jnp.stack([w[a] for a in first], axis=-1)
+    d2, d1, d1_all = _split_weights(
+        w,
+        plan.interior if len(plan.interior) else None,
+        tp if len(tp) else None,
+        first=first_names(dim),
+        second=second_names(dim),
+    )
+    return d2, d1, pivot, d1_all
+
+
+@functools.partial(jax.jit, static_argnames=("first", "second"))
+def _split_weights(w, interior, tp, *, first, second):
+    # one program for the row subsets: gathered op by op, each would compile by itself
+    d2 = {} if interior is None else {r: w[r][interior] for r in second}
+    d1 = {} if tp is None else {r: w[r][tp] for r in first}
+    return d2, d1, jnp.stack([w[a] for a in first], axis=-1)
 
 
 def discretize(

@@ -11,7 +11,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._assembly import matrix_values
-from ._checks import check_finite_loads, eager
+from ._checks import (
+    NOT_TRACEABLE,
+    check_finite_loads,
+    eager,
+    hashable,
+    merge_callables,
+    split_callables,
+    under_trace,
+)
 from ._discretize import Discretization, Structure, discretize
 from ._linsolve import linear_solve
 from ._problem import Material, Mixed, Problem, check_bcs, evaluate, evaluate_scalar
@@ -119,14 +127,50 @@ def body_force_at(disc: Discretization, body_force, t):
 
 
 def assemble_rhs(disc: Discretization, bcs, body_force, t=0.0):
-    """Static right-hand side: ``-b`` on Navier rows, BC values on boundary rows."""
+    """Static right-hand side: ``-b`` on Navier rows, BC values on boundary rows.
+
+    One jitted program per structure evaluates every boundary and body-force function and
+    scatters the values (op by op, each of the few dozen operations would compile by itself).
+    """
+    treedef, fns, arrays = split_callables((bcs, body_force))
+    if isinstance(t, (int, float)) and hashable(treedef, fns):
+        plan = disc.plan
+        nav = (plan.interior[:, None] * disc.dim + np.arange(disc.dim)).ravel()
+        try:
+            return _rhs_kernel(disc.structure)(
+                disc.points, arrays, plan.interior, nav, treedef=treedef, fns=fns, t=float(t)
+            )
+        except NOT_TRACEABLE:
+            pass  # a boundary function that needs concrete values: evaluate it eagerly
+    return _rhs(disc, disc.points, bcs, body_force, t, disc.plan.interior, None)
+
+
+def _rhs(disc, points, bcs, body_force, t, interior, nav):
     plan, dim = disc.plan, disc.dim
-    f = jnp.zeros((disc.n * dim,), disc.points.dtype)
-    b = body_force_at(disc, body_force, t)
-    f = f.at[(plan.interior[:, None] * dim + np.arange(dim)).ravel()].set(-b.ravel())
-    gT, gV = boundary_rhs(disc, bcs, t)
+    f = jnp.zeros((disc.n * dim,), points.dtype)
+    if nav is None:
+        nav = (interior[:, None] * dim + np.arange(dim)).ravel()
+    if body_force is None:
+        b = jnp.zeros((len(interior), dim), points.dtype)
+    else:
+        b = evaluate(body_force, points[interior], t, dim)
+    f = f.at[nav].set(-b.ravel())
+    gT = _group_values(points, plan.t_particle, plan.t_src, bcs, t, dim, "t")
+    gV = _group_values(points, plan.v_particle, plan.v_src, bcs, t, dim, "v")
     f = f.at[plan.t_particle * dim + plan.t_slot].set(gT)
     return f.at[plan.v_particle * dim + plan.v_slot].set(gV)
+
+
+@functools.lru_cache(maxsize=8)
+def _rhs_kernel(structure: Structure):
+    # The interior's index arrays (N long) are arguments, not constants of the program; the
+    # boundary rows' are closed over.
+    @functools.partial(jax.jit, static_argnames=("treedef", "fns", "t"))
+    def run(points, arrays, interior, nav, *, treedef, fns, t):
+        bcs, body_force = merge_callables(treedef, fns, arrays)
+        return _rhs(structure, points, bcs, body_force, t, interior, nav)
+
+    return run
 
 
 # The pattern's nnz-long index arrays go into the static kernel as arguments: closed over,
@@ -135,21 +179,76 @@ def assemble_rhs(disc: Discretization, bcs, body_force, t=0.0):
 _PATTERN_ARRAYS = ("indices", "row_ids", "n_keep", "t_keep", "to_csr", "t_unique")
 
 
+def _equilibrated(structure: Structure, arrays, d2, d1, lam, mu, f):
+    """``(data / r[rows], f / r)``: K's CSR data and the right-hand side, rows equilibrated.
+
+    Navier rows scale like E/h^2, traction rows like E/h, value rows like 1. Any positive row
+    scaling leaves the solution (and its derivatives) unchanged, so the scale is held out of
+    differentiation.
+    """
+    pattern = dataclasses.replace(structure.pattern, **arrays)
+    data = matrix_values(pattern, structure.plan, d2, d1, lam, mu, structure.dim)
+    rows = pattern.row_ids
+    r = jax.lax.stop_gradient(jax.ops.segment_max(jnp.abs(data), rows, num_segments=f.shape[0]))
+    return data / r[rows], f / r, pattern
+
+
 @functools.lru_cache(maxsize=8)
 def _static_kernel(structure: Structure):
+    """``u [N, dim]``: the differentiable solve, with the host solve as a callback."""
+
     @jax.jit
     def run(d2, d1, lam, mu, f, arrays):
-        pattern = dataclasses.replace(structure.pattern, **arrays)
-        data = matrix_values(pattern, structure.plan, d2, d1, lam, mu, structure.dim)
-        # Equilibrate rows: Navier rows scale like E/h^2, traction rows like E/h, value rows
-        # like 1. Any positive row scaling leaves the solution (and its derivatives) unchanged,
-        # so the scale is held out of differentiation.
-        rows = pattern.row_ids
-        r = jax.lax.stop_gradient(jax.ops.segment_max(jnp.abs(data), rows, num_segments=f.shape[0]))
-        return linear_solve(structure.solver, data / r[rows], f / r, pattern)
+        data, b, pattern = _equilibrated(structure, arrays, d2, d1, lam, mu, f)
+        s = linear_solve(structure.solver, data, b, pattern)
+        return s.reshape(structure.n, structure.dim)
 
-    arrays = {name: getattr(structure.pattern, name) for name in _PATTERN_ARRAYS}  # numpy
-    return functools.partial(run, arrays=arrays)
+    return functools.partial(run, arrays=_pattern_arrays(structure))
+
+
+@functools.lru_cache(maxsize=8)
+def _system_kernel(structure: Structure):
+    """The equilibrated system alone: with no host callback in it, JAX's persistent cache
+    keeps its compiled program between processes (one with a callback is never stored)."""
+
+    @jax.jit
+    def run(d2, d1, lam, mu, f, arrays):
+        return _equilibrated(structure, arrays, d2, d1, lam, mu, f)[:2]
+
+    return functools.partial(run, arrays=_pattern_arrays(structure))
+
+
+def _solve_concrete(structure: Structure, d2, d1, lam, mu, f):
+    """What ``_static_kernel`` computes, for concrete inputs outside any trace: the system in
+    one jitted program, then the same host solve that the kernel's callback runs."""
+    data, b = _system_kernel(structure)(d2, d1, lam, mu, f)
+    b = np.asarray(b)
+    s = structure.solver.solve(np.asarray(data), b, False).astype(b.dtype)
+    return jax.device_put(s.reshape(structure.n, structure.dim))
+
+
+def _pattern_arrays(structure: Structure) -> dict:
+    return {name: getattr(structure.pattern, name) for name in _PATTERN_ARRAYS}  # numpy
+
+
+@functools.lru_cache(maxsize=8)
+def _unit_values_kernel(structure: Structure):
+    """CSR data of K with Lame parameters 1 (the rigid-motion check's matrix)."""
+
+    @jax.jit
+    def run(d2, d1, arrays):
+        pattern = dataclasses.replace(structure.pattern, **arrays)
+        return matrix_values(pattern, structure.plan, d2, d1, 1.0, 1.0, structure.dim)
+
+    return functools.partial(run, arrays=_pattern_arrays(structure))
+
+
+@functools.partial(jax.jit, static_argnames=("dim", "dtype"))
+def _lame(material: Material, dim: int, dtype=None):
+    lam, mu = material.lame(dim)
+    if dtype is not None:
+        lam, mu = jnp.asarray(lam, dtype), jnp.asarray(mu, dtype)
+    return lam, mu
 
 
 @functools.lru_cache(maxsize=8)
@@ -180,7 +279,7 @@ def stress(disc: Discretization, u, material: Material | None = None):
     """
     disc = as_discretization(disc)
     material = disc.problem.material if material is None else material
-    lam, mu = material.lame(disc.dim)
+    lam, mu = _lame(material, disc.dim)
     u = jnp.asarray(u)
     if u.shape != (disc.n, disc.dim):
         raise ValueError(f"stress: `u` has shape {u.shape}; expected {(disc.n, disc.dim)}.")
@@ -234,7 +333,7 @@ def check_rigid_motions(disc: Discretization):
 
         p = st.pattern
         with eager():  # concrete weights inside a user's jit: evaluate, do not stage
-            data = np.asarray(matrix_values(p, st.plan, disc.d2, disc.d1, 1.0, 1.0, st.dim))
+            data = np.asarray(_unit_values_kernel(st)(disc.d2, disc.d1))
         A = sp.csr_matrix((data, p.indices, p.indptr), shape=p.shape)
         row = np.maximum(abs(A).max(axis=1).toarray().ravel(), 1e-300)
         R, names = _rigid_modes(np.asarray(disc.points))
@@ -283,11 +382,11 @@ def solve_static(problem_or_disc, material=None, bcs=None, body_force=None) -> S
     disc = as_discretization(problem_or_disc)
     material, bcs, body_force = resolve(disc, material, bcs, body_force)
     check_rigid_motions(disc)
-    lam, mu = material.lame(disc.dim)
+    lam, mu = _lame(material, disc.dim, disc.points.dtype)
     f = assemble_rhs(disc, bcs, body_force, 0.0)
-    dtype = disc.points.dtype
-    s = _static_kernel(disc.structure)(
-        disc.d2, disc.d1, jnp.asarray(lam, dtype), jnp.asarray(mu, dtype), f
-    )
-    u = s.reshape(disc.n, disc.dim)
-    return StaticSolution(u, stress(disc, u, material))
+    if under_trace():  # jit, grad, vmap: the differentiable kernel
+        u = _static_kernel(disc.structure)(disc.d2, disc.d1, lam, mu, f)
+    else:
+        u = _solve_concrete(disc.structure, disc.d2, disc.d1, lam, mu, f)
+    sigma = _stress_kernel(disc.structure)(disc.first_derivatives, u, lam, mu)
+    return StaticSolution(u, sigma)

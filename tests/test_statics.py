@@ -272,3 +272,36 @@ def test_csr_pattern_maps_every_coo_entry(repeats):
     assert np.all(np.diff(key) > 0)  # unique pairs in CSR (row-major, sorted) order
     np.testing.assert_array_equal(key[to_csr], pairs)  # every entry lands on its own pair
     assert (len(key) < len(pairs)) == repeats
+
+
+def test_static_solve_lowers_one_program_per_stage(caplog):
+    # The host path of a solve (load check, rigid-motion check, Lame parameters, right-hand
+    # side, system, stress) runs as six jitted programs; op by op it lowered over a hundred,
+    # each also a persistent-cache lookup of a repeated CLI run. A size no other test uses
+    # gives fresh shapes, so every program lowers here once.
+    import logging
+
+    disc = mf.scenes.kirsch(n=230).discretize(order=2, k=13)
+    with jax.log_compiles(True), caplog.at_level(logging.WARNING, logger="jax"):
+        mf.solve_static(disc)
+    lowered = [r.getMessage() for r in caplog.records if r.getMessage().startswith("Compiling ")]
+    assert 1 <= len(lowered) <= 6, lowered
+
+
+def test_numpy_boundary_function_solves_as_its_jax_twin():
+    # a function that needs concrete values (np.asarray(x)) cannot be jitted: it is evaluated
+    # eagerly, and the solve agrees with the traceable version of the same traction
+    p, tags, nrm = _layouts.kirsch_layout(300)
+    mat = mf.Material(E=2.0, nu=0.25)
+    cloud = mf.Cloud(p, tags=tags, normals=nrm)
+    sym = {1: mf.Traction(0.0), 2: mf.Symmetry(), 3: mf.Symmetry(), 5: mf.Traction(0.0)}
+    t_np = lambda x, t: np.stack([1.0 + 0.1 * np.asarray(x)[:, 1], 0.0 * np.asarray(x)[:, 0]], 1)
+    t_jnp = lambda x, t: jnp.stack([1.0 + 0.1 * x[:, 1], 0.0 * x[:, 0]], 1)
+    u = [
+        mf.solve_static(
+            mf.discretize(mf.Problem(cloud, mat, {**sym, 4: mf.Traction(f)}))
+        ).displacement
+        for f in (t_np, t_jnp)
+    ]
+    assert float(jnp.max(jnp.abs(u[1]))) > 1e-2
+    np.testing.assert_allclose(u[0], u[1], rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(u[1]))))

@@ -8,7 +8,7 @@ import numpy as np
 from .._problem import Material, Problem, Symmetry, Traction
 from . import _exact, _layouts
 from ._base import Scene, cloud
-from ._report import rel_l2
+from ._report import exact_fields, rel_l2
 from .exact import KIRSCH
 
 __all__ = ["kirsch", "KIRSCH_DEFAULTS"]
@@ -55,18 +55,19 @@ def kirsch(
 
 def _kirsch_report(scene, disc, sol, opts):
     x = np.asarray(disc.points)
-    sxx = np.asarray(sol.stress[:, 0, 0])
-    sif = float(sxx.max() / KIRSCH["sigma0"])
+    stress = np.asarray(sol.stress)
+    u_exact, s_exact = exact_fields(scene, x)
+    sif = float(stress[:, 0, 0].max() / KIRSCH["sigma0"])
     # hoop stress on the hole, t^T sigma t with t = (-sin, cos), against the exact one
     hole = np.flatnonzero((np.asarray(scene.problem.cloud.tags).reshape(len(x), -1) == 1).any(1))
     th = np.arctan2(x[hole, 1], x[hole, 0])
     tv = np.stack([-np.sin(th), np.cos(th)], axis=1)
-    hoop = np.einsum("ni,nij,nj->n", tv, np.asarray(sol.stress)[hole], tv)
-    hoop_exact = np.einsum("ni,nij,nj->n", tv, np.asarray(scene.exact_stress(x[hole])), tv)
+    hoop = np.einsum("ni,nij,nj->n", tv, stress[hole], tv)
+    hoop_exact = np.einsum("ni,nij,nj->n", tv, s_exact[hole], tv)
     errors = {
         "sif_error": abs(3.0 - sif) / 3.0,
         "hole_stress_max": float(np.max(np.abs(hoop - hoop_exact)) / KIRSCH["sigma0"]),
-        "displacement_l2": rel_l2(sol.displacement, scene.exact_displacement(x)),
-        "stress_l2": rel_l2(sol.stress, scene.exact_stress(x)),
+        "displacement_l2": rel_l2(sol.displacement, u_exact),
+        "stress_l2": rel_l2(stress, s_exact),
     }
     return errors, {"sif": sif}

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import jax.numpy as jnp
-import numpy as np
 
 from .._problem import Material, Problem, Symmetry, Traction
 from . import _exact, _layouts
 from ._base import Scene, cloud
-from ._report import rel_l2
+from ._report import exact_fields, rel_l2
 
 __all__ = ["lame_sphere", "LAME_DEFAULTS"]
 
@@ -60,8 +59,8 @@ def lame_sphere(n=4000, layout=None, jitter=0.0, seed=0, *, radial_refinement=1.
 
 
 def _l2_report(scene, disc, sol, opts):
-    x = np.asarray(disc.points)
+    u_exact, s_exact = exact_fields(scene, disc.points)
     return {
-        "displacement_l2": rel_l2(sol.displacement, scene.exact_displacement(x)),
-        "stress_l2": rel_l2(sol.stress, scene.exact_stress(x)),
+        "displacement_l2": rel_l2(sol.displacement, u_exact),
+        "stress_l2": rel_l2(sol.stress, s_exact),
     }, {}

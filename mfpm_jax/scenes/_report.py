@@ -5,9 +5,20 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import jax
 import numpy as np
 
-__all__ = ["Report", "rel_l2"]
+__all__ = ["Report", "rel_l2", "exact_fields"]
+
+
+def exact_fields(scene, x) -> tuple[np.ndarray, np.ndarray]:
+    """The scene's exact displacement ``[n, dim]`` and stress ``[n, dim, dim]`` at ``x``.
+
+    One jitted program for both (evaluated op by op, each operation compiles by itself).
+    """
+    fields = jax.jit(lambda y: (scene.exact_displacement(y), scene.exact_stress(y)))
+    u, sigma = fields(np.asarray(x))
+    return np.asarray(u), np.asarray(sigma)
 
 
 def rel_l2(num, exact) -> float:
