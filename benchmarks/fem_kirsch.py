@@ -459,8 +459,8 @@ def main(argv=None):
     rows = []
     hdr = (
         f"{'method':7s} {'graded':6s} {'n_dofs':>8s} {'n_th':>5s} {'n_s':>5s} {'sif':>10s} "
-        f"{'sif_error':>10s} {'disp_l2':>10s} {'mesh':>7s} {'asm':>7s} {'solve':>7s} "
-        f"{'total':>7s}"
+        f"{'sif_error':>10s} {'hole_max':>10s} {'disp_l2':>10s} {'mesh':>7s} {'asm':>7s} "
+        f"{'solve':>7s} {'total':>7s}"
     )
     print(hdr)
     for order in (1, 2):
@@ -480,8 +480,9 @@ def main(argv=None):
                 print(
                     f"{r['method']:7s} {str(r['graded']):6s} {r['n_dofs']:8d} "
                     f"{r['n_theta']:5d} {r['n_s']:5d} {r['sif']:10.6f} {r['sif_error']:10.3e} "
-                    f"{r['displacement_l2']:10.3e} {tm['mesh']:7.3f} {tm['assemble']:7.3f} "
-                    f"{tm['solve']:7.3f} {tm['total']:7.3f}",
+                    f"{r['hole_stress_max']:10.3e} {r['displacement_l2']:10.3e} "
+                    f"{tm['mesh']:7.3f} {tm['assemble']:7.3f} {tm['solve']:7.3f} "
+                    f"{tm['total']:7.3f}",
                     flush=True,
                 )
     path = args.csv
@@ -500,6 +501,7 @@ def main(argv=None):
             "curved_hole",
             "sif",
             "sif_error",
+            "hole_stress_max",
             "displacement_l2",
         ]
         tkeys = ["mesh", "assemble", "solve", "post", "total"]
