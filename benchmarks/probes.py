@@ -289,10 +289,10 @@ def callback_cost():
 
 def splu_ordering():
     """SuperLU on the scene matrices, raw and row-equilibrated: COLAMD with partial pivoting
-    against minimum degree on A + A^T with diagonal pivoting (``_linsolve._splu``):
+    against minimum degree on A + A^T with diagonal pivoting (``_linsolve._superlu.splu``):
     factorisation time, fill (L + U nnz / A nnz), normwise backward error on a random b, and
     the pattern's symmetric fraction. ``--rss``: peak resident memory and time of one
-    ``kirsch(n=64000).run()`` per ordering, each in a fresh process."""
+    ``kirsch(n=64000).run(order=2, solver="superlu")`` per ordering, each in a fresh process."""
     import subprocess
 
     import scipy.sparse as sp
@@ -304,10 +304,10 @@ def splu_ordering():
     if "--rss" in sys.argv:
         code = (
             "import sys, resource, time, jax; jax.config.update('jax_enable_x64', True)\n"
-            "import mfpm_jax as mf; from mfpm_jax import _linsolve as L\n"
+            "import mfpm_jax as mf; from mfpm_jax._linsolve import _superlu as L\n"
             "if sys.argv[1] == 'COLAMD':\n"
-            "    L._splu = lambda A: L.spla.splu(A.tocsc(), permc_spec='COLAMD')\n"
-            "t0 = time.perf_counter(); mf.scenes.kirsch(n=64000).run()\n"
+            "    L.splu = lambda A: L.spla.splu(A.tocsc(), permc_spec='COLAMD')\n"
+            "t0 = time.perf_counter(); mf.scenes.kirsch(n=64000).run(order=2, solver='superlu')\n"
             "print(sys.argv[1], 'kirsch(n=64000).run():', round(time.perf_counter() - t0, 1),"
             " 's, peak RSS', round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2),"
             " 'GB', flush=True)\n"
@@ -357,16 +357,18 @@ def splu_ordering():
 
 
 def solver_3d():
-    """Lame octant (scene defaults, k = 60, kernel weights): the three HostSolver methods on
-    the row-equilibrated matrix that solve_static factorises. Time of factorisation plus one
-    solve (a random right-hand side), fill, GMRES iterations, and the error against SuperLU
-    (direct is skipped above 40k dofs: 66 s at 30k dofs, fill growing like N^1.5 or worse)."""
+    """Lame octant (scene defaults, k = 60, kernel weights): the host solvers on the
+    row-equilibrated matrix that solve_static factorises. Time of factorisation plus one
+    solve (a random right-hand side), factor bytes over A's nnz, GMRES iterations, and the
+    difference to the first solver's solution (the direct solvers are skipped above 40k
+    dofs). ``benchmarks/solvers.py`` has the per-process table with peak memory."""
     import scipy.sparse as sp
 
-    from mfpm_jax import _linsolve
     from mfpm_jax._assembly import matrix_values
+    from mfpm_jax._linsolve import HostSolver, _krylov, available
 
     jax.config.update("jax_enable_x64", True)
+    methods = [m for m in ("superlu", "pardiso", "ilu_gmres", "block_jacobi") if available(m)]
     for n in [int(float(a)) for a in sys.argv[2:]] or [3310, 10094]:
         disc = mf.discretize(mf.scenes.lame_sphere(n=n).problem, k=60, weights="kernel")
         st = disc.structure
@@ -376,27 +378,30 @@ def solver_3d():
         data = data / abs(A).max(axis=1).toarray().ravel()[st.pattern.row_ids]
         b = np.random.default_rng(0).standard_normal(A.shape[0])
         ref = None
-        for method in ("direct", "iterative", "block_jacobi"):
-            if method == "direct" and A.shape[0] > 40_000:
+        for method in methods:
+            if method in ("superlu", "pardiso") and A.shape[0] > 40_000:
                 continue
-            host = _linsolve.HostSolver(st.pattern, method, 3, points=np.asarray(disc.points))
+            host = HostSolver(st.pattern, method, 3, points=np.asarray(disc.points))
             calls = []
-            gmres = _linsolve.spla.gmres
-            _linsolve.spla.gmres = lambda *a, **k: gmres(
+            gmres = _krylov.spla.gmres
+            _krylov.spla.gmres = lambda *a, **k: gmres(
                 *a, callback=lambda r: calls.append(1), callback_type="pr_norm", **k
             )
-            t0 = time.perf_counter()
-            x = host.solve(data, b)
-            t = time.perf_counter() - t0
-            _linsolve.spla.gmres = gmres
+            try:
+                t0 = time.perf_counter()
+                x = host.solve(data, b)
+                t = time.perf_counter() - t0
+            finally:
+                _krylov.spla.gmres = gmres
             ref = x if ref is None else ref
             diff = np.abs(x - ref).max() / np.abs(ref).max()
             print(
                 f"lame N {disc.n} ({A.shape[0]} dofs, nnz {A.nnz}) {method:12s}: factor + "
-                f"solve {t:6.2f} s, fill {host._bytes() / _linsolve.FACTOR_BYTES_PER_ENTRY / A.nnz:5.1f}x, GMRES iterations "
-                f"{len(calls)}, rel. diff to the first {diff:.1e}",
+                f"solve {t:6.2f} s, factor bytes / nnz {host.cache.nbytes(host) / A.nnz:5.1f}, "
+                f"GMRES iterations {len(calls)}, rel. diff to the first {diff:.1e}",
                 flush=True,
             )
+            host.clear()
             del host
 
 
