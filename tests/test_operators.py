@@ -134,7 +134,10 @@ def test_interior_second_derivatives_second_order_on_regular_grid():
     assert fitted_order(hs, errs) >= 1.8, errs
 
 
-@pytest.mark.parametrize("dim,ns", [(1, (21, 41, 81, 161)), (3, (5, 7, 9, 11, 13))])
+@pytest.mark.parametrize(
+    "dim,ns",
+    [(1, (21, 41, 81, 161)), pytest.param(3, (5, 7, 9, 11, 13), marks=pytest.mark.slow)],
+)
 def test_convergence_1d_3d(dim, ns):
     f = lambda x: jnp.sin(1.3 * jnp.sum(x, axis=1) + 0.2)
     hs, e1, e2 = [], [], []

@@ -80,6 +80,7 @@ def test_patch_3d_every_condition_kind():
     assert float(jnp.max(jnp.abs(sol.displacement - u0(jnp.asarray(p))))) <= 1e-13
 
 
+@pytest.mark.slow
 def test_kirsch_second_order_in_sif_and_displacement():
     ns, sif, disp = [], [], []
     for n in (1000, 2000, 4000, 8000):
@@ -91,13 +92,16 @@ def test_kirsch_second_order_in_sif_and_displacement():
     assert fitted_order(ns, disp, 2) >= 1.8, disp
 
 
+@pytest.mark.slow
 def test_kirsch_sif_error_at_16k_particles():
     rep = mf.scenes.kirsch(n=16000).run(order=2, timing=False)
     assert 14000 <= rep["n_particles"] <= 18000
     assert rep["errors"]["sif_error"] <= 1e-3, rep["errors"]
 
 
-@pytest.mark.parametrize("seed", range(5))
+@pytest.mark.parametrize(
+    "seed", [0, 1] + [pytest.param(s, marks=pytest.mark.slow) for s in (2, 3, 4)]
+)
 def test_kirsch_jittered_still_converges(seed):
     errs = [
         mf.scenes.kirsch(n=n, jitter=0.2, seed=seed).run(order=2, timing=False)["errors"]
@@ -113,6 +117,7 @@ def test_rod_statics_second_order():
     assert fitted_order(ns, errs, 1) >= 1.9, errs
 
 
+@pytest.mark.slow
 def test_lame_sphere_converges_at_order_1_5():
     # Scene defaults (cube-sphere layout, k = 60, kernel weights). Measured on this machine:
     # displacement_l2 0.157, 0.092, 0.030, 0.020 and stress_l2 0.159, 0.092, 0.037, 0.026 at
