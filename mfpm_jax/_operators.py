@@ -180,14 +180,24 @@ def _monomials(d, alphas):
 # neighbour entries in all, one block without the loop is faster.
 _BLOCK_ENTRIES = 49152
 # Order 2 solves its moment systems (2, 5, 9 terms) by the entry-unrolled Cholesky. Orders 3
-# and 4 (3-34 terms) use batched LAPACK: the unrolled program grows like m^3, and at 2D order 4
-# it compiled 5x slower for a 20 % faster run (benchmarks/README.md, High-order operators).
+# and 4 (3-34 terms) use batched products (`_build_block_dense`): the unrolled program grows
+# like m^3, and at 2D order 4 it compiled 5x slower (benchmarks/README.md, High-order operators).
 _UNROLL_MAX_ORDER = 2
 _DIRECT_ENTRIES = 1 << 18
 
 
 def _block_rows(k: int) -> int:
     return 1 << max(8, round(math.log2(_BLOCK_ENTRIES / k)))
+
+
+# Rows per block of the order-3/4 kernel: about 2^19 entries of its [rows, m, K] monomials, so
+# that the block's moment and output products stay in cache (1024 rows in 2D at order 4 and
+# K = 37, 128 in 3D at K = 90).
+_DENSE_BLOCK_ENTRIES = 1 << 19
+
+
+def _dense_block_rows(k: int, m: int) -> int:
+    return 1 << max(6, round(math.log2(_DENSE_BLOCK_ENTRIES / (k * m))))
 
 
 @functools.partial(jax.jit, static_argnames=("names", "variant", "kernel", "order"))
@@ -251,10 +261,12 @@ def build_weights_on_table(x, nbr, w, *, names, variant="mfpm", kernel=False, or
 
 def _blocked(fetch, rows, k, dim, *, names, variant, kernel, order):
     """Run the row kernel on ``fetch(cut)`` (the inputs of a row slice ``cut``) by blocks."""
-    kern = _build_block if order <= _UNROLL_MAX_ORDER else _build_block_dense
+    if order <= _UNROLL_MAX_ORDER:
+        kern, c = _build_block, _block_rows(k)
+    else:
+        kern, c = _build_block_dense, _dense_block_rows(k, len(unknowns(dim, variant, order)))
     block = functools.partial(kern, names=names, variant=variant, kernel=kernel, order=order)
-    c = _block_rows(k)
-    if rows <= c or rows * k <= _DIRECT_ENTRIES:
+    if rows <= c or (order <= _UNROLL_MAX_ORDER and rows * k <= _DIRECT_ENTRIES):
         return block(*fetch(lambda a: a))
     # Row blocks in a loop, written in place into the outputs: every temporary is [c, K]
     # and stays in cache, and only the outputs are touched in main memory. The last block
@@ -354,46 +366,86 @@ def _build_block(centres, nbr_points, w, *, names, variant, kernel, order=2):
     return {u: out[u] for u in terms if u in names}, h, pivot
 
 
+def _graded_monomials(d, order):
+    """Every monomial of degree 1..order of the offsets ``d`` ``[R, dim, K]``, by degree.
+
+    Each degree is the one below times one coordinate (``d_c`` times the monomials of the
+    lower degree that hold no coordinate before ``c``), so every term costs one multiply and
+    the degrees are stacked once: ``([R, m, K], exponents)``.
+    """
+    dim = d.shape[1]
+    prev_e = [tuple(int(i == c) for i in range(dim)) for c in range(dim)]
+    blocks, exps, prev = [d], list(prev_e), d
+    for _ in range(2, order + 1):
+        parts, next_e = [], []
+        for c in range(dim):
+            lo = next(i for i, e in enumerate(prev_e) if not any(e[:c]))
+            parts.append(d[:, c : c + 1] * prev[:, lo:])
+            next_e += [tuple(v + (q == c) for q, v in enumerate(e)) for e in prev_e[lo:]]
+        prev, prev_e = jnp.concatenate(parts, axis=1), next_e
+        blocks.append(prev)
+        exps += next_e
+    return jnp.concatenate(blocks, axis=1), exps
+
+
+def _lower_inverse(L):
+    """Inverse of a batch of lower-triangular ``[R, m, m]`` matrices by 2 x 2 blocks,
+
+        [[A, 0], [C, D]]^-1 = [[A^-1, 0], [-D^-1 C A^-1, D^-1]],
+
+    so that the work is batched matrix products (fast on every backend) rather than one
+    triangular-solve library call per matrix.
+    """
+    m = L.shape[-1]
+    if m == 1:
+        return 1.0 / L
+    h = m // 2
+    a, d = _lower_inverse(L[:, :h, :h]), _lower_inverse(L[:, h:, h:])
+    c = -jnp.matmul(d, jnp.matmul(L[:, h:, :h], a))
+    zero = jnp.zeros((L.shape[0], h, m - h), L.dtype)
+    return jnp.concatenate(
+        [jnp.concatenate([a, zero], axis=2), jnp.concatenate([c, d], axis=2)], axis=1
+    )
+
+
 def _build_block_dense(centres, nbr_points, w, *, names, variant, kernel, order):
     """:func:`_build_block` for the larger moment systems of orders 3 and 4 (3 to 34 terms).
 
     Unrolling the Cholesky factorisation entry by entry, as :func:`_build_block` does, grows
-    the program like m^3, and its compile time with it. Here the ``[R, m, m]`` moment
-    matrices are Jacobi-scaled,
-    ``S = D^-1/2 M D^-1/2``, and factorised by batched LAPACK calls. With ``X = L^-1``
-    (``S = L L^T``) the requested rows of ``M^-1`` are ``D^-1/2 (X^T X)_r D^-1/2``.
-    The pivot is ``1 / trace(S^-1) = 1 / |X|_F^2``, as in :func:`_build_block` at orders 3, 4.
+    the program like m^3, and its compile time with it. Here every step is a batched product
+    over the block: the monomials ``W`` ``[R, m, K]`` (by degree, see
+    :func:`_graded_monomials`), the moments ``M = (w W) W^T``, the Jacobi-scaled
+    ``S = D^-1/2 M D^-1/2 = L L^T`` (batched LAPACK Cholesky), ``X = L^-1`` by 2 x 2 blocks
+    (:func:`_lower_inverse`), the requested rows of ``M^-1 = D^-1/2 X^T X D^-1/2`` and the
+    weights ``M^-1 (w W)``. The pivot is ``1 / trace(S^-1) = 1 / |X|_F^2``, as in
+    :func:`_build_block` at orders 3, 4.
     """
     dim = centres.shape[-1]
     k = nbr_points.shape[1]
-    terms = unknowns(dim, variant, order)
-    alphas = [_alpha(u, dim) for u in terms]
-    m = len(terms)
     h, w, d = _scaled_offsets(centres, nbr_points, w, kernel)
-    W = jnp.stack(_monomials(d / h[:, None, None], alphas), axis=-1)  # [R, K, m]
-    B = w[..., None] * W
-    M = jnp.einsum("rka,rkb->rab", B, W)
+    W, exps = _graded_monomials(jnp.swapaxes(d / h[:, None, None], 1, 2), order)
+    if variant == "msph":
+        W = jnp.concatenate([jnp.ones_like(W[:, :1]), W], axis=1)
+        exps = [(0,) * dim] + exps
+    m = len(exps)
+    B = w[:, None, :] * W  # [R, m, K]
+    M = jnp.einsum("rak,rbk->rab", B, W)
     diag = jnp.diagonal(M, axis1=1, axis2=2)
     dg = 1.0 / jnp.sqrt(jnp.where(diag > 0, diag, 1.0))  # [R, m]
     S = M * dg[:, :, None] * dg[:, None, :]
     # The floor keeps a singular stencil's factor finite; its pivot rejects it afterwards.
     L = jnp.linalg.cholesky(S + 1e-14 * jnp.eye(m, dtype=S.dtype))
-    eye = jnp.broadcast_to(jnp.eye(m, dtype=S.dtype), S.shape)
-    X = jax.lax.linalg.triangular_solve(L, eye, left_side=True, lower=True)
-    sel = np.array([terms.index(u) for u in names])
-    # Rows of S^-1 for the requested terms, scaled back to M^-1: [R, n_req, m]
-    minv = jnp.einsum("rqa,rqb->rab", X[:, :, sel], X) * dg[:, sel, None] * dg[:, None, :]
-    scale = jnp.stack([h ** sum(alphas[i]) / _factorial(alphas[i]) for i in sel], axis=-1)
-    g = jnp.einsum("rab,rkb->rak", minv / scale[:, :, None], B)  # [R, n_req, K]
-    col0 = jnp.arange(k) == 0
-    out = {}
-    for j, u in enumerate(names):
-        gu = g[:, j]
-        if variant == "mfpm":
-            gu = gu - jnp.where(col0, jnp.sum(gu, axis=1)[:, None], 0.0)
-        out[u] = gu
+    X = _lower_inverse(L)
+    sel = np.array([exps.index(_alpha(u, dim)) for u in names])
+    # Rows of S^-1 for the requested terms, scaled back to M^-1 and by h^|alpha| / alpha!.
+    scale = jnp.stack([h ** sum(exps[i]) / _factorial(exps[i]) for i in sel], axis=-1)
+    minv = jnp.matmul(jnp.swapaxes(X[:, :, sel], 1, 2), X)  # [R, n_req, m]
+    minv = minv * (dg[:, sel] / scale)[:, :, None] * dg[:, None, :]
+    g = jnp.matmul(minv, B)  # [R, n_req, K]
+    if variant == "mfpm":
+        g = g - jnp.where(jnp.arange(k) == 0, jnp.sum(g, axis=2, keepdims=True), 0.0)
     pivot = 1.0 / jnp.sum(X * X, axis=(1, 2))
-    return out, h, pivot
+    return {u: g[:, j] for j, u in enumerate(names)}, h, pivot
 
 
 # -- public builder ------------------------------------------------------------------------------

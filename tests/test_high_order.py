@@ -263,3 +263,52 @@ def test_position_gradients_at_order_four():
     eps = 1e-6
     fd = (loss(eps) - loss(-eps)) / (2 * eps)
     assert abs(float(g) - float(fd)) <= 1e-5 * abs(float(fd)), (g, fd)
+
+
+@pytest.mark.parametrize(
+    ("dim", "order", "variant"), [(2, 3, "mfpm"), (2, 4, "msph"), (3, 4, "mfpm")]
+)
+def test_dense_kernel_matches_a_direct_solve(dim, order, variant):
+    """The order-3/4 row kernel (batched products, blockwise triangular inverse) against a
+    plain numpy solve of the same moment systems: weights to rounding, and the pivot equal to
+    1 / trace(S^-1) of the Jacobi-scaled moment matrix, so at most its smallest eigenvalue
+    (the exact screen cond(S) > c => pivot < m / c that the stencil growth relies on)."""
+    from mfpm_jax._operators import _alpha, _factorial, build_weights
+
+    rng = np.random.default_rng(7)
+    terms = unknowns(dim, variant, order)
+    k, rows = len(terms) + 12, 70
+    centres = rng.uniform(size=(rows, dim))
+    nbr_points = centres[:, None, :] + 0.1 * rng.uniform(-1, 1, (rows, k, dim))
+    nbr_points[:, 0] = centres
+    w = rng.uniform(0.5, 1.5, (rows, k))
+    if variant == "mfpm":
+        w[:, 0] = 0.0
+    names = tuple(r for r in terms if len(r) <= 2)
+    got, h, pivot = build_weights(
+        jnp.asarray(centres),
+        jnp.asarray(nbr_points),
+        jnp.asarray(w),
+        names=names,
+        variant=variant,
+        kernel=False,
+        order=order,
+    )
+    d = (nbr_points - centres[:, None, :]) / np.asarray(h)[:, None, None]
+    alphas = [_alpha(u, dim) for u in terms]
+    W = np.stack([np.prod(d ** np.array(a), axis=-1) for a in alphas], axis=1)  # [R, m, K]
+    B = (w / w.max(axis=1, keepdims=True))[:, None, :] * W
+    M = np.einsum("rak,rbk->rab", B, W)
+    G = np.linalg.solve(M, B)  # [R, m, K]
+    dg = 1 / np.sqrt(np.diagonal(M, axis1=1, axis2=2))
+    S = M * dg[:, :, None] * dg[:, None, :]
+    for u in names:
+        a = terms.index(u)
+        want = G[:, a] * _factorial(alphas[a]) / np.asarray(h)[:, None] ** sum(alphas[a])
+        if variant == "mfpm":
+            want[:, 0] -= want.sum(axis=1)
+        np.testing.assert_allclose(np.asarray(got[u]), want, rtol=0, atol=1e-9 * np.abs(want).max())
+    np.testing.assert_allclose(
+        np.asarray(pivot), 1 / np.trace(np.linalg.inv(S), axis1=1, axis2=2), rtol=1e-9
+    )
+    assert np.all(np.asarray(pivot) <= np.linalg.eigvalsh(S)[:, 0] * (1 + 1e-9))
