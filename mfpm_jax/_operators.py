@@ -190,9 +190,9 @@ def _block_rows(k: int) -> int:
     return 1 << max(8, round(math.log2(_BLOCK_ENTRIES / k)))
 
 
-# Rows per block of the order-3/4 kernel: about 2^19 entries of its [rows, m, K] monomials, so
-# that the block's moment and output products stay in cache (1024 rows in 2D at order 4 and
-# K = 37, 128 in 3D at K = 90).
+# Rows per block of the order-3/4 kernel: about 2^19 entries of its [rows, m, K] monomials
+# (1024 rows in 2D at order 4 and K = 37, 128 in 3D at K = 90). Its temporaries are m times
+# those of order 2, and larger blocks measured slower in 3D; so above one block it always loops.
 _DENSE_BLOCK_ENTRIES = 1 << 19
 
 
