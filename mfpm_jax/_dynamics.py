@@ -37,7 +37,13 @@ from ._prepare import (
     split_static,
 )
 from ._solve import as_discretization, resolve, stress
-from ._spectral import cached_spectrum, critical_dt, damping_matvec, dense_condensed
+from ._spectral import (
+    cached_spectrum,
+    critical_dt,
+    damping_matvec,
+    dense_condensed,
+    growth_estimate,
+)
 from ._spectral import condensed_matvec as _condensed_matvec
 from ._stabilize import DEFAULT_STABILIZATION, as_stabilization
 from ._step import State
@@ -49,13 +55,16 @@ __all__ = [
     "SAFETY",
     "GROWTH_BOUND",
     "MAX_STEPS",
+    "GROWTH_WARN",
+    "CHECKS",
     "State",
     "damping_matvec",
     "dense_condensed",
     "_condensed_matvec",
 ]
 
-GROWTH_WARN = 10.0  # warn when a known spectrum predicts more than e^10 amplification
+GROWTH_WARN = 10.0  # warn when a spectrum or the estimate predicts more than e^10 amplification
+CHECKS = ("warn", "raise", "off")  # simulate's check_stability=
 
 
 @functools.partial(
@@ -159,6 +168,7 @@ def simulate(
     resume: bool = False,
     checkpoint_every: int = 1,
     max_steps: int = MAX_STEPS,
+    check_stability: str = "warn",
 ) -> Trajectory:
     """Central-difference time stepping of the condensed collocated system.
 
@@ -213,6 +223,21 @@ def simulate(
         checkpoint_every: chunks between checkpoints (int >= 1).
         max_steps: the largest step count accepted (default ``MAX_STEPS`` = 1e7); a longer run
             raises ``ValueError`` with the count, before any eigensolve when dt is given.
+        check_stability: what to do, before the first step, when the scheme's growth rate
+            predicts an amplification above ``e^GROWTH_WARN`` (e^10) over ``t_end``:
+            ``"warn"`` (the default) a ``RuntimeWarning``, ``"raise"`` a ``RuntimeError``
+            with the same message, ``"off"`` no check. The rate is a spectrum of this
+            discretisation, material and stabilisation computed earlier
+            (``mf.stability.spectrum``), else a cheap estimate computed here and cached on
+            the discretisation (a second call pays nothing): ``GROWTH_STEPS`` = 80 Arnoldi
+            steps on ``K~ / rho`` (one matvec each), mapped exactly to the damped
+            first-order system's eigenvalues (``mfpm_jax/_spectral.py``, growth_estimate). The
+            estimate is a lower bound (it finds the fast-growing modes that blow a run up,
+            and may miss slow ones); it is skipped for ``"hyperviscosity"``, above
+            ``GROWTH_MAX_DOFS`` = 2e5 interior dofs, under ``jit`` / ``grad`` / ``vmap``, when
+            the material, loads or initial values are traced (the in-run growth bound still
+            applies), and with ``mesh=``. Its cost is measured in benchmarks/README.md
+            ("Stable defaults").
 
     Returns:
         :class:`Trajectory`.
@@ -260,26 +285,20 @@ def simulate(
             "simulate: `resume=True` needs `checkpoint_dir=` (the directory a "
             "previous call wrote its checkpoint to)."
         )
+    if check_stability not in CHECKS:
+        raise ValueError(
+            f"simulate: `check_stability` = {check_stability!r}; use one of {CHECKS} "
+            '("warn" warns before a run that its growth rate says will blow up).'
+        )
     base = disc.problem.material  # the dt check uses the problem's concrete material (API.md)
     stab = as_stabilization(stabilization)
     plan = plan_steps(disc, base, stab, t_end, dt, save_every, max_steps)
     save_every = int(save_every)
-    spec = cached_spectrum(disc, base, plan.res)
-    if spec is not None and spec.growth_rate * plan.t_end > GROWTH_WARN:
-        warnings.warn(
-            f"simulate: the condensed operator has a mode growing at {spec.growth_rate:.3g} per "
-            f"unit time, so a run to t_end = {plan.t_end:g} amplifies it by about "
-            f"e^{spec.growth_rate * plan.t_end:.1f}; expect blow-up. Use the default "
-            f"stabilization='caughey' (with k >= 13 on jittered layouts), symmetric stencils "
-            f"(complete neighbour shells) and kernel weights, or shorten the run.",
-            RuntimeWarning,
-            stacklevel=2,
-        )
-
     lay = layout(disc.structure)
     x, interior = disc.points, disc.plan.interior
     U0 = initial(u0, x, disc.dim, "u0", interior).reshape(-1)[lay.I]
     V0 = initial(v0, x, disc.dim, "v0", interior).reshape(-1)[lay.I]
+    _check_growth(check_stability, disc, base, material, bcs, body_force, plan, U0, V0)
     scale = displacement_scale(disc, material, bcs, body_force, plan.t_end, U0, V0)
     bound = jnp.inf if scale is None else GROWTH_BOUND * scale
     prep = prepare(disc, material, plan, save_every, checkpoint, bound)
@@ -407,6 +426,54 @@ def simulate(
         err.trajectory = traj
         raise err
     return traj
+
+
+def _in_trace() -> bool:
+    """True inside a ``jit`` / ``grad`` / ``vmap`` trace (constants become tracers)."""
+    return isinstance(jnp.zeros(()) + 0, jax.core.Tracer)
+
+
+def _check_growth(mode, disc, base, material, bcs, body_force, plan, U0, V0):
+    """simulate's pre-run check: warn (or raise) when the growth rate of the scheme it runs
+    predicts more than ``e^GROWTH_WARN`` amplification over ``t_end``.
+
+    The rate comes from a spectrum cached on the discretisation, else from the cheap
+    :func:`mfpm_jax._spectral.growth_estimate` (cached there too). Traced runs only read the
+    cache (for the problem's own material): no host eigen-work is staged into a trace.
+    """
+    if mode == "off":
+        return
+    arrays, _ = split_static((bcs, body_force))
+    mat_leaves = (material.E, material.nu, material.rho)
+    traced = _in_trace() or is_traced((mat_leaves, disc.points, arrays, U0, V0))
+    res = plan.res
+    if traced:
+        est, source = cached_spectrum(disc, base, res), "spectrum"
+        if is_traced(mat_leaves):
+            est = None  # the cached spectrum is the problem material's, not the traced one's
+    else:
+        cached = cached_spectrum(disc, material, res)
+        est = cached if cached is not None else growth_estimate(disc, material, res)
+        source = "spectrum" if not hasattr(est, "n_matvecs") else "estimate"
+    if est is None or est.growth_rate * plan.t_end <= GROWTH_WARN:
+        return
+    what = (
+        "the condensed operator has"
+        if source == "spectrum"
+        else f"a cheap estimate ({est.n_matvecs} Arnoldi steps on the condensed operator) finds"
+    )
+    msg = (
+        f"simulate: {what} a mode growing at {est.growth_rate:.3g} per unit time "
+        f"(stabilization={res.kind!r}), so a run to t_end = {plan.t_end:g} amplifies it by "
+        f"about e^{est.growth_rate * plan.t_end:.1f}; expect blow-up. Use the default "
+        f"stabilization='caughey' (with k >= 13 on jittered layouts), symmetric stencils "
+        f"(complete neighbour shells) and kernel weights, or shorten the run "
+        f"(mf.stability.spectrum gives the full spectrum; check_stability='off' skips "
+        f"this check)."
+    )
+    if mode == "raise":
+        raise RuntimeError(msg)
+    warnings.warn(msg, RuntimeWarning, stacklevel=3)
 
 
 def _progress(state, done):

@@ -20,6 +20,7 @@ ARPACK call uses the one setting of :func:`_arpack`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -28,7 +29,7 @@ import numpy as np
 import scipy.sparse.linalg as spla
 
 from ._checks import eager, is_traced
-from ._condense import blocks, condensed_operator
+from ._condense import blocks, condensed_apply, condensed_arrays, condensed_operator
 from ._solve import as_discretization, resolve
 from ._stabilize import (
     DEFAULT_STABILIZATION,
@@ -39,7 +40,15 @@ from ._stabilize import (
     resolve_stabilization,
 )
 
-__all__ = ["Spectrum", "spectrum", "critical_dt", "omega_max", "dense_condensed"]
+__all__ = [
+    "Spectrum",
+    "GrowthEstimate",
+    "spectrum",
+    "critical_dt",
+    "omega_max",
+    "dense_condensed",
+    "growth_estimate",
+]
 
 # ARPACK, one setting for every call: relative tolerance and Arnoldi vectors (at least
 # 2 k + 1). On the 2D bar at N = 1e4 tol 1e-6 with 20 vectors gives max |lambda| to ~1e-9
@@ -48,6 +57,12 @@ ARPACK_TOL = 1e-6
 ARPACK_NCV = 20
 ARPACK_MAXITER = 3000  # restarts; ARPACK_NCV matvecs each
 DENSE_OMEGA_MAX = 64  # up to this many interior dofs omega_max comes from a dense eigensolve
+# The cheap growth estimate of simulate's pre-run check (:func:`growth_estimate`): Arnoldi
+# steps (one matvec each, no restart), and the largest interior-dof count it runs at (its
+# Krylov basis holds (GROWTH_STEPS + 1) x nI floats and its Gram-Schmidt work grows like
+# GROWTH_STEPS^2 nI). Chosen by measurement (benchmarks/README.md, "Stable defaults").
+GROWTH_STEPS = 80
+GROWTH_MAX_DOFS = 200_000
 
 
 def _material_key(material):
@@ -61,19 +76,27 @@ def _concrete(material, func):
         )
 
 
+@functools.lru_cache(maxsize=8)
+def _apply_kernel(structure):
+    """One jitted ``(arrays, rho, s_I) -> K~ s_I / rho`` per structure, shared by every
+    material and caller (omega_max's ARPACK, the growth estimate), so it compiles once."""
+    nB = len(blocks(structure).B)
+
+    @jax.jit
+    def apply(arr, rho, s_I):
+        boundary, force = condensed_apply(structure, arr)
+        return force(s_I, boundary(s_I, jnp.zeros((nB,), s_I.dtype))) / rho
+
+    return apply
+
+
 def condensed_matvec(disc, material):
     """Jitted ``s_I -> K~ s_I / rho`` (homogeneous boundary data)."""
     lam, mu = material.lame(disc.dim)
-    boundary, force = condensed_operator(disc.structure, disc.d2, disc.d1, lam, mu)
-    nB = len(blocks(disc.structure).B)
-    rho = jnp.asarray(material.rho)
-
-    @jax.jit
-    def op(s_I):
-        s_B = boundary(s_I, jnp.zeros((nB,), s_I.dtype))
-        return force(s_I, s_B) / rho
-
-    return op
+    arr = condensed_arrays(disc.structure, disc.d2, disc.d1, lam, mu)
+    rho = jnp.asarray(material.rho, disc.points.dtype)
+    kernel = _apply_kernel(disc.structure)
+    return lambda s_I: kernel(arr, rho, s_I)
 
 
 def _full(disc, bl, s_I, s_B):
@@ -372,3 +395,89 @@ def _damped_first_order(disc, material, res, lam, dense_max, n_extreme):
     F = lambda w: np.concatenate([w[nI:], op(w[:nI]) - Ch(w[nI:])])  # noqa: E731
     v0 = np.random.default_rng(0).standard_normal(2 * nI)
     return _arpack(F, 2 * nI, min(n_extreme, 2 * nI - 2), "LR", v0, partial=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class GrowthEstimate:
+    """A cheap estimate of a scheme's growth rate (:func:`growth_estimate`).
+
+    Attributes:
+        growth_rate: ``max(0, max Re mu)`` over the first-order eigenvalues mu that the Ritz
+            values of ``K~ / rho`` give; in 1/time. The Ritz values of a short Arnoldi run
+            converge from inside the spectrum, so this is a lower bound of the true rate.
+        n_matvecs: applications of ``K~ / rho`` it took (at most ``GROWTH_STEPS``).
+        ritz: ``[m]`` complex Ritz values of ``K~ / rho``.
+        stabilization: the damping kind it was computed for.
+    """
+
+    growth_rate: float
+    n_matvecs: int
+    ritz: np.ndarray = dataclasses.field(repr=False)
+    stabilization: str = "none"
+
+
+def _first_order_growth(res, lam):
+    """``max Re mu`` of the first-order eigenvalues of each lambda of A under the commuting
+    damping ``C = beta (-A)^p`` (plain: ``mu = +-sqrt(lambda)``)."""
+    lam = np.asarray(lam, complex)
+    if res.kind == "none":
+        return float(np.max(np.abs(np.sqrt(lam).real)))
+    c = caughey_rate(res, lam)
+    s = np.sqrt(c * c + 4 * lam)
+    return float(np.max(np.maximum((-c + s).real, (-c - s).real) / 2))
+
+
+def _ritz_values(matvec, n, steps, seed=0):
+    """Ritz values of ``steps`` Arnoldi steps from a random start (classical Gram-Schmidt
+    applied twice, no restart); stops early on an invariant subspace, whose Ritz values are
+    eigenvalues. Returns ``(ritz, matvecs)``."""
+    m = min(int(steps), n)
+    V = np.empty((m + 1, n))
+    H = np.zeros((m + 1, m))
+    v = np.random.default_rng(seed).standard_normal(n)
+    V[0] = v / np.linalg.norm(v)
+    for j in range(m):
+        w = np.array(matvec(V[j]), dtype=np.float64)
+        for _ in range(2):
+            h = V[: j + 1] @ w
+            w -= h @ V[: j + 1]
+            H[: j + 1, j] += h
+        H[j + 1, j] = norm = float(np.linalg.norm(w))
+        if norm <= 1e-12 * np.abs(H[: j + 1, : j + 1]).max():
+            m = j + 1
+            break
+        V[j + 1] = w / norm
+    return np.linalg.eigvals(H[:m, :m]), m
+
+
+def growth_estimate(disc, material, res):
+    """Cheap growth rate of the scheme ``s'' = A s - C s'`` that simulate runs, or None.
+
+    ``GROWTH_STEPS`` Arnoldi steps on ``A = K~ / rho`` (one matvec each, the jitted kernel
+    omega_max compiled, no shift-invert, no restart). For the plain scheme and for Caughey /
+    Rayleigh damping, ``C = beta (-A)^p`` commutes with A, so each eigenpair of A gives the
+    first-order eigenvalues mu exactly (``mu^2 + c mu - lambda = 0``, ``c = beta
+    (-lambda)^p``), and the estimate maps the Ritz values through that equation. The modes
+    that amplify a run by e^10 are far off the negative real axis, where the Ritz values
+    converge first; slower growth can be missed (the rate is a lower bound).
+
+    Returns None (no estimate) for hyperviscosity, whose damping does not commute with A (the
+    Ritz values of its first-order system need many more steps to be trusted), and above
+    ``GROWTH_MAX_DOFS`` interior dofs. Host-only and concrete: the caller skips it under a
+    trace. Cached where :func:`spectrum` caches, so a later :func:`cached_spectrum` finds it;
+    a full spectrum, once computed, replaces it.
+    """
+    key = _material_key(material) + res.key
+    cache = disc._cache.setdefault("spectrum", {})
+    if key in cache:
+        return cache[key]
+    nI = len(blocks(disc.structure).I)
+    if res.kind not in ("none", "rayleigh", "caughey") or nI > GROWTH_MAX_DOFS:
+        return None
+    if nI <= DENSE_OMEGA_MAX:  # Arnoldi would span everything: the dense eigenvalues
+        ritz, n_mv = np.linalg.eigvals(_dense(disc, material)), nI
+    else:
+        ritz, n_mv = _ritz_values(_host(condensed_matvec(disc, material)), nI, GROWTH_STEPS)
+    est = GrowthEstimate(max(_first_order_growth(res, ritz), 0.0), n_mv, ritz, res.kind)
+    cache[key] = est
+    return est
