@@ -18,8 +18,24 @@ stabilisation, read from its signature and passed explicitly to ``mf.stability.s
 3. ``accuracy`` (``results/default_stability_accuracy.csv``): static manufactured-solution
    error on the issue's square (Dirichlet on two sides, exact tractions on two) and the cube
    analogue, at three sizes each, per candidate, with the fitted order.
+4. ``cost`` (``results/default_stability_cost.csv``): what simulate's pre-run growth estimate
+   (``_spectral.growth_estimate``, 80 Arnoldi steps) costs against the run it guards: the bar
+   and the annulus scenes (their own discretisation, ``scene.discretize()``, and t_end) and
+   the issue's square (exact displacement on two sides, exact tractions on two, body force,
+   t_end = 1), at N ~ 1e3 and 1e4. Per row: the first default run (``check_stability="off"``:
+   critical step, compile and stepping), the median of 3 warm repeats of it, the median of 3
+   estimates on a cold estimate cache (the matvec kernel is compiled by the run's critical
+   step, as in simulate), the cached estimate, the growth found, and a growing control (the
+   same cloud with voronoi weights, plain scheme) with its growth and estimate time.
 
-Usage: ``python benchmarks/default_stability.py [--parts spectra,large,accuracy] [--quick]``.
+5. ``convergence`` (``results/default_stability_convergence.csv``): the estimate's growth
+   rate after m = 20 ... 160 Arnoldi steps (Ritz values of ``K~ / rho`` mapped through the
+   damped first-order equation, as ``_spectral.growth_estimate`` does) against the dense
+   eigenvalues (N ~ 1e3; ``--n 10000`` gives the m-sequence alone), on growing clouds
+   (voronoi weights: plain and damped) and the library defaults.
+
+Usage: ``python benchmarks/default_stability.py [--parts spectra,large,accuracy,cost,convergence]
+[--quick] [--n N]``.
 """
 
 from __future__ import annotations
@@ -39,6 +55,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import mfpm_jax as mf  # noqa: E402
+from mfpm_jax._condense import blocks  # noqa: E402
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 DEFAULT_STAB = inspect.signature(mf.simulate).parameters["stabilization"].default
@@ -394,11 +411,134 @@ def run_accuracy(out, quick):
                 )
 
 
+def _timed(fn):
+    w0, c0 = time.perf_counter(), time.process_time()
+    out = fn()
+    return out, time.perf_counter() - w0, time.process_time() - c0
+
+
+def _estimate_times(disc, stab, repeats=3):
+    """Median wall / CPU seconds of the growth estimate on a cold estimate cache, its growth
+    and matvecs, and the seconds of a cached call."""
+    from mfpm_jax import _spectral
+    from mfpm_jax._stabilize import resolve_stabilization
+
+    mat = disc.problem.material
+    res = resolve_stabilization(disc, mat, stab)
+    mf.critical_dt(disc, stabilization=stab)  # simulate's plan computes it first
+    walls, cpus = [], []
+    for _ in range(repeats):
+        disc._cache.get("spectrum", {}).clear()
+        disc._cache.get("growth_ritz", {}).clear()  # the Ritz values, cached per nu
+        est, w, c = _timed(lambda: _spectral.growth_estimate(disc, mat, res))
+        walls.append(w)
+        cpus.append(c)
+    _, cached, _ = _timed(lambda: _spectral.growth_estimate(disc, mat, res))
+    return float(np.median(walls)), float(np.median(cpus)), est, cached
+
+
+def run_cost(out, quick):
+    sizes = (1000,) if quick else (1000, 10000)
+    rows = []
+    for n in sizes:
+        side = int(round(math.sqrt(n)))
+        cases = [
+            ("bar", lambda n=n: mf.scenes.impulse_bar(n=n), None),
+            ("annulus", lambda n=n: mf.scenes.annulus(n=n), None),
+            ("square_DTDT", None, lambda side=side: box_problem(side, 2, "DTDT", exact=True)),
+        ]
+        for name, scene, problem in cases:
+            if scene is not None:
+                sc = scene()
+                disc, t_end, prob = sc.discretize(), float(sc.defaults["t_end"]), sc.problem
+            else:
+                prob = problem()
+                disc, t_end = mf.discretize(prob), 1.0
+            kw = dict(save_every=10, throw=False, check_stability="off")
+            tr, first, first_cpu = _timed(lambda: mf.simulate(disc, t_end, **kw))
+            warm = [_timed(lambda: mf.simulate(disc, t_end, **kw))[1:] for _ in range(3)]
+            warm_wall = float(np.median([w for w, _ in warm]))
+            est_wall, est_cpu, est, cached = _estimate_times(disc, DEFAULT_STAB)
+            control = mf.discretize(prob, weights="voronoi")  # a growing control
+            c_wall, _, c_est, _ = _estimate_times(control, None, repeats=1)
+            row = dict(
+                case=name,
+                n=disc.n,
+                n_interior_dofs=len(blocks(disc.structure).I),
+                t_end=t_end,
+                n_steps=tr.n_steps,
+                run_first_s=round(first, 3),
+                run_first_cpu_s=round(first_cpu, 3),
+                run_warm_s=round(warm_wall, 3),
+                estimate_s=round(est_wall, 4),
+                estimate_cpu_s=round(est_cpu, 4),
+                estimate_over_first=round(est_wall / first, 4),
+                estimate_over_warm=round(est_wall / warm_wall, 4),
+                cached_estimate_s=f"{cached:.1e}",
+                matvecs=est.n_matvecs,
+                growth_default=f"{est.growth_rate:.3g}",
+                growth_control_voronoi_plain=f"{c_est.growth_rate:.3g}",
+                control_estimate_s=round(c_wall, 4),
+            )
+            print(row, flush=True)
+            rows.append(row)
+    with open(out, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def run_convergence(out, n):
+    from mfpm_jax import _spectral
+    from mfpm_jax._stabilize import resolve_stabilization
+
+    side = int(round(math.sqrt(n)))
+    bar = lambda: mf.scenes.impulse_bar(n=n, jitter=0.2).problem  # noqa: E731
+    square = lambda: box_problem(side, 2, "DTDT")  # noqa: E731
+    cases = [
+        ("bar_jitter0.2", bar, dict(k=13, weights="voronoi"), None),
+        ("bar_jitter0.2", bar, dict(k=13, weights="voronoi"), "caughey"),
+        ("bar_jitter0.2", bar, {}, "caughey"),
+        ("square_DTDT", square, dict(k=13, weights="voronoi"), "caughey"),
+        ("square_DTDT", square, {}, "caughey"),
+        ("square_DTDT", square, {}, None),
+        ("annulus_jitter0.2", lambda: mf.scenes.annulus(n=n, jitter=0.2).problem, {}, "caughey"),
+    ]
+    steps = (20, 40, 60, 80, 120, 160)
+    rows = []
+    for name, make, opts, stab in cases:
+        disc = mf.discretize(make(), **opts)
+        mat = disc.problem.material
+        res = resolve_stabilization(disc, mat, stab)
+        nI = len(blocks(disc.structure).I)
+        op = _spectral._host(_spectral.condensed_matvec(disc, mat))
+        row = dict(
+            cloud=name,
+            n=disc.n,
+            weights=opts.get("weights", "default"),
+            stabilization=res.kind,
+        )
+        if nI <= 4000:
+            lam = np.linalg.eigvals(_spectral.dense_condensed(disc))
+            row["dense"] = f"{max(_spectral._first_order_growth(res, lam), 0.0):.4g}"
+        for m in steps:
+            ritz, _ = _spectral._ritz_values(op, nI, m)
+            row[f"m{m}"] = f"{max(_spectral._first_order_growth(res, ritz), 0.0):.4g}"
+        print(row, flush=True)
+        rows.append(row)
+    names = list(dict.fromkeys(k for r in rows for k in r))
+    with open(out, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=names)
+        w.writeheader()
+        w.writerows(rows)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--parts", default="spectra,large,accuracy")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--only", default="", help="comma-separated cloud names (spectra part)")
+    ap.add_argument("--n", type=int, default=1000, help="particles (convergence part)")
     args = ap.parse_args()
     RESULTS.mkdir(exist_ok=True)
     parts = args.parts.split(",")
@@ -412,6 +552,11 @@ def main():
         )
     if "accuracy" in parts:
         run_accuracy(RESULTS / "default_stability_accuracy.csv", args.quick)
+    if "cost" in parts:
+        run_cost(RESULTS / "default_stability_cost.csv", args.quick)
+    if "convergence" in parts:
+        name = "default_stability_convergence" + ("" if args.n == 1000 else f"_{args.n}")
+        run_convergence(RESULTS / f"{name}.csv", args.n)
 
 
 if __name__ == "__main__":

@@ -38,6 +38,7 @@ from ._prepare import (
 )
 from ._solve import as_discretization, resolve, stress
 from ._spectral import (
+    GrowthEstimate,
     cached_spectrum,
     critical_dt,
     damping_matvec,
@@ -298,7 +299,7 @@ def simulate(
     x, interior = disc.points, disc.plan.interior
     U0 = initial(u0, x, disc.dim, "u0", interior).reshape(-1)[lay.I]
     V0 = initial(v0, x, disc.dim, "v0", interior).reshape(-1)[lay.I]
-    _check_growth(check_stability, disc, base, material, bcs, body_force, plan, U0, V0)
+    _check_growth(check_stability, disc, material, bcs, body_force, plan, U0, V0)
     scale = displacement_scale(disc, material, bcs, body_force, plan.t_end, U0, V0)
     bound = jnp.inf if scale is None else GROWTH_BOUND * scale
     prep = prepare(disc, material, plan, save_every, checkpoint, bound)
@@ -433,13 +434,13 @@ def _in_trace() -> bool:
     return isinstance(jnp.zeros(()) + 0, jax.core.Tracer)
 
 
-def _check_growth(mode, disc, base, material, bcs, body_force, plan, U0, V0):
+def _check_growth(mode, disc, material, bcs, body_force, plan, U0, V0):
     """simulate's pre-run check: warn (or raise) when the growth rate of the scheme it runs
     predicts more than ``e^GROWTH_WARN`` amplification over ``t_end``.
 
     The rate comes from a spectrum cached on the discretisation, else from the cheap
     :func:`mfpm_jax._spectral.growth_estimate` (cached there too). Traced runs only read the
-    cache (for the problem's own material): no host eigen-work is staged into a trace.
+    cache, and not at all for a traced material: no host eigen-work is staged into a trace.
     """
     if mode == "off":
         return
@@ -447,19 +448,17 @@ def _check_growth(mode, disc, base, material, bcs, body_force, plan, U0, V0):
     mat_leaves = (material.E, material.nu, material.rho)
     traced = _in_trace() or is_traced((mat_leaves, disc.points, arrays, U0, V0))
     res = plan.res
-    if traced:
-        est, source = cached_spectrum(disc, base, res), "spectrum"
-        if is_traced(mat_leaves):
-            est = None  # the cached spectrum is the problem material's, not the traced one's
+    if is_traced(mat_leaves):
+        est = None  # no spectrum of a traced material exists
+    elif traced:
+        est = cached_spectrum(disc, material, res)
     else:
-        cached = cached_spectrum(disc, material, res)
-        est = cached if cached is not None else growth_estimate(disc, material, res)
-        source = "spectrum" if not hasattr(est, "n_matvecs") else "estimate"
+        est = cached_spectrum(disc, material, res) or growth_estimate(disc, material, res)
     if est is None or est.growth_rate * plan.t_end <= GROWTH_WARN:
         return
     what = (
         "the condensed operator has"
-        if source == "spectrum"
+        if not isinstance(est, GrowthEstimate)
         else f"a cheap estimate ({est.n_matvecs} Arnoldi steps on the condensed operator) finds"
     )
     msg = (

@@ -15,6 +15,14 @@ hyperviscosity a dense eigensolve of the ``2 nI`` system (ARPACK's right-most on
 Every explicit-step figure (:func:`critical_dt`, ``Spectrum.critical_dt``) comes from one
 cached ``omega_max`` per material (:func:`omega_max`), so the two always agree, and every
 ARPACK call uses the one setting of :func:`_arpack`.
+
+:func:`growth_estimate` is the cheap check that simulate runs before a run when no spectrum
+is cached: a fixed number of Arnoldi steps on ``K~ / rho``, whose Ritz values map exactly to
+the first-order eigenvalues of the plain, Rayleigh and Caughey schemes (the damping commutes
+with A). A right-most ARPACK search on the damped first-order system itself does not converge
+in a few hundred matvecs (its right-most eigenvalues sit in the dense cluster of weakly damped
+physical modes near the imaginary axis), and its unconverged Ritz values leave the spectrum
+on both sides, so that system is not what the estimate iterates on.
 """
 
 from __future__ import annotations
@@ -461,11 +469,12 @@ def growth_estimate(disc, material, res):
     that amplify a run by e^10 are far off the negative real axis, where the Ritz values
     converge first; slower growth can be missed (the rate is a lower bound).
 
-    Returns None (no estimate) for hyperviscosity, whose damping does not commute with A (the
-    Ritz values of its first-order system need many more steps to be trusted), and above
-    ``GROWTH_MAX_DOFS`` interior dofs. Host-only and concrete: the caller skips it under a
-    trace. Cached where :func:`spectrum` caches, so a later :func:`cached_spectrum` finds it;
-    a full spectrum, once computed, replaces it.
+    The Ritz values are cached per (nu, plane) and scaled by E / rho, so that a sweep over E
+    and rho pays one Arnoldi run. Returns None (no estimate) for hyperviscosity, whose
+    damping does not commute with A (the Ritz values of its first-order system need many
+    more steps to be trusted), and above ``GROWTH_MAX_DOFS`` interior dofs. Host-only and
+    concrete: the caller skips it under a trace. Cached where :func:`spectrum` caches, so a
+    later :func:`cached_spectrum` finds it; a full spectrum, once computed, replaces it.
     """
     key = _material_key(material) + res.key
     cache = disc._cache.setdefault("spectrum", {})
@@ -474,10 +483,21 @@ def growth_estimate(disc, material, res):
     nI = len(blocks(disc.structure).I)
     if res.kind not in ("none", "rayleigh", "caughey") or nI > GROWTH_MAX_DOFS:
         return None
-    if nI <= DENSE_OMEGA_MAX:  # Arnoldi would span everything: the dense eigenvalues
-        ritz, n_mv = np.linalg.eigvals(_dense(disc, material)), nI
-    else:
-        ritz, n_mv = _ritz_values(_host(condensed_matvec(disc, material)), nI, GROWTH_STEPS)
+    # K~ is homogeneous of degree 1 in (lambda, mu), i.e. in E at fixed nu (value rows, which
+    # do not scale, cancel in K_BB^-1 K_BI), so A's Ritz values scale with E / rho: one Arnoldi
+    # run serves every E and rho of a nu, and a sweep over them pays it once.
+    unit = disc._cache.setdefault("growth_ritz", {})
+    ukey = (float(material.nu), material.plane)
+    scale = float(material.E) / float(material.rho)
+    if ukey not in unit:
+        if nI <= DENSE_OMEGA_MAX:  # Arnoldi would span everything: the dense eigenvalues
+            ritz, n_mv = np.linalg.eigvals(_dense(disc, material)), nI
+        else:
+            op = _host(condensed_matvec(disc, material))
+            ritz, n_mv = _ritz_values(op, nI, GROWTH_STEPS)
+        unit[ukey] = (ritz / scale, n_mv)
+    ritz, n_mv = unit[ukey]
+    ritz = ritz * scale
     est = GrowthEstimate(max(_first_order_growth(res, ritz), 0.0), n_mv, ritz, res.kind)
     cache[key] = est
     return est

@@ -10,7 +10,10 @@ benchmarks/README.md "Stable defaults").
 """
 
 import inspect
+import warnings
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -63,6 +66,47 @@ def rod_problem(n, jitter=0.0, seed=0):
     )
 
 
+def counting_estimates(monkeypatch):
+    """Counts the Arnoldi runs of simulate's growth estimate: a list of their matvec counts,
+    appended to as they run."""
+    from mfpm_jax import _spectral
+
+    calls = []
+    inner = _spectral._ritz_values
+
+    def counted(matvec, n, steps, seed=0):
+        ritz, m = inner(matvec, n, steps, seed)
+        calls.append(m)
+        return ritz, m
+
+    monkeypatch.setattr(_spectral, "_ritz_values", counted)
+    return calls
+
+
+@pytest.fixture
+def count_estimates(monkeypatch):
+    return counting_estimates(monkeypatch)
+
+
+class Started(Exception):
+    """Raised by a load when simulate first traces it (sampling the loads for the growth
+    bound, or building the step), i.e. after its pre-run check and before anything is
+    compiled or stepped."""
+
+
+def stop_at_start(disc):
+    """The problem's boundary conditions with one traction replaced by a load that raises
+    :class:`Started` when simulate traces it (the host's finite-value check at t = 0 passes)."""
+
+    def load(x, t):
+        if isinstance(t, jax.core.Tracer):
+            raise Started
+        return jnp.zeros_like(x)
+
+    tag = next(t for t, bc in disc.problem.bcs.items() if isinstance(bc, mf.Traction))
+    return {**disc.problem.bcs, tag: mf.Traction(load)}
+
+
 # (id, problem factory). DTDT is the issue's square (x = 0 and y = 0 fixed, tractions on the
 # other two); STST a symmetry quarter with two traction sides; SDTT a symmetry/clamp/traction
 # mix; DTDTDT the unit-cube analogue of the issue's square; the annulus has a curved boundary,
@@ -79,9 +123,16 @@ CASES = [
 
 
 @pytest.mark.parametrize("make", [c[1] for c in CASES], ids=[c[0] for c in CASES])
-def test_library_defaults_have_no_growing_mode(make):
+def test_library_defaults_have_no_growing_mode(make, count_estimates):
     # needs discretize's default weights="kernel" with DEFAULT_K 13 (2D) and 27 (3D)
     disc = mf.discretize(make())
+    # simulate's pre-run check (its cheap estimate, with no spectrum cached) stays silent even
+    # for a run to t = 1e4
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        with pytest.raises(Started):
+            mf.simulate(disc, 1e4, bcs=stop_at_start(disc), check_stability="raise")
+    assert len(count_estimates) == 1
     damped = mf.stability.spectrum(disc, stabilization=DEFAULT_STABILIZATION)
     assert damped.dense
     assert damped.growth_rate <= 1e-6, damped.growth_rate

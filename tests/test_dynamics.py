@@ -164,14 +164,16 @@ def test_blow_up_is_reported_with_frames_so_far():
     # voronoi weights with k = 13 on the bar have fast-growing modes even damped (the default
     # kernel weights have none: tests/test_default_stability.py)
     disc = mf.discretize(sc.problem, k=13, weights="voronoi")
-    with pytest.raises(RuntimeError, match="critical step") as info:
-        mf.simulate(disc, 30.0, save_every=20, chunk=5)
+    # simulate says so before running (its growth estimate: 0.76 per unit time x t_end 30)
+    with pytest.warns(RuntimeWarning, match="growing"):
+        with pytest.raises(RuntimeError, match="critical step") as info:
+            mf.simulate(disc, 30.0, save_every=20, chunk=5)
     traj = info.value.trajectory
     assert int(traj.result) in (1, 2) and int(traj.failed_step) > 0
     assert len(traj.times) > 1 and float(traj.times[-1]) < int(traj.failed_step) * traj.dt
     assert np.all(np.isfinite(np.asarray(traj.displacement)))  # frames so far, all usable
     assert len(traj.displacement) == len(traj.times)
-    quiet = mf.simulate(disc, 30.0, save_every=20, chunk=5, throw=False)
+    quiet = mf.simulate(disc, 30.0, save_every=20, chunk=5, throw=False, check_stability="off")
     assert int(quiet.result) in (1, 2)
 
 

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import dense_blocks
+from test_default_stability import Started, box_problem, counting_estimates, stop_at_start
 
 import mfpm_jax as mf
 from mfpm_jax._dynamics import damping_matvec
@@ -252,3 +253,95 @@ def test_float32_bar_stable_and_close_to_float64():
         finally:
             jax.config.update("jax_enable_x64", True)
     assert errs[False] <= 2 * errs[True], errs
+
+
+# -- simulate's pre-run growth check (issue 17) -------------------------------------------------
+
+
+@pytest.fixture
+def count_estimates(monkeypatch):
+    return counting_estimates(monkeypatch)
+
+
+def voronoi_bar():
+    # a known growing case: voronoi weights, k = 13, 0.2-jittered bar (plain growth 2.26)
+    return mf.discretize(mf.scenes.impulse_bar(n=300, jitter=0.2).problem, k=13, weights="voronoi")
+
+
+@pytest.mark.parametrize(
+    "make,stabilization",
+    [
+        (voronoi_bar, None),
+        # the issue's square with voronoi weights keeps a growth of 0.66 under the default damping
+        (lambda: mf.discretize(box_problem(17, 2, "DTDT"), k=13, weights="voronoi"), "caughey"),
+    ],
+    ids=["bar_voronoi_plain", "square_voronoi_caughey"],
+)
+def test_simulate_says_before_running_that_a_cloud_grows(make, stabilization, count_estimates):
+    from mfpm_jax._spectral import GROWTH_STEPS
+
+    disc = make()
+    bcs = stop_at_start(disc)
+    with pytest.raises(RuntimeError, match="Arnoldi.*growing at") as info:
+        mf.simulate(disc, 40.0, bcs=bcs, stabilization=stabilization, check_stability="raise")
+    assert count_estimates == [GROWTH_STEPS]  # one capped Arnoldi run
+    assert "check_stability='off'" in str(info.value) and "kernel weights" in str(info.value)
+    true = mf.stability.spectrum(disc, stabilization=stabilization).growth_rate
+    got = float(str(info.value).split("growing at ")[1].split()[0])
+    # measured: 2.14 of 2.26 (plain bar), 0.615 of 0.663 (damped square); a lower bound
+    assert 0.8 * true <= got <= true * (1 + 1e-2), (got, true)
+    # the default mode warns, before the run starts (the load is first sampled after it)
+    with pytest.warns(RuntimeWarning, match="condensed operator has a mode growing"):
+        with pytest.raises(Started):
+            mf.simulate(disc, 40.0, bcs=bcs, stabilization=stabilization)
+
+
+def test_growth_estimate_is_cached_and_replaced_by_the_spectrum(count_estimates):
+    disc = voronoi_bar()
+    bcs = stop_at_start(disc)
+    for _ in range(2):
+        with pytest.warns(RuntimeWarning, match="Arnoldi") as record:
+            with pytest.raises(Started):
+                mf.simulate(disc, 40.0, bcs=bcs, stabilization=None)
+        first = record[0]
+    assert len(count_estimates) == 1  # the second call reads the cached estimate
+    # other E and rho at the same nu: the cached Ritz values, scaled by E / rho (the growth
+    # rate of the plain scheme scales like sqrt(E / rho))
+    mat = disc.problem.material
+    stiff = mf.Material(E=4 * mat.E, nu=mat.nu, rho=mat.rho, plane=mat.plane)
+    with pytest.raises(RuntimeError, match="Arnoldi") as info:
+        mf.simulate(
+            disc, 40.0, material=stiff, bcs=bcs, stabilization=None, check_stability="raise"
+        )
+    assert len(count_estimates) == 1
+    rates = [float(str(e).split("growing at ")[1].split()[0]) for e in (first.message, info.value)]
+    np.testing.assert_allclose(rates[1], 2 * rates[0], rtol=2e-3)  # printed to 3 digits
+    mf.stability.spectrum(disc, stabilization=None)  # the full spectrum takes its place
+    with pytest.raises(RuntimeError, match="condensed operator has a mode growing"):
+        mf.simulate(disc, 40.0, bcs=bcs, stabilization=None, check_stability="raise")
+    # a short run is not warned about (growth 2.3 x t_end 1 < 10), and "off" skips the check
+    with pytest.raises(Started):
+        mf.simulate(disc, 1.0, bcs=bcs, stabilization=None, check_stability="raise")
+    with pytest.raises(Started):
+        mf.simulate(disc, 40.0, bcs=bcs, stabilization=None, check_stability="off")
+    assert len(count_estimates) == 1
+    with pytest.raises(ValueError, match="`check_stability` = 'loud'"):
+        mf.simulate(disc, 1.0, check_stability="loud")
+
+
+def test_growth_check_does_not_run_under_a_trace(count_estimates):
+    disc = mf.discretize(mf.scenes.impulse_bar(n=100).problem)
+    bcs = stop_at_start(disc)
+    mat = disc.problem.material
+
+    def run(E, **kw):  # a traced material: no host eigen-work may be staged into the trace
+        m = mf.Material(E=E, nu=mat.nu, rho=mat.rho, plane=mat.plane)
+        return mf.simulate(disc, 40.0, material=m, bcs=bcs, stabilization=None, **kw).result
+
+    for transform in (jax.jit, jax.grad):
+        with pytest.raises(Started):  # the step is being traced: the check is behind it
+            transform(run)(float(mat.E))
+    assert count_estimates == []
+    with pytest.raises(Started):  # concrete: it runs
+        run(float(mat.E))
+    assert len(count_estimates) == 1
