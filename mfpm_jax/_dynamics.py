@@ -230,15 +230,15 @@ def simulate(
             with the same message, ``"off"`` no check. The rate is a spectrum of this
             discretisation, material and stabilisation computed earlier
             (``mf.stability.spectrum``), else a cheap estimate computed here and cached on
-            the discretisation (a second call pays nothing): ``GROWTH_STEPS`` = 80 Arnoldi
-            steps on ``K~ / rho`` (one matvec each), mapped exactly to the damped
-            first-order system's eigenvalues (``mfpm_jax/_spectral.py``, growth_estimate). The
-            estimate is a lower bound (it finds the fast-growing modes that blow a run up,
-            and may miss slow ones); it is skipped for ``"hyperviscosity"``, above
-            ``GROWTH_MAX_DOFS`` = 2e5 interior dofs, under ``jit`` / ``grad`` / ``vmap``, when
-            the material, loads or initial values are traced (the in-run growth bound still
-            applies), and with ``mesh=``. Its cost is measured in benchmarks/README.md
-            ("Stable defaults").
+            the discretisation (a second call pays nothing, nor one with other E or rho):
+            80 Arnoldi steps on ``K~ / rho``, one matvec each, mapped exactly to the
+            first-order eigenvalues of the plain, Rayleigh or Caughey scheme
+            (``mfpm_jax/_spectral.py``, ``growth_estimate``). The estimate is in practice a
+            lower bound: it finds the fast-growing modes that blow a run up and may miss slow
+            ones. It is skipped for ``"hyperviscosity"``, above 2e5 interior dofs, under
+            ``jit`` / ``grad`` / ``vmap``, when the material, loads or initial values are
+            traced (the in-run growth bound still applies), and with ``mesh=``. Its cost is in
+            benchmarks/README.md ("Stable defaults").
 
     Returns:
         :class:`Trajectory`.

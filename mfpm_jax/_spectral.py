@@ -412,7 +412,8 @@ class GrowthEstimate:
     Attributes:
         growth_rate: ``max(0, max Re mu)`` over the first-order eigenvalues mu that the Ritz
             values of ``K~ / rho`` give; in 1/time. The Ritz values of a short Arnoldi run
-            converge from inside the spectrum, so this is a lower bound of the true rate.
+            approach the extreme eigenvalues from inside, so in practice this is at most the
+            true rate (benchmarks/README.md, "Stable defaults": up to 0.2 % above it).
         n_matvecs: applications of ``K~ / rho`` it took (at most ``GROWTH_STEPS``).
         ritz: ``[m]`` complex Ritz values of ``K~ / rho``.
         stabilization: the damping kind it was computed for.
@@ -467,7 +468,7 @@ def growth_estimate(disc, material, res):
     first-order eigenvalues mu exactly (``mu^2 + c mu - lambda = 0``, ``c = beta
     (-lambda)^p``), and the estimate maps the Ritz values through that equation. The modes
     that amplify a run by e^10 are far off the negative real axis, where the Ritz values
-    converge first; slower growth can be missed (the rate is a lower bound).
+    converge first; slower growth can be missed (the rate is in practice a lower bound).
 
     The Ritz values are cached per (nu, plane) and scaled by E / rho, so that a sweep over E
     and rho pays one Arnoldi run. Returns None (no estimate) for hyperviscosity, whose

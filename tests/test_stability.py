@@ -315,7 +315,7 @@ def test_growth_estimate_is_cached_and_replaced_by_the_spectrum(count_estimates)
         )
     assert len(count_estimates) == 1
     rates = [float(str(e).split("growing at ")[1].split()[0]) for e in (first.message, info.value)]
-    np.testing.assert_allclose(rates[1], 2 * rates[0], rtol=2e-3)  # printed to 3 digits
+    np.testing.assert_allclose(rates[1], 2 * rates[0], rtol=5e-3)  # printed to 3 digits
     mf.stability.spectrum(disc, stabilization=None)  # the full spectrum takes its place
     with pytest.raises(RuntimeError, match="condensed operator has a mode growing"):
         mf.simulate(disc, 40.0, bcs=bcs, stabilization=None, check_stability="raise")
