@@ -205,14 +205,14 @@ def _weights(structure: Structure, points, rows, names, width=None):
     """Weights of ``names`` at ``rows``, computed on the first ``width`` table columns.
 
     Padding comes last, so by default the rows' own widest stencil bounds the columns worth
-    computing; the result is padded with zeros to the table's width.
+    computing; the result has ``width`` columns (:func:`_all_weights` pads it to the table's).
     """
     x = jnp.asarray(points)
     K = structure.neighbours.shape[1]
     if width is None:
         width = max(int(structure.mask[rows].sum(axis=1).max()), 2) if len(rows) else K
     nbr = structure.neighbours[rows, :width]
-    w = jnp.asarray(structure.proj_weights[rows, :width], x.dtype)
+    w = jax.device_put(np.asarray(structure.proj_weights[rows, :width], x.dtype))
     out, h, pivot = build_weights_on_table(
         x,
         nbr,
@@ -222,8 +222,6 @@ def _weights(structure: Structure, points, rows, names, width=None):
         kernel=structure.weights == "kernel",
         order=structure.order,
     )
-    if width < K:
-        out = {r: jnp.pad(v, ((0, 0), (0, K - width))) for r, v in out.items()}
     return out, h, pivot
 
 
@@ -261,14 +259,26 @@ def _all_weights(structure: Structure, points, base=None):
         w, pivot = base
     grown = structure.grown
     K = structure.neighbours.shape[1]
-    if w[names[0]].shape[1] < K:
-        w = {r: jnp.pad(v, ((0, 0), (0, K - v.shape[1]))) for r, v in w.items()}
-    if grown is not None and len(grown):
-        wg, _, pg = _weights(structure, points, _bucket(grown), names)
-        g = len(grown)
-        w = {r: v.at[grown].set(wg[r][:g]) for r, v in w.items()}
-        pivot = pivot.at[grown].set(pg[:g])
-    return w, pivot
+    if grown is None or not len(grown):
+        return _pad_columns(w, K), pivot
+    wg, _, pg = _weights(structure, points, _bucket(grown), names)
+    return _merge_grown(w, pivot, wg, pg, jnp.asarray(grown), K)
+
+
+def _pad_to(w: dict, K: int) -> dict:
+    return {r: jnp.pad(v, ((0, 0), (0, K - v.shape[1]))) for r, v in w.items()}
+
+
+# One program each (not one per eager operation): the pad of the base weights to the table's
+# width, and the pad plus scatter of the grown rows' weights into them.
+_pad_columns = jax.jit(_pad_to, static_argnums=1)
+
+
+@functools.partial(jax.jit, static_argnums=5)
+def _merge_grown(w, pivot, wg, pg, grown, K):
+    g = grown.shape[0]
+    w, wg = _pad_to(w, K), _pad_to(wg, K)
+    return {r: v.at[grown].set(wg[r][:g]) for r, v in w.items()}, pivot.at[grown].set(pg[:g])
 
 
 def _operator_weights(structure: Structure, points, base=None):
