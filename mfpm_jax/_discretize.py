@@ -450,7 +450,8 @@ def _grow(tree, points, st: Stencils, structure: Structure, pivot, tie_rtol) -> 
     """Grow the ill-conditioned stencils, screened by their pivot (``cond > COND_MAX``
     implies ``pivot < m / COND_MAX``, see ``build_weights``) and checked exactly on the host."""
     m = len(unknowns(structure.dim, structure.variant, structure.order))
-    check = np.flatnonzero(np.asarray(pivot) < m / COND_MAX)
+    # `not >=` also takes NaN pivots (a moment matrix that is not positive definite).
+    check = np.flatnonzero(~(np.asarray(pivot) >= m / COND_MAX))
     if not check.size:
         return st
     grown = grow(
