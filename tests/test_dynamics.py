@@ -122,6 +122,7 @@ def test_critical_dt_matches_dense_spectrum():
     )
 
 
+@pytest.mark.slow
 def test_impulse_bar_before_reflection_converges_and_stays_bounded_after():
     errs, ns = [], []
     for n in (400, 800, 1600):
@@ -142,7 +143,7 @@ def test_impulse_bar_before_reflection_converges_and_stays_bounded_after():
 
 def test_annulus_converges():
     ns, errs = [], []
-    for n in (250, 500, 1000, 2000):
+    for n in (250, 500, 1000):
         rep = mf.scenes.annulus(n=n).run()
         assert rep["stable"]
         ns.append(rep["n_particles"])

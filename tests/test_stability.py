@@ -123,6 +123,7 @@ def test_rod_default_k_has_no_growing_mode(jitter):
     )
 
 
+@pytest.mark.slow
 def test_rayleigh_removes_growing_modes_at_k13():
     # the shipped alternative: Rayleigh (beta = 0.3 h/c) at k = 13 kernel, bar and annulus
     for scene, n in ((mf.scenes.impulse_bar, 150), (mf.scenes.annulus, 250)):
@@ -171,6 +172,7 @@ def _observer():
     return strain_energy_observer
 
 
+@pytest.mark.slow
 def test_long_free_vibration_keeps_energy():
     # Free vibration from the fundamental longitudinal mode u = sin(pi x / 2L) (no load): the
     # exact energy is constant, and its initial value is the strain energy of u0 (v0 = 0). The
@@ -195,6 +197,7 @@ def test_long_free_vibration_keeps_energy():
     assert 0.99 < last <= 1.0 + 2e-3, last  # the 1 %
 
 
+@pytest.mark.slow
 def test_long_annulus_run_keeps_energy_history():
     # 2e4 steps of the forced annulus (t ~ 781, 781 periods of the exact s(x) sin(2 pi t)) with
     # the scene defaults. Energy = strain energy (same quadrature as above) + kinetic energy
@@ -241,6 +244,7 @@ def test_long_annulus_run_keeps_energy_history():
     assert dev < 0.01, dev
 
 
+@pytest.mark.slow
 def test_float32_bar_stable_and_close_to_float64():
     sc = mf.scenes.impulse_bar(n=300)
     errs = {}
