@@ -6,6 +6,22 @@ import scipy.sparse as sp
 from mfpm_jax._assembly import matrix_values
 from mfpm_jax._condense import blocks
 
+# The report keys API.md promises, in its order (the JSON of every scene and of the CLI).
+API_KEYS = [
+    "scene",
+    "dim",
+    "n_particles",
+    "k",
+    "weights",
+    "errors",
+    "quantities",
+    "timings",
+    "dt",
+    "n_steps",
+    "stable",
+    "growth_rate",
+]
+
 
 def dense_blocks(disc):
     """``(K_II, K_IB, K_BI, K_BB)`` of the assembled collocation matrix, dense numpy."""

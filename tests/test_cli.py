@@ -11,25 +11,11 @@ import types
 
 import numpy as np
 import pytest
+from helpers import API_KEYS
 
 import mfpm_jax as mf
 from mfpm_jax import _cli
 from mfpm_jax._cli import main
-
-API_KEYS = {
-    "scene",
-    "dim",
-    "n_particles",
-    "k",
-    "weights",
-    "errors",
-    "quantities",
-    "timings",
-    "dt",
-    "n_steps",
-    "stable",
-    "growth_rate",
-}
 
 
 @pytest.fixture(autouse=True)
@@ -193,7 +179,7 @@ def test_kirsch_writes_json_vtu_and_png(tmp_path, capsys):
         == 0
     )
     rep = json.loads(out.read_text())
-    assert API_KEYS <= set(rep)
+    assert set(API_KEYS) <= set(rep)
     assert set(rep["errors"]) >= {"sif_error", "displacement_l2", "stress_l2"}
     assert 0 < rep["errors"]["sif_error"] < 0.2
     mesh = meshio.read(vtu)

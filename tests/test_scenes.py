@@ -4,24 +4,10 @@ import json
 
 import numpy as np
 import pytest
+from helpers import API_KEYS
 
 import mfpm_jax as mf
 from mfpm_jax.scenes import exact
-
-API_KEYS = [
-    "scene",
-    "dim",
-    "n_particles",
-    "k",
-    "weights",
-    "errors",
-    "quantities",
-    "timings",
-    "dt",
-    "n_steps",
-    "stable",
-    "growth_rate",
-]
 
 
 @pytest.fixture(scope="module")

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import API_KEYS
 
 import mfpm_jax as mf
 from mfpm_jax.scenes import _layouts
@@ -223,20 +224,7 @@ def test_cli_json_reports_one_object(capsys):
 
     assert main(["rod_1d", "--n", "60", "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
-    for key in (
-        "scene",
-        "dim",
-        "n_particles",
-        "k",
-        "weights",
-        "errors",
-        "quantities",
-        "timings",
-        "dt",
-        "n_steps",
-        "stable",
-        "growth_rate",
-    ):
+    for key in API_KEYS:
         assert key in rep
     assert set(rep["timings"]) >= {
         "neighbours",
