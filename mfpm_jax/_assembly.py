@@ -27,7 +27,7 @@ import scipy.sparse as sp
 
 from ._rows import RowPlan
 
-__all__ = ["Pattern", "build_pattern", "matrix_values", "second_names", "first_names"]
+__all__ = ["Pattern", "build_pattern", "matrix_values", "navier_block", "second_names", "first_names"]
 
 _AX = "xyz"
 
@@ -137,6 +137,25 @@ def _coo_to_csr(rows, cols, ndof):
     return uniq // ndof, uniq % ndof, to_csr
 
 
+def navier_block(d2: dict, lam, mu, dim: int):
+    """``[nI, dim(c), K, dim(e)]`` Navier coefficients of the interior rows (module docstring):
+    ``mu delta_ce (sum_d D_dd) + (lam + mu) D_ce`` from the second-derivative weights ``d2``."""
+    lap = sum(d2[second_name(c, c)] for c in range(dim))
+    return jnp.stack(
+        [
+            jnp.stack(
+                [
+                    (lam + mu) * d2[second_name(c, e)] + (mu * lap if c == e else 0.0)
+                    for e in range(dim)
+                ],
+                axis=-1,
+            )
+            for c in range(dim)
+        ],
+        axis=1,
+    )
+
+
 def matrix_values(pattern: Pattern, plan: RowPlan, d2: dict, d1: dict, lam, mu, dim: int):
     """CSR data of K (JAX, traceable).
 
@@ -153,21 +172,7 @@ def matrix_values(pattern: Pattern, plan: RowPlan, d2: dict, d1: dict, lam, mu, 
     """
     parts = []
     if len(plan.interior):
-        lap = sum(d2[second_name(c, c)] for c in range(dim))
-        blk = jnp.stack(
-            [
-                jnp.stack(
-                    [
-                        (lam + mu) * d2[second_name(c, e)] + (mu * lap if c == e else 0.0)
-                        for e in range(dim)
-                    ],
-                    axis=-1,
-                )
-                for c in range(dim)
-            ],
-            axis=1,
-        )  # [nI, dim(c), K, dim(e)]
-        parts.append(blk.reshape(-1)[pattern.n_keep])
+        parts.append(navier_block(d2, lam, mu, dim).reshape(-1)[pattern.n_keep])
     if len(plan.t_particle):
         beta = jnp.asarray(plan.t_beta)
         nrm = jnp.asarray(plan.t_normal)

@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._assembly import Pattern, matrix_values, second_name
+from ._assembly import Pattern, matrix_values, navier_block
 from ._discretize import Structure
 from ._linsolve import HostSolver, linear_solve
 
@@ -182,20 +182,7 @@ def navier_blocks(structure: Structure, d2: dict, lam, mu):
     bl, dim = blocks(structure), structure.dim
     W = bl.nav_idx.shape[1]
     w = {k: v[:, :W] for k, v in d2.items()}  # a slice: nothing to constant-fold at compile
-    lap = sum(w[second_name(c, c)] for c in range(dim))
-    blk = jnp.stack(
-        [
-            jnp.stack(
-                [
-                    (lam + mu) * w[second_name(c, e)] + (mu * lap if c == e else 0.0)
-                    for e in range(dim)
-                ],
-                axis=-1,
-            )
-            for c in range(dim)
-        ],
-        axis=1,
-    )  # [nI, dim(c), W, dim(e)]
+    blk = navier_block(w, lam, mu, dim)  # [nI, dim(c), W, dim(e)]
     blk = jnp.where(bl.nav_valid[:, None, :, None], blk, 0.0)
     return blk.reshape(blk.shape[0], dim, -1)
 
