@@ -27,7 +27,14 @@ import scipy.sparse as sp
 
 from ._rows import RowPlan
 
-__all__ = ["Pattern", "build_pattern", "matrix_values", "navier_block", "second_names", "first_names"]
+__all__ = [
+    "Pattern",
+    "build_pattern",
+    "matrix_values",
+    "navier_block",
+    "second_names",
+    "first_names",
+]
 
 _AX = "xyz"
 
