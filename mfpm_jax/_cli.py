@@ -2,8 +2,10 @@
 
 Exit codes: 0 done; 1 a dynamic run blew up (the report is still printed and written);
 2 a user error (bad option, missing extra, bad output path, not enough memory, a full disk),
-always as one line on stderr; 130 interrupted (Ctrl-C). Output paths, extras and the memory
-estimate are checked before anything is computed, and every file is written atomically.
+always as one line on stderr; 130 interrupted (Ctrl-C). A library warning (such as simulate's
+pre-run growth check) shows as one ``mfpm-jax: warning:`` line on stderr. Output paths, extras
+and the memory estimate are checked before anything is computed, and every file is written
+atomically.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import inspect
 import math
 import os
 import sys
+import warnings
 
 STATIC_SCENES = ("kirsch", "lame_sphere", "rod_1d")
 DYNAMIC_SCENES = ("impulse_bar", "impulse_bar_3d", "annulus")
@@ -368,9 +371,20 @@ def _run(args) -> int:
     return 0
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    # a command-line user needs the message, not the library's source line
+    print(f"mfpm-jax: warning: {message}", file=sys.stderr)
+
+
 def main(argv=None) -> int:
     """Entry point of ``mfpm-jax`` (see the module docstring for the exit codes)."""
     args = _parser().parse_args(argv)
+    with warnings.catch_warnings():
+        warnings.showwarning = _show_warning
+        return _main(args)
+
+
+def _main(args) -> int:
     try:
         if args.scene == "bench":
             from ._bench import run_bench

@@ -213,6 +213,9 @@ def test_dynamic_blow_up_exits_1_and_writes_the_last_good_frame(tmp_path, capsys
     rep = json.loads(cap.out)
     assert rep["stable"] is False
     assert "mfpm-jax: blow-up at step " in cap.err and "Traceback" not in cap.err
+    # simulate's pre-run growth check saw it coming, and says so in one line
+    warned = [ln for ln in cap.err.splitlines() if ln.startswith("mfpm-jax: warning: simulate:")]
+    assert len(warned) == 1 and "expect blow-up" in warned[0]
     mesh = meshio.read(vtu)
     u = mesh.point_data["displacement"]
     assert u.shape == (rep["n_particles"], 3) and np.isfinite(u).all() and np.abs(u).max() > 0
