@@ -283,7 +283,7 @@ dyn._sigma_xx_observer = _memo_observer  # same observer object -> the compiled 
 
 def work_precision(rows, name, n):
     scene = getattr(mf.scenes, name)(n=n)
-    opts = dict(scene.defaults)
+    opts = scene.options()
     t0 = time.perf_counter()
     mf.discretize(scene.problem, k=opts["k"], weights=opts["weights"])
     t1 = time.perf_counter()

@@ -65,12 +65,7 @@ def _equilibrated(scene, n):
     from mfpm_jax._assembly import matrix_values
 
     s = {"kirsch": mf.scenes.kirsch, "lame": mf.scenes.lame_sphere}[scene](n=n)
-    disc = mf.discretize(
-        s.problem,
-        k=s.defaults.get("k"),
-        weights=s.defaults.get("weights", "voronoi"),
-        solver="superlu",
-    )
+    disc = s.discretize(solver="superlu")
     st, dim = disc.structure, disc.dim
     lam, mu = disc.problem.material.lame(dim)
     data = np.asarray(matrix_values(st.pattern, st.plan, disc.d2, disc.d1, lam, mu, dim))

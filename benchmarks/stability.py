@@ -477,7 +477,7 @@ def mixes(rows, path):
             for name, vs in variants.items():
                 for jit in (0.0, 0.2):
                     sc = SCENES[name](n=sizes[name], jitter=jit)
-                    k, w = sc.defaults["k"], sc.defaults["weights"]
+                    k, w = sc.options()["k"], sc.options()["weights"]
                     for label, bcs in vs.items():
                         p = sc.problem
                         prob = p if bcs is None else mf.Problem(p.cloud, p.material, bcs)

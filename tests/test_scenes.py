@@ -51,6 +51,9 @@ def test_scene_discretize_is_the_discretisation_run_uses(kirsch_report):
     assert disc.structure.weights == kirsch_report.weights == "kernel"
     np.testing.assert_array_equal(disc.neighbours, kirsch_report.disc.neighbours)
     assert scene.discretize(k=13, order=2).k == 13
+    ann = mf.scenes.annulus(n=200)  # every scene resolves its k per order the same way
+    assert ann.options()["k"] == 13 and ann.options(order=3)["k"] is None
+    assert ann.options(order=3, k=25)["k"] == 25
     assert mf.scenes.default_k("impulse_bar", jitter=0.2) == 13
     assert mf.scenes.default_k("impulse_bar") == 9
 

@@ -89,7 +89,7 @@ DEFAULT_CASES = [
 def test_default_stabilization_removes_growing_modes(scene, ns, jitter):
     for n in ns:
         sc = scene(n=n, jitter=jitter)
-        opts = sc.defaults
+        opts = sc.options()
         assert opts["stabilization"] == "caughey"
         disc = mf.discretize(sc.problem, k=opts["k"], weights=opts["weights"])
         plain = mf.stability.spectrum(disc, stabilization=None)
@@ -208,7 +208,7 @@ def test_long_annulus_run_keeps_energy_history():
     from mfpm_jax.scenes import _exact
 
     sc = mf.scenes.annulus(n=510)
-    disc = mf.discretize(sc.problem, k=sc.defaults["k"], weights=sc.defaults["weights"])
+    disc = sc.discretize()
     W_of = _observer()(disc)
     vol = jnp.asarray(
         mf.voronoi_volumes(np.asarray(disc.points), np.asarray(disc.normals))

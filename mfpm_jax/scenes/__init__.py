@@ -31,11 +31,11 @@ def default_k(name: str, jitter: float = 0.0):
             f"impulse_bar, impulse_bar_3d."
         )
     from .._stencils import STENCIL_K
-    from ._base import resolve_k
+    from ._base import measured_k
 
     opts = table[name]
-    k = resolve_k(opts)
     order = opts.get("order") or 2
+    k = measured_k(opts, order)
     if k is None and order > 2:  # the larger boundary stencils bound the memory
         dim = {"kirsch": 2, "lame_sphere": 3, "rod_1d": 1, "annulus": 2}[name]
         k = STENCIL_K[dim, order][1]

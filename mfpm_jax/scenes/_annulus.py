@@ -16,7 +16,7 @@ __all__ = ["annulus", "ANNULUS_DEFAULTS"]
 # k = 13 with kernel weights and the default Caughey damping: second order at fixed CFL, and
 # better than k = 9 / voronoi (benchmarks/README.md, Stability).
 ANNULUS_DEFAULTS = {
-    "k": 13,
+    "k": {2: 13},
     "weights": "kernel",
     "order": None,
     "t_end": 1.0,

@@ -66,7 +66,7 @@ def _bar_scene(name, n, layout, jitter, seed, dim):
 
     k = (BAR_K_JITTERED if jitter else BAR_K)[dim]
     return Scene(
-        name, problem, exact_u, exact_s, {"k": k, **BAR_DEFAULTS}, _bar_report, dynamic=True
+        name, problem, exact_u, exact_s, {"k": {2: k}, **BAR_DEFAULTS}, _bar_report, dynamic=True
     )
 
 

@@ -28,7 +28,8 @@ class Scene:
         exact_displacement: ``f(x, t=0.0) -> [n, dim]``.
         exact_stress: ``f(x, t=0.0) -> [n, dim, dim]``.
         defaults: default options of :meth:`run` (k, weights, order, t_end, ...), a copy of
-            the scene module's ``*_DEFAULTS`` dict.
+            the scene module's ``*_DEFAULTS`` dict; its ``k`` is a dict from Taylor order to
+            the k measured there. :meth:`options` gives them resolved for one run.
         report: static scenes ``(scene, disc, solution, options) -> (errors, quantities)``;
             dynamic scenes ``(scene, disc, options) -> (trajectory, errors, quantities,
             series)``, since they run the simulation themselves.
@@ -46,14 +47,13 @@ class Scene:
     def options(self, **overrides) -> dict:
         """The scene's defaults with ``overrides`` applied (None values keep the default).
 
-        A scene's default ``k`` is measured for the order it names (a dict from order to k) or
-        for order 2 (an int); at another order without an explicit ``k`` the library's default
-        stencils of that order apply.
+        ``k`` comes back resolved: an explicit ``k`` wins; otherwise the k the scene's defaults
+        measure at the run's Taylor order (``defaults["k"]``, a dict from order to k), or None,
+        the library's default stencils of that order, for an order the scene did not measure.
         """
         opts = {**self.defaults, **{k: v for k, v in overrides.items() if v is not None}}
-        if overrides.get("k") is None and not isinstance(opts.get("k"), dict):
-            if (opts.get("order") or 2) != 2:
-                opts["k"] = None
+        if overrides.get("k") is None:
+            opts["k"] = measured_k(self.defaults, opts.get("order"))
         return opts
 
     def discretize(self, **overrides):
@@ -78,14 +78,9 @@ class Scene:
 
 
 def discretize_kwargs(opts: dict) -> dict:
-    """``discretize`` arguments from a scene's options.
-
-    A scene's default ``k`` may be a dict from Taylor order to k (the Kirsch plate's 21 is
-    measured for order 2 only); an order missing from it takes the library's default
-    stencils for that order.
-    """
+    """``discretize`` arguments from a scene's resolved options (:meth:`Scene.options`)."""
     kw = {
-        "k": resolve_k(opts),
+        "k": opts.get("k"),
         "weights": opts.get("weights", "voronoi"),
         "variant": opts.get("variant", "mfpm"),
         "solver": opts.get("solver", "auto"),
@@ -95,12 +90,13 @@ def discretize_kwargs(opts: dict) -> dict:
     return kw
 
 
-def resolve_k(opts: dict):
-    """The k of a scene's options at its order (None: the library's default)."""
-    k = opts.get("k")
-    if isinstance(k, dict):
-        return k.get(opts.get("order") or 2)
-    return k
+def measured_k(defaults: dict, order) -> int | None:
+    """The k a scene's ``defaults`` measure at Taylor ``order`` (None: not measured there).
+
+    Each scene measures its k at one order (the Kirsch plate's 21 at order 2, for instance); at
+    another order the library's default stencils, sized for that order, apply.
+    """
+    return (defaults.get("k") or {}).get(order or 2)
 
 
 def run_static_scene(scene: Scene, opts: dict) -> Report:

@@ -15,7 +15,7 @@ from ._report import rel_l2
 __all__ = ["rod_1d", "rod_frequencies", "ROD_DEFAULTS"]
 
 
-ROD_DEFAULTS = {"k": None, "weights": "voronoi", "order": None}  # k None: the library's 1D k
+ROD_DEFAULTS = {"k": {}, "weights": "voronoi", "order": None}  # no k: the library's 1D k
 
 
 def rod_1d(n=200, layout=None, jitter=0.0, seed=0) -> Scene:
