@@ -44,7 +44,7 @@ import mfpm_jax as mf  # noqa: E402
 from mfpm_jax._assembly import matrix_values  # noqa: E402
 from mfpm_jax._condense import blocks  # noqa: E402
 from mfpm_jax._solve import boundary_rhs  # noqa: E402
-from mfpm_jax.scenes import _dynamic as dyn  # noqa: E402
+from mfpm_jax.scenes._base import simulate_scene  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
@@ -267,20 +267,6 @@ def per_step(rows, scene, dim, n, bc, n2, bw, do_scipy=True):
     return r
 
 
-_OBS = {}
-
-
-def _memo_observer(disc, material, rows):
-    key = id(disc)
-    if key not in _OBS:
-        _OBS[key] = (disc, _orig_obs(disc, material, rows))
-    return _OBS[key][1]
-
-
-_orig_obs = dyn._sigma_xx_observer
-dyn._sigma_xx_observer = _memo_observer  # same observer object -> the compiled chunk is reused
-
-
 def work_precision(rows, name, n):
     scene = getattr(mf.scenes, name)(n=n)
     opts = scene.options()
@@ -289,10 +275,12 @@ def work_precision(rows, name, n):
     t1 = time.perf_counter()
     disc = mf.discretize(scene.problem, k=opts["k"], weights=opts["weights"])  # warm kernels
     t2 = time.perf_counter()
-    traj, errors, _, _ = scene.report(scene, disc, opts)  # cold: ARPACK + compile
+    # the scene's observer is cached on disc, so the warm run reuses the compiled loop
+    traj, scores = simulate_scene(scene, disc, opts)  # cold: ARPACK + compile
     jax.block_until_ready(traj.result)
     t3 = time.perf_counter()
-    traj, errors, _, _ = scene.report(scene, disc, opts)  # warm
+    traj, scores = simulate_scene(scene, disc, opts)  # warm
+    errors = scores.errors
     jax.block_until_ready(traj.result)
     t4 = time.perf_counter()
     r = {

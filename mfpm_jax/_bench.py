@@ -69,7 +69,7 @@ def bench_rows(sizes) -> list[dict]:
         sol = solve_static(disc)
         jax.block_until_ready(sol.displacement)
         first = time.perf_counter() - t0
-        errors, _ = scene.report(scene, disc, sol, scene.options())
+        errors = scene.errors(disc, sol).errors
         warm = _warm_seconds(disc, scene.problem.material)
         base = _laplacian_seconds(disc.n * disc.dim)
         rows.append(

@@ -5,11 +5,11 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from .._dynamics import critical_dt, simulate
 from .._problem import Displacement, Material, Problem, Symmetry, Traction
 from .._stabilize import DEFAULT_STABILIZATION
 from . import _exact, _layouts
 from ._base import Scene, cloud
+from ._report import Scores
 
 __all__ = ["annulus", "ANNULUS_DEFAULTS"]
 
@@ -53,31 +53,29 @@ def annulus(n=4000, layout=None, jitter=0.0, seed=0) -> Scene:
         lambda x, t=0.0: _exact.annulus_displacement(jnp.asarray(x), t),
         lambda x, t=0.0: _exact.annulus_stress(jnp.asarray(x), t, E, nu, "strain"),
         dict(ANNULUS_DEFAULTS),
-        _annulus_report,
+        _annulus_errors,
         dynamic=True,
+        simulate_kwargs=_annulus_simulate_kwargs,
     )
 
 
-def _annulus_report(scene, disc, opts):
-    v0 = lambda x: _exact.annulus_velocity(x, 0.0)
-    traj = simulate(
-        disc,
-        opts["t_end"],
-        dt=opts.get("dt"),
-        save_every=opts.get("save_every") or 1,
-        v0=v0,
-        throw=False,
-        progress=opts.get("progress", False),
-        stabilization=opts.get("stabilization"),
-    )
+def _initial_velocity(x):
+    return _exact.annulus_velocity(x, 0.0)
+
+
+def _annulus_simulate_kwargs(disc, keep_frames):
+    # every frame's displacement is saved anyway; the run starts from the exact velocity
+    return {"v0": _initial_velocity}
+
+
+def _annulus_errors(disc, traj) -> Scores:
     x = np.asarray(disc.points)
     t = np.asarray(traj.times)
     u = np.asarray(traj.displacement)
     # The exact field is s(x) sin(2 pi t): it vanishes at t = 0 and t = 1, so errors are
     # relative to the largest exact norm over the saved times, not to the norm at that time.
-    ex = [np.asarray(scene.exact_displacement(x, t[i])) for i in range(len(t))]
+    ex = [np.asarray(_exact.annulus_displacement(jnp.asarray(x), t[i])) for i in range(len(t))]
     ref = max(np.linalg.norm(e) for e in ex)
     errs = [float(np.linalg.norm(u[i] - ex[i]) / ref) for i in range(1, len(t))]
     errors = {"displacement_l2": errs[-1], "displacement_l2_max": max(errs)}
-    quantities = {"critical_dt": critical_dt(disc, stabilization=opts.get("stabilization"))}
-    return traj, errors, quantities, {"t": t[1:], "err": np.array(errs)}
+    return Scores(errors, {}, {"t": t[1:], "err": np.array(errs)})

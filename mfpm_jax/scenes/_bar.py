@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax.numpy as jnp
 import numpy as np
 
-from .._dynamics import critical_dt, simulate
 from .._operators import build_weights
 from .._problem import Displacement, Material, Problem, Traction
 from .._stabilize import DEFAULT_STABILIZATION
 from . import _exact, _layouts
 from ._base import Scene, cloud
+from ._report import Scores
 from .exact import BAR, bar_n_terms
 
 __all__ = ["impulse_bar", "impulse_bar_3d", "BAR_K", "BAR_K_JITTERED", "BAR_DEFAULTS"]
@@ -66,7 +64,14 @@ def _bar_scene(name, n, layout, jitter, seed, dim):
 
     k = (BAR_K_JITTERED if jitter else BAR_K)[dim]
     return Scene(
-        name, problem, exact_u, exact_s, {"k": {2: k}, **BAR_DEFAULTS}, _bar_report, dynamic=True
+        name,
+        problem,
+        exact_u,
+        exact_s,
+        {"k": {2: k}, **BAR_DEFAULTS},
+        _bar_errors,
+        dynamic=True,
+        simulate_kwargs=_bar_simulate_kwargs,
     )
 
 
@@ -118,24 +123,18 @@ def _sigma_xx_observer(disc, material, rows):
     return observe
 
 
-def _bar_report(scene, disc, opts):
-    rows = _axis(disc)
-    mat = scene.problem.material
-    observe = _sigma_xx_observer(disc, mat, rows)
-    if opts.get("keep_frames"):  # the frames too, for a field output of the last one
-        sigma = observe
-        observe = lambda t, u: (sigma(t, u), u)
-    traj = simulate(
-        disc,
-        opts["t_end"],
-        dt=opts.get("dt"),
-        save_every=opts.get("save_every") or 1,
-        observe=observe,
-        throw=False,
-        progress=opts.get("progress", False),
-        stabilization=opts.get("stabilization"),
-    )
-    x = np.asarray(disc.points)[rows, 0]
+def _bar_simulate_kwargs(disc, keep_frames):
+    """sigma_xx on the axis row as the observer (with the frame too when ``keep_frames``),
+    one per discretisation, so that repeated runs reuse the compiled loop."""
+    cache = disc._cache.setdefault("bar_observer", {})
+    if keep_frames not in cache:
+        sigma = _sigma_xx_observer(disc, disc.problem.material, _axis(disc))
+        cache[keep_frames] = (lambda t, u: (sigma(t, u), u)) if keep_frames else sigma
+    return {"observe": cache[keep_frames]}
+
+
+def _bar_errors(disc, traj) -> Scores:
+    x = np.asarray(disc.points)[_axis(disc), 0]
     t = np.asarray(traj.times)
     c = float(np.sqrt(BAR["E"] / BAR["rho"]))
     ex = np.asarray(
@@ -150,14 +149,10 @@ def _bar_report(scene, disc, opts):
             n_terms=bar_n_terms(t[-1], BAR["L"], c),
         )
     )
-    if opts.get("keep_frames"):
-        sigma_rows, frames = traj.observed
-        traj = dataclasses.replace(traj, displacement=frames, observed=sigma_rows)
     num = np.asarray(traj.observed)
     s0 = abs(BAR["sigma0"])
     errors = {
         "stress_l2": float(np.sqrt(np.mean((num - ex) ** 2)) / s0),
         "stress_max": float(np.max(np.abs(num - ex)) / s0),
     }
-    crit = critical_dt(disc, stabilization=opts.get("stabilization"))
-    return traj, errors, {"critical_dt": crit}, {"x": x, "t": t, "num": num, "exact": ex}
+    return Scores(errors, {}, {"x": x, "t": t, "num": num, "exact": ex})

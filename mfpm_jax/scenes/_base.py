@@ -11,11 +11,12 @@ import jax
 from .._cloud import Cloud
 from .._condense import blocks
 from .._discretize import discretize
+from .._dynamics import critical_dt, simulate
 from .._problem import Problem
 from .._solve import solve_static
-from ._report import Report
+from ._report import Report, Scores
 
-__all__ = ["Scene", "discretize_kwargs", "cloud"]
+__all__ = ["Scene", "Scores", "discretize_kwargs", "simulate_scene", "cloud"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -30,10 +31,15 @@ class Scene:
         defaults: default options of :meth:`run` (k, weights, order, t_end, ...), a copy of
             the scene module's ``*_DEFAULTS`` dict; its ``k`` is a dict from Taylor order to
             the k measured there. :meth:`options` gives them resolved for one run.
-        report: static scenes ``(scene, disc, solution, options) -> (errors, quantities)``;
-            dynamic scenes ``(scene, disc, options) -> (trajectory, errors, quantities,
-            series)``, since they run the simulation themselves.
+        errors: ``errors(disc, result) -> Scores`` for every scene, ``result`` being the
+            StaticSolution of :func:`mfpm_jax.solve_static` or the Trajectory of
+            :func:`mfpm_jax.simulate` on ``disc``.
         dynamic: whether :meth:`run` simulates.
+        simulate_kwargs: dynamic scenes, ``(disc, keep_frames) -> dict`` of the extra
+            :func:`mfpm_jax.simulate` arguments the scene's errors need (its observer, its
+            initial velocity). An observer that also returns the frame, ``(value, u)``, is
+            unpacked into the trajectory's displacement. The same callables come back for
+            the same ``disc``, so that repeated runs reuse the compiled loop.
     """
 
     name: str
@@ -41,8 +47,9 @@ class Scene:
     exact_displacement: Callable
     exact_stress: Callable
     defaults: dict
-    report: Callable
+    errors: Callable
     dynamic: bool = False
+    simulate_kwargs: Callable | None = None
 
     def options(self, **overrides) -> dict:
         """The scene's defaults with ``overrides`` applied (None values keep the default).
@@ -121,15 +128,15 @@ def run_static_scene(scene: Scene, opts: dict) -> Report:
     else:
         tim.update({"solve": t2 - t1, "compile": None})
     tim["total"] = t2 - t0
-    errors, quantities = scene.report(scene, disc, sol, opts)
+    scores = scene.errors(disc, sol)
     return Report(
         scene.name,
         disc.dim,
         disc.n,
         disc.k,
         opts["weights"],
-        errors,
-        quantities,
+        scores.errors,
+        scores.quantities,
         tim,
         None,
         0,
@@ -145,11 +152,36 @@ def cloud(points, tags, normals):
     return Cloud(points, tags=tags, normals=normals)
 
 
+def simulate_scene(scene: Scene, disc, opts: dict):
+    """``simulate`` a dynamic scene on ``disc`` with the run's options, then score it.
+
+    Returns ``(trajectory, scores)``; the scores' quantities carry the ``critical_dt`` of
+    the run's stabilisation.
+    """
+    extra = scene.simulate_kwargs(disc, bool(opts.get("keep_frames")))
+    traj = simulate(
+        disc,
+        opts["t_end"],
+        dt=opts.get("dt"),
+        save_every=opts.get("save_every") or 1,
+        throw=False,
+        progress=opts.get("progress", False),
+        stabilization=opts.get("stabilization"),
+        **extra,
+    )
+    if opts.get("keep_frames") and "observe" in extra:
+        observed, frames = traj.observed
+        traj = dataclasses.replace(traj, displacement=frames, observed=observed)
+    scores = scene.errors(disc, traj)
+    crit = critical_dt(disc, stabilization=opts.get("stabilization"))
+    return traj, scores._replace(quantities={**scores.quantities, "critical_dt": crit})
+
+
 def run_dynamic_scene(scene: Scene, opts: dict) -> Report:
     t0 = time.perf_counter()
     disc = discretize(scene.problem, **discretize_kwargs(opts))
     t1 = time.perf_counter()
-    traj, errors, quantities, series = scene.report(scene, disc, opts)
+    traj, scores = simulate_scene(scene, disc, opts)
     jax.block_until_ready(traj.result)
     t2 = time.perf_counter()
     tim = dict(disc.timings)
@@ -159,16 +191,16 @@ def run_dynamic_scene(scene: Scene, opts: dict) -> Report:
         from ..stability import spectrum
 
         growth = spectrum(disc, stabilization=opts.get("stabilization")).growth_rate
-    crit = quantities.get("critical_dt")
-    stable = int(traj.result) == 0 and (crit is None or traj.dt <= crit * (1 + 1e-9))
+    crit = scores.quantities["critical_dt"]
+    stable = int(traj.result) == 0 and traj.dt <= crit * (1 + 1e-9)
     return Report(
         scene.name,
         disc.dim,
         disc.n,
         disc.k,
         opts.get("weights", "kernel"),
-        errors,
-        quantities,
+        scores.errors,
+        scores.quantities,
         tim,
         traj.dt,
         traj.n_steps,
@@ -177,5 +209,5 @@ def run_dynamic_scene(scene: Scene, opts: dict) -> Report:
         disc.stencil_quality(),
         disc,
         traj,
-        series,
+        scores.series,
     )

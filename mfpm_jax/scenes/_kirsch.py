@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax.numpy as jnp
 import numpy as np
 
 from .._problem import Material, Problem, Symmetry, Traction
 from . import _exact, _layouts
 from ._base import Scene, cloud
-from ._report import exact_fields, rel_l2
+from ._report import Scores, exact_fields, rel_l2
 from .exact import KIRSCH
 
 __all__ = ["kirsch", "KIRSCH_DEFAULTS"]
@@ -43,23 +45,25 @@ def kirsch(
         5: Traction(face([0.0, 1.0])),
     }
     problem = Problem(cloud(p, tags, nrm), Material(E=E, nu=nu, rho=1.0, plane=plane), bcs)
+    exact_u = lambda x, t=0.0: _exact.kirsch_displacement(jnp.asarray(x), E, nu, s0, a, plane)
+    exact_s = lambda x, t=0.0: _exact.kirsch_stress(jnp.asarray(x), s0, a)
     return Scene(
         "kirsch",
         problem,
-        lambda x, t=0.0: _exact.kirsch_displacement(jnp.asarray(x), E, nu, s0, a, plane),
-        lambda x, t=0.0: _exact.kirsch_stress(jnp.asarray(x), s0, a),
+        exact_u,
+        exact_s,
         dict(KIRSCH_DEFAULTS),
-        _kirsch_report,
+        functools.partial(_kirsch_errors, exact_u, exact_s),
     )
 
 
-def _kirsch_report(scene, disc, sol, opts):
+def _kirsch_errors(exact_u, exact_s, disc, sol) -> Scores:
     x = np.asarray(disc.points)
     stress = np.asarray(sol.stress)
-    u_exact, s_exact = exact_fields(scene, x)
+    u_exact, s_exact = exact_fields(exact_u, exact_s, x)
     sif = float(stress[:, 0, 0].max() / KIRSCH["sigma0"])
     # hoop stress on the hole, t^T sigma t with t = (-sin, cos), against the exact one
-    hole = np.flatnonzero((np.asarray(scene.problem.cloud.tags).reshape(len(x), -1) == 1).any(1))
+    hole = np.flatnonzero((np.asarray(disc.problem.cloud.tags).reshape(len(x), -1) == 1).any(1))
     th = np.arctan2(x[hole, 1], x[hole, 0])
     tv = np.stack([-np.sin(th), np.cos(th)], axis=1)
     hoop = np.einsum("ni,nij,nj->n", tv, stress[hole], tv)
@@ -70,4 +74,4 @@ def _kirsch_report(scene, disc, sol, opts):
         "displacement_l2": rel_l2(sol.displacement, u_exact),
         "stress_l2": rel_l2(stress, s_exact),
     }
-    return errors, {"sif": sif}
+    return Scores(errors, {"sif": sif})

@@ -4,19 +4,28 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from typing import NamedTuple
 
 import jax
 import numpy as np
 
-__all__ = ["Report", "rel_l2", "exact_fields"]
+__all__ = ["Report", "Scores", "rel_l2", "exact_fields"]
 
 
-def exact_fields(scene, x) -> tuple[np.ndarray, np.ndarray]:
-    """The scene's exact displacement ``[n, dim]`` and stress ``[n, dim, dim]`` at ``x``.
+class Scores(NamedTuple):
+    """What a scene's ``errors(disc, result)`` returns (``result``: the solution or trajectory)."""
+
+    errors: dict  # relative errors by name (API.md's table)
+    quantities: dict  # computed values (the SIF, frequencies, ...)
+    series: dict | None = None  # the dynamic scenes' plotted series
+
+
+def exact_fields(exact_u, exact_s, x) -> tuple[np.ndarray, np.ndarray]:
+    """The exact displacement ``[n, dim]`` and stress ``[n, dim, dim]`` at ``x`` (t = 0).
 
     One jitted program for both (evaluated op by op, each operation compiles by itself).
     """
-    fields = jax.jit(lambda y: (scene.exact_displacement(y), scene.exact_stress(y)))
+    fields = jax.jit(lambda y: (exact_u(y), exact_s(y)))
     u, sigma = fields(np.asarray(x))
     return np.asarray(u), np.asarray(sigma)
 
