@@ -67,3 +67,12 @@ def test_bar_series_has_enough_terms_past_t_16():
     assert exact.bar_n_terms(40.0) == 21 and exact.bar_n_terms(1.0) == 1
     # 8 terms are exact only up to t = 16: the check above would catch a fixed count
     assert np.abs(exact.bar_stress_xx(x[:, 0], 40.1, n_terms=8) - full).max() > 1.0
+
+
+def test_rod_frequencies_are_those_of_the_scenes_own_particles():
+    rep = mf.scenes.rod_1d(n=40, jitter=0.2, seed=3).run(timing=False)
+    omega, ferr = mf.scenes.rod_frequencies(40, jitter=0.2, seed=3)
+    np.testing.assert_allclose(rep.quantities["frequencies"], omega, rtol=1e-12)
+    assert rep.errors["frequency_error"] == pytest.approx(ferr, rel=1e-12)
+    # the uniform rod's differ, so the check above sees which particles were used
+    assert np.abs(mf.scenes.rod_frequencies(40)[0] - omega).max() > 1e-5
