@@ -64,6 +64,14 @@ __all__ = [
 ARPACK_TOL = 1e-6
 ARPACK_NCV = 20
 ARPACK_MAXITER = 3000  # restarts; ARPACK_NCV matvecs each
+# The largest magnitude alone (omega_max, the damping's largest rate): asking for one
+# eigenvalue stalls where the top of the spectrum is a tight cluster (a user's 100 x 100
+# square: no convergence in 3000 restarts), while asking for the top 6 with 40 vectors
+# converges in a few hundred matvecs and gives the largest to ~1e-13 at a loose tolerance
+# (benchmarks/README.md, "Spectra"). Each attempt is capped; the second widens the basis.
+MAGNITUDE_ATTEMPTS = ((6, 40), (12, 80))  # (eigenvalues asked for, Arnoldi vectors)
+MAGNITUDE_TOL = 1e-4
+MAGNITUDE_MAXITER = 300
 DENSE_OMEGA_MAX = 64  # up to this many interior dofs omega_max comes from a dense eigensolve
 # The cheap growth estimate of simulate's pre-run check (:func:`growth_estimate`): Arnoldi
 # steps (one matvec each, no restart), and the largest interior-dof count it runs at (its
@@ -188,6 +196,32 @@ def _arpack(matvec, n, k, which, v0, partial=False):
         raise
 
 
+def _largest_magnitude(matvec, n, v0, what):
+    """``max |lambda|`` of an ``n x n`` matrix-free operator (``MAGNITUDE_ATTEMPTS``)."""
+    A = spla.LinearOperator((n, n), matvec=matvec, dtype=np.float64)
+    for k, ncv in MAGNITUDE_ATTEMPTS:
+        k, ncv = min(k, n - 2), min(ncv, n - 1)
+        try:
+            lam = spla.eigs(
+                A,
+                k=k,
+                which="LM",
+                v0=v0,
+                tol=MAGNITUDE_TOL,
+                ncv=ncv,
+                maxiter=MAGNITUDE_MAXITER,
+                return_eigenvectors=False,
+            )
+        except spla.ArpackNoConvergence:
+            continue
+        return float(np.max(np.abs(lam)))
+    raise RuntimeError(
+        f"{what}: ARPACK found no largest-magnitude eigenvalue of the {n}-dof condensed "
+        f"operator in {len(MAGNITUDE_ATTEMPTS)} capped attempts. Pass dt= to simulate (with "
+        f"check_stability='off'), or use mf.stability.spectrum on a coarser cloud to size it."
+    )
+
+
 def _host(op):
     return lambda v: np.asarray(op(jnp.asarray(v)))
 
@@ -195,8 +229,9 @@ def _host(op):
 def omega_max(problem_or_disc, material=None) -> float:
     """``sqrt(max |lambda|)`` of ``K~ / rho`` (host-only, cached per material).
 
-    A dense eigensolve up to ``DENSE_OMEGA_MAX`` interior dofs, ARPACK (largest magnitude)
-    on the matrix-free operator beyond. :func:`critical_dt` and :func:`spectrum` both read it.
+    A dense eigensolve up to ``DENSE_OMEGA_MAX`` interior dofs, ARPACK (the top few by
+    magnitude, ``MAGNITUDE_ATTEMPTS``) on the matrix-free operator beyond.
+    :func:`critical_dt` and :func:`spectrum` both read it.
     """
     disc = as_discretization(problem_or_disc)
     material, _, _ = resolve(disc, material, None, None)
@@ -212,7 +247,9 @@ def omega_max(problem_or_disc, material=None) -> float:
                 lam = np.linalg.eigvals(_dense(disc, material))
             else:
                 v0 = np.random.default_rng(0).standard_normal(nI)
-                lam = _arpack(_host(condensed_matvec(disc, material)), nI, 1, "LM", v0)
+                lam = _largest_magnitude(
+                    _host(condensed_matvec(disc, material)), nI, v0, "omega_max"
+                )
             cache[key] = math.sqrt(float(np.max(np.abs(lam))))
     return cache[key]
 
@@ -230,7 +267,7 @@ def _damping_max(disc, material, res, omega):
             nI = len(blocks(disc.structure).I)
             v0 = np.random.default_rng(0).standard_normal(nI)
             C = damping_matvec(disc, material, res)
-            cache[key] = abs(complex(_arpack(_host(C), nI, 1, "LM", v0)[0]))
+            cache[key] = _largest_magnitude(_host(C), nI, v0, "critical_dt (damping rate)")
     return cache[key]
 
 

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 import mfpm_jax as mf
+from mfpm_jax._spectral import dense_condensed
 
 DEFAULT_STABILIZATION = inspect.signature(mf.simulate).parameters["stabilization"].default
 
@@ -146,3 +147,13 @@ def test_library_defaults_have_no_growing_mode_1d(jitter):
     # 4-17 per unit time under the default damping (README "Stable defaults")
     disc = mf.discretize(rod_problem(60, jitter))
     assert mf.stability.spectrum(disc, stabilization=DEFAULT_STABILIZATION).growth_rate <= 1e-6
+
+
+def test_critical_dt_on_a_user_square_matches_the_dense_spectrum():
+    # The top of this square's spectrum is a tight cluster: ARPACK asked for the largest
+    # eigenvalue alone needed 655 matvecs here for 1e-7 and stalled on the 100 x 100 square;
+    # omega_max asks for the top few and is accurate to round-off.
+    disc = mf.discretize(box_problem(30, 2, "DTDT"))
+    lam = np.linalg.eigvals(dense_condensed(disc))
+    want = 2.0 / np.sqrt(np.abs(lam).max())
+    assert mf.critical_dt(disc, stabilization=None) == pytest.approx(want, rel=1e-10)
