@@ -314,7 +314,9 @@ def simulate(
     # Traced (under grad/jit/vmap) there is no host to report to between chunks, so one chunk
     # holds every saved frame and the checkpointing above spans the whole run.
     chunk = int(chunk or (max(n_saves, 1) if traced else max(1, min(n_saves, 200))))
-    K = kernels(load_static, observe, prep.static, jit=not traced)
+    # Jitted kernels unless an outer jit compiles them with the caller's program: under an
+    # eager grad or vmap they are still one compiled program each, not op-by-op dispatch.
+    K = kernels(load_static, observe, prep.static, jit=not _in_trace())
     state, frame0 = K.start(prep, arrays, U0, V0)
     frames, done, written, segments = [frame0], 0, 0, []
     fp = None

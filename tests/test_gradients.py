@@ -111,6 +111,31 @@ def test_dynamic_gradients_match_central_differences(bar_disc):
         assert float(g) == pytest.approx(float(fd), rel=RTOL), f"argument {i}"
 
 
+def test_repeated_eager_gradient_reuses_the_compiled_kernels(bar_disc):
+    # An inverse loop that calls jax.grad without jit: with the same loads, the second call
+    # compiles nothing (the step kernels are jitted under an eager grad, and cached).
+    def loss(E):
+        mat = mf.Material(E=E, nu=0.0, rho=BAR["rho"], plane="strain")
+        tr = mf.simulate(bar_disc, 0.3, dt=0.01, save_every=5, material=mat)
+        return 1e6 * jnp.sum(tr.displacement[-1] ** 2)
+
+    compiles = []
+
+    def listen(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    g0 = jax.grad(loss)(BAR["E"])
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        g1 = jax.grad(loss)(1.01 * BAR["E"])
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert compiles == []
+    # a new value, not a stale one (test_dynamics checks eager gradients against differences)
+    assert np.isfinite(float(g1)) and float(g0) != float(g1)
+
+
 def test_checkpointed_gradient_equals_plain_and_uses_less_memory(bar_disc):
     grads, temp = [], []
     for ck in (True, False):
