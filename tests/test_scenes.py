@@ -51,6 +51,8 @@ def test_scene_discretize_is_the_discretisation_run_uses(kirsch_report):
     assert disc.structure.weights == kirsch_report.weights == "kernel"
     np.testing.assert_array_equal(disc.neighbours, kirsch_report.disc.neighbours)
     assert scene.discretize(k=13, order=2).k == 13
+    scores = scene.errors(kirsch_report.disc, kirsch_report.solution)  # what run() reported
+    assert isinstance(scores, mf.scenes.Scores) and scores.errors == kirsch_report.errors
     ann = mf.scenes.annulus(n=200)  # every scene resolves its k per order the same way
     assert ann.options()["k"] == 13 and ann.options(order=3)["k"] is None
     assert ann.options(order=3, k=25)["k"] == 25

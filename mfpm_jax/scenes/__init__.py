@@ -8,6 +8,7 @@ from ._base import Scene as Scene
 from ._kirsch import kirsch as kirsch
 from ._lame import lame_sphere as lame_sphere
 from ._report import Report as Report
+from ._report import Scores as Scores
 from ._rod import rod_1d as rod_1d
 from ._rod import rod_frequencies as rod_frequencies
 
