@@ -87,15 +87,20 @@ def test_condensed_stepping_matches_full_system(scene, n, stabilization):
 
 
 def test_pure_displacement_boundaries_skip_the_boundary_solve():
+    from mfpm_jax._stabilize import resolve_stabilization
+
     p = mf.scenes.impulse_bar(n=150).problem
-    prob = mf.Problem(p.cloud, p.material, {t: mf.Displacement(0.0) for t in (1, 2, 3)})
-    disc = mf.discretize(prob, k=9)
-    assert blocks(disc.structure).block_local
-    u0 = lambda x: jnp.stack(
-        [jnp.sin(np.pi * x[:, 0]) * x[:, 1] * (0.2 - x[:, 1]), 0 * x[:, 0]], axis=1
-    )
-    traj = mf.simulate(disc, 0.3, u0=u0)
-    assert int(traj.result) == 0 and np.all(np.isfinite(np.asarray(traj.displacement)))
+    shake = lambda x, t: jnp.zeros_like(x).at[:, 0].set(0.01 * jnp.sin(5.0 * t))
+    bcs = {1: mf.Displacement(0.0), 2: mf.Displacement(0.0), 3: mf.Displacement(shake)}
+    disc = mf.discretize(mf.Problem(p.cloud, p.material, bcs), k=9)
+    assert blocks(disc.structure).block_local  # every boundary row is its own particle's
+    dt = 0.5 * mf.critical_dt(disc)
+    traj = mf.simulate(disc, 40 * dt, dt=dt)  # the default (Caughey) scheme
+    beta = resolve_stabilization(disc, disc.problem.material, "caughey").beta
+    ref = reference_trajectory(disc, traj.dt, traj.n_steps, beta)
+    got = np.asarray(traj.displacement[1:])
+    assert int(traj.result) == 0 and np.abs(ref).max() > 1e-4  # the shaken end moves the bar
+    assert np.max(np.abs(got - ref)) <= 1e-10 * np.max(np.abs(ref))
 
 
 def test_dt_above_critical_raises_and_dt_none_uses_safety_factor():
