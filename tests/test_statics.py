@@ -104,12 +104,19 @@ def test_kirsch_sif_error_at_16k_particles():
     "seed", [0, 1] + [pytest.param(s, marks=pytest.mark.slow) for s in (2, 3, 4)]
 )
 def test_kirsch_jittered_still_converges(seed):
-    errs = [
-        mf.scenes.kirsch(n=n, jitter=0.2, seed=seed).run(order=2, timing=False)["errors"]
+    # Measured over seeds 0-4 (1000 -> 4000 particles, order 2, jitter 0.2 h): rates in
+    # h ~ N^(-1/2) of 1.90-2.80 (displacement) and 1.85-2.62 (stress), displacement_l2 at 4k
+    # 2.3e-3 to 3.6e-3. The band allows for the seeds' scatter around second order.
+    reps = [
+        mf.scenes.kirsch(n=n, jitter=0.2, seed=seed).run(order=2, timing=False)
         for n in (1000, 4000)
     ]
-    assert errs[1]["displacement_l2"] < 0.6 * errs[0]["displacement_l2"], errs
-    assert errs[1]["stress_l2"] < 0.6 * errs[0]["stress_l2"], errs
+    h = [rep.n_particles**-0.5 for rep in reps]
+    for key in ("displacement_l2", "stress_l2"):
+        e = [rep.errors[key] for rep in reps]
+        rate = np.log(e[0] / e[1]) / np.log(h[0] / h[1])
+        assert 1.6 <= rate <= 3.2, (key, rate, e)
+    assert reps[1].errors["displacement_l2"] < 5e-3, reps[1].errors
 
 
 def test_rod_statics_second_order():
