@@ -256,7 +256,9 @@ def test_float32_bar_stable_and_close_to_float64():
             assert rep["stable"] and np.isfinite(errs[x64])
         finally:
             jax.config.update("jax_enable_x64", True)
-    assert errs[False] <= 2 * errs[True], errs
+    # float32 moves the error by 9e-7 of itself (measured; the README's accuracy table):
+    # the discretisation error dominates round-off at this size
+    assert abs(errs[False] - errs[True]) <= 1e-4 * errs[True], errs
 
 
 # -- simulate's pre-run growth check (issue 17) -------------------------------------------------

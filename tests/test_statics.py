@@ -126,7 +126,7 @@ def test_rod_statics_second_order():
 
 
 @pytest.mark.slow
-def test_lame_sphere_converges_at_order_1_5():
+def test_lame_sphere_converges_over_the_cube_sphere_patches():
     # Scene defaults (cube-sphere layout, k = 60, kernel weights). Measured on this machine:
     # displacement_l2 0.157, 0.092, 0.030, 0.020 and stress_l2 0.159, 0.092, 0.037, 0.026 at
     # 1183, 1736, 3310, 5628 particles (fitted orders 4.1 and 3.5); the old default (graded
@@ -146,8 +146,10 @@ def test_lame_sphere_converges_at_order_1_5():
         disp.append(rel_l2(sol.displacement, scene.exact_displacement(x)))
         strs.append(rel_l2(sol.stress, scene.exact_stress(x)))
     assert ns == [1183, 1736, 2439, 3310], ns
-    assert fitted_order(ns, disp, 3) >= 1.5, disp
-    assert fitted_order(ns, strs, 3) >= 1.5, strs
+    # two-sided bands around the measured 4.9 / 4.3 (re-measured: 4.95 / 4.33): faster than
+    # the asymptotic second order over these sizes, as the two error sources cancel in part
+    assert 4.0 <= fitted_order(ns, disp, 3) <= 5.9, disp
+    assert 3.5 <= fitted_order(ns, strs, 3) <= 5.2, strs
     assert disp[-1] <= 0.05 and strs[-1] <= 0.05, (disp, strs)
 
 
