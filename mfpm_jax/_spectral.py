@@ -217,8 +217,9 @@ def _largest_magnitude(matvec, n, v0, what):
         return float(np.max(np.abs(lam)))
     raise RuntimeError(
         f"{what}: ARPACK found no largest-magnitude eigenvalue of the {n}-dof condensed "
-        f"operator in {len(MAGNITUDE_ATTEMPTS)} capped attempts. Pass dt= to simulate (with "
-        f"check_stability='off'), or use mf.stability.spectrum on a coarser cloud to size it."
+        f"operator in {len(MAGNITUDE_ATTEMPTS)} capped attempts, so the explicit step cannot "
+        f"be sized. Nearly coincident particles give a huge, clustered top of the spectrum: "
+        f"check the cloud, and mf.stability.spectrum on a coarser version of it."
     )
 
 
