@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 import math
 
 import jax
@@ -58,7 +59,11 @@ __all__ = [
     "growth_estimate",
 ]
 
-# ARPACK, one setting for every call: relative tolerance and Arnoldi vectors (at least
+# Debug records of the host-side eigen-work (logger "mfpm_jax"), for users who ask why a
+# call took time; the tests count the growth estimates through them.
+_log = logging.getLogger(__name__)
+
+# ARPACK for the spectra's extremes: relative tolerance and Arnoldi vectors (at least
 # 2 k + 1). On the 2D bar at N = 1e4 tol 1e-6 with 20 vectors gives max |lambda| to ~1e-9
 # relative of a tol 1e-10 / 40-vector reference (benchmarks/README.md, "Spectra").
 ARPACK_TOL = 1e-6
@@ -171,23 +176,24 @@ def _dense(disc, material):
     return cache[key]
 
 
-def _arpack(matvec, n, k, which, v0, partial=False):
+def _arpack(matvec, n, k, which, v0, partial=False, *, tol=ARPACK_TOL, ncv=None, maxiter=None):
     """``k`` eigenvalues of an ``n x n`` matrix-free operator (``which``: ARPACK's "LM", "LR").
 
     ``partial=True`` returns the converged ones when ARPACK stops short (they bound the
-    extreme values from inside) instead of raising.
+    extreme values from inside) instead of raising. ``ncv`` defaults to
+    ``max(2 k + 1, ARPACK_NCV)``, ``maxiter`` to ``ARPACK_MAXITER``; both are capped by ``n``.
     """
     A = spla.LinearOperator((n, n), matvec=matvec, dtype=np.float64)
-    ncv = min(n - 1, max(2 * k + 1, ARPACK_NCV))
+    ncv = min(n - 1, max(2 * k + 1, ARPACK_NCV) if ncv is None else ncv)
     try:
         return spla.eigs(
             A,
             k=k,
             which=which,
             v0=v0,
-            tol=ARPACK_TOL,
+            tol=tol,
             ncv=ncv,
-            maxiter=ARPACK_MAXITER,
+            maxiter=ARPACK_MAXITER if maxiter is None else maxiter,
             return_eigenvectors=False,
         )
     except spla.ArpackNoConvergence as err:
@@ -198,19 +204,17 @@ def _arpack(matvec, n, k, which, v0, partial=False):
 
 def _largest_magnitude(matvec, n, v0, what):
     """``max |lambda|`` of an ``n x n`` matrix-free operator (``MAGNITUDE_ATTEMPTS``)."""
-    A = spla.LinearOperator((n, n), matvec=matvec, dtype=np.float64)
     for k, ncv in MAGNITUDE_ATTEMPTS:
-        k, ncv = min(k, n - 2), min(ncv, n - 1)
         try:
-            lam = spla.eigs(
-                A,
-                k=k,
-                which="LM",
-                v0=v0,
+            lam = _arpack(
+                matvec,
+                n,
+                min(k, n - 2),
+                "LM",
+                v0,
                 tol=MAGNITUDE_TOL,
                 ncv=ncv,
                 maxiter=MAGNITUDE_MAXITER,
-                return_eigenvectors=False,
             )
         except spla.ArpackNoConvergence:
             continue
@@ -534,6 +538,7 @@ def growth_estimate(disc, material, res):
         else:
             op = _host(condensed_matvec(disc, material))
             ritz, n_mv = _ritz_values(op, nI, GROWTH_STEPS)
+            _log.debug("growth estimate: %d Arnoldi steps on %d interior dofs", n_mv, nI)
         unit[ukey] = (ritz / scale, n_mv)
     ritz, n_mv = unit[ukey]
     ritz = ritz * scale

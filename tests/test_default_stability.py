@@ -9,7 +9,9 @@ The default strength and weights were chosen over a larger grid (benchmarks/defa
 benchmarks/README.md "Stable defaults").
 """
 
+import contextlib
 import inspect
+import logging
 import warnings
 
 import jax
@@ -67,26 +69,36 @@ def rod_problem(n, jitter=0.0, seed=0):
     )
 
 
-def counting_estimates(monkeypatch):
-    """Counts the Arnoldi runs of simulate's growth estimate: a list of their matvec counts,
-    appended to as they run."""
-    from mfpm_jax import _spectral
+class _Counted(logging.Handler):
+    def __init__(self, calls):
+        super().__init__(logging.DEBUG)
+        self.calls = calls
 
+    def emit(self, record):
+        if record.getMessage().startswith("growth estimate:"):
+            self.calls.append(record.args[0])
+
+
+@contextlib.contextmanager
+def counting_estimates():
+    """Counts the Arnoldi runs of simulate's growth estimate through the library's debug
+    records (logger ``mfpm_jax``): a list of their step counts, appended to as they run."""
     calls = []
-    inner = _spectral._ritz_values
-
-    def counted(matvec, n, steps, seed=0):
-        ritz, m = inner(matvec, n, steps, seed)
-        calls.append(m)
-        return ritz, m
-
-    monkeypatch.setattr(_spectral, "_ritz_values", counted)
-    return calls
+    log = logging.getLogger("mfpm_jax")
+    handler, level = _Counted(calls), log.level
+    log.addHandler(handler)
+    log.setLevel(logging.DEBUG)
+    try:
+        yield calls
+    finally:
+        log.removeHandler(handler)
+        log.setLevel(level)
 
 
 @pytest.fixture
-def count_estimates(monkeypatch):
-    return counting_estimates(monkeypatch)
+def count_estimates():
+    with counting_estimates() as calls:
+        yield calls
 
 
 class Started(Exception):

@@ -265,8 +265,9 @@ def test_float32_bar_stable_and_close_to_float64():
 
 
 @pytest.fixture
-def count_estimates(monkeypatch):
-    return counting_estimates(monkeypatch)
+def count_estimates():
+    with counting_estimates() as calls:
+        yield calls
 
 
 def voronoi_bar():
