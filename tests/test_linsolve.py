@@ -311,23 +311,17 @@ def test_cache_keeps_factors_under_one_byte_bound_least_recently_used_first():
     assert ident != threading.get_ident()
 
 
-def test_cache_fast_path_on_equal_values_and_not_on_a_change(monkeypatch):
-    from mfpm_jax._linsolve import _cache
-
+def test_cache_fast_path_on_equal_values_and_not_on_a_change():
     cache, o = FactorCache(), Owner()
     cache.register(o)
     data = np.linspace(0.0, 1.0, 1000)
     f = cache.get(o, data, Fake)
-    hashed = []
-    blake = _cache.hashlib.blake2b
-    monkeypatch.setattr(
-        _cache.hashlib, "blake2b", lambda *a, **k: hashed.append(1) or blake(*a, **k)
-    )
-    assert cache.get(o, data.copy(), Fake) is f and hashed == []  # equal values: no hash
+    assert cache.hashed(o) == 1  # the first lookup hashes
+    assert cache.get(o, data.copy(), Fake) is f and cache.hashed(o) == 1  # equal values: no hash
     changed = data.copy()
     changed[7] *= 1.5
     g = cache.get(o, changed, Fake)
-    assert g is not f and hashed == [1] and cache.made(o) == 2
+    assert g is not f and cache.hashed(o) == 2 and cache.made(o) == 2
     assert cache.get(o, data, Fake) is f and cache.made(o) == 2  # a hash hit
     assert cache.has_fast_path(o)
     cache.clear(o)

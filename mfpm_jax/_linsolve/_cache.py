@@ -2,18 +2,16 @@
 
 A factorisation is found again by the exact matrix values it was made from (a blake2b
 digest, and before it an exact comparison with the owner's latest values: the dynamics pass
-the same K_BB every step, and the comparison runs at memory speed where the hash did not;
-the 2D bar's step went from 5.59 to 5.47 ms). Factors are counted against one byte bound
-over all owners, least recently used first: a sweep over sizes keeps each discretisation's
-solver alive through jitted closures, and with a bound per solver a Kirsch sweep was killed
-for memory at N = 128k.
+the same K_BB every step, and the comparison runs at memory speed where the hash does not).
+Factors are counted against one byte bound over all owners, least recently used first: a
+sweep over sizes keeps each discretisation's solver alive through jitted closures, so a bound
+per solver would let a sweep's factors add up without limit.
 
 Factors are made and freed on one long-lived thread of the cache. scipy's SuperLU tracks its
 allocations per thread and leaks a factor freed on another thread than the one that made it
-(scipy issue 15921); under jit the solves run on XLA's threads, and the N = 1e5 Kirsch
-gradient benchmark grew by one ~3 GB factor per call until it was killed at 24 GB. Every
-reference the cache hands out is dropped by the caller before it returns, so the last
-reference dies in the cache, on its thread.
+(scipy issue 15921); under jit the solves run on XLA's threads, so a factor freed there would
+leak one factor per call of a jitted gradient. Every reference the cache hands out is dropped
+by the caller before it returns, so the last reference dies in the cache, on its thread.
 """
 
 from __future__ import annotations
@@ -33,13 +31,14 @@ CACHE_BYTES = 2 * 1024**3
 
 
 class _Owner:
-    __slots__ = ("entries", "last", "limit", "made", "__weakref__")
+    __slots__ = ("entries", "last", "limit", "made", "hashed", "__weakref__")
 
     def __init__(self, limit):
         self.entries: dict = {}  # key -> factor
         self.last = None  # (values, key) of the latest lookup: the fast path
         self.limit = limit
         self.made = 0
+        self.hashed = 0  # lookups that missed the fast path and hashed the values
 
 
 class FactorCache:
@@ -104,6 +103,7 @@ class FactorCache:
                     self._use[(oid, last[1])] = next(self._tick)
                     return fac
         del last
+        o.hashed += 1
         key = hashlib.blake2b(data.view(np.uint8), digest_size=16).digest()
         with self._lock:
             fac = o.entries.get(key)
@@ -177,6 +177,11 @@ class FactorCache:
     def made(self, owner) -> int:
         """Factorisations made for ``owner`` so far."""
         return self._owners[id(owner)].made
+
+    def hashed(self, owner) -> int:
+        """Lookups for ``owner`` that missed the fast path (no exact match with its latest
+        values) and so hashed the values."""
+        return self._owners[id(owner)].hashed
 
     def has_fast_path(self, owner) -> bool:
         return self._owners[id(owner)].last is not None
