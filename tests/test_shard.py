@@ -60,10 +60,16 @@ def uneven(disc, n_parts):
 """
 
 
+def _xla_flags(devices: int) -> str:
+    # the suite's own flags (tests/conftest.py) plus the host device count
+    own = os.environ.get("XLA_FLAGS", "")
+    return f"{own} --xla_force_host_platform_device_count={devices}".strip()
+
+
 def run_body(body: str, devices: int = 4, timeout: int = 600, env_extra=None) -> dict:
     env = dict(
         os.environ,
-        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+        XLA_FLAGS=_xla_flags(devices),
         PYTHONPATH=str(ROOT),
         JAX_PLATFORMS="cpu",
     )
@@ -226,7 +232,7 @@ def test_two_processes_equal_one_process(tmp_path):
         os.environ,
         PYTHONPATH=str(ROOT),
         JAX_PLATFORMS="cpu",
-        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+        XLA_FLAGS=_xla_flags(devices),
         MFPM_PROCESS=str(pid),
         MFPM_PORT=str(port),
         MFPM_OUT=str(tmp_path / name),
