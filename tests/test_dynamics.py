@@ -239,7 +239,9 @@ def test_bar_3d_agrees_with_2d_at_matching_resolution():
 
 
 def test_spectrum_matches_dense_eigvals_and_arpack_extremes():
-    disc = mf.discretize(mf.scenes.impulse_bar(n=150).problem, k=9)
+    # voronoi weights at k = 13 have growing modes (one-sided ties on the bar): ARPACK's
+    # right-most eigenvalues of the first-order system converge to a rate worth checking
+    disc = mf.discretize(mf.scenes.impulse_bar(n=150).problem, k=13, weights="voronoi")
     from mfpm_jax._dynamics import dense_condensed
 
     lam = np.linalg.eigvals(dense_condensed(disc))
@@ -251,8 +253,11 @@ def test_spectrum_matches_dense_eigvals_and_arpack_extremes():
     sparse = mf.stability.spectrum(disc, dense_max=10, stabilization=None)
     assert not sparse.dense
     np.testing.assert_allclose(sparse.omega_max, spec.omega_max, rtol=1e-6)
-    # ARPACK's right-most eigenvalues of the first-order system: a lower bound of the growth
+    # ARPACK's right-most eigenvalues of the first-order system: a lower bound of the growth,
+    # here converged to it
+    assert spec.growth_rate > 1.0
     assert sparse.growth_rate <= spec.growth_rate * (1 + 1e-6)
+    np.testing.assert_allclose(sparse.growth_rate, spec.growth_rate, rtol=1e-6)
 
 
 def test_simulate_warns_when_the_spectrum_predicts_growth():

@@ -1,6 +1,8 @@
 """Taylor order 3 and 4 operators: exactness, convergence rates, stencils, Kirsch, gradients."""
 
+import functools
 import itertools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -36,28 +38,46 @@ def table(points, boundary, dim, order):
 
 
 def derivatives(f, x):
-    """Exact first and second derivatives of a scalar field, by autodiff."""
-    x = jnp.asarray(x)
+    """The field's values (``"value"``) and exact first and second derivatives, by autodiff,
+    as numpy arrays: one jitted program per field and cloud, where eager autodiff would
+    compile every primitive on its own."""
+    return jax.tree.map(np.asarray, _derivatives(f, jnp.asarray(x)))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _derivatives(f, x):
     jac = jax.vmap(jax.grad(lambda p: f(p[None])[0]))(x)
     hes = jax.vmap(jax.hessian(lambda p: f(p[None])[0]))(x)
-    out = {AX[a]: jac[:, a] for a in range(x.shape[1])}
+    out = {"value": f(x)} | {AX[a]: jac[:, a] for a in range(x.shape[1])}
     for a, b in itertools.combinations_with_replacement(range(x.shape[1]), 2):
         out["".join(sorted(AX[a] + AX[b]))] = hes[:, a, b]
     return out
 
 
 def polynomial(dim, degree, seed=3):
-    """A random polynomial with every monomial of degree <= ``degree``."""
+    """A random polynomial with every monomial of degree <= ``degree``, differentiated by
+    hand: ``f(x, alpha)`` is its ``alpha``-th partial derivative at ``[n, dim]`` points."""
     exps = [e for e in itertools.product(range(degree + 1), repeat=dim) if sum(e) <= degree]
     c = np.random.default_rng(seed).normal(size=len(exps))
 
-    def f(x):
-        return sum(
-            ci * jnp.prod(jnp.stack([x[:, a] ** e[a] for a in range(dim)]), axis=0)
-            for ci, e in zip(c, exps)
-        )
+    def f(x, alpha=(0,) * dim):
+        out = np.zeros(len(x))
+        for ci, e in zip(c, exps):
+            if all(ea >= aa for ea, aa in zip(e, alpha)):
+                factor = np.prod([math.perm(ea, aa) for ea, aa in zip(e, alpha)])
+                out += ci * factor * np.prod([x[:, a] ** (e[a] - alpha[a]) for a in range(dim)], 0)
+        return out
 
     return f
+
+
+def polynomial_derivatives(f, x, dim):
+    """Values (``"value"``) and first and second derivatives of :func:`polynomial`'s ``f``."""
+    unit = lambda *axes: tuple(sum(1 for b in axes if b == a) for a in range(dim))
+    out = {"value": f(x)} | {AX[a]: f(x, unit(a)) for a in range(dim)}
+    for a, b in itertools.combinations_with_replacement(range(dim), 2):
+        out["".join(sorted(AX[a] + AX[b]))] = f(x, unit(a, b))
+    return out
 
 
 def test_unknowns_count_every_monomial():
@@ -87,16 +107,17 @@ def test_polynomial_exactness(dim, order, n):
     ops = mf.operators(p, nbr, mf.voronoi_volumes(p), mask, order=order)
     assert ops.order == order and set(ops.weights) == set(NAMES[dim])
     f = polynomial(dim, order)
-    got = ops.apply(f(jnp.asarray(p)))
-    want = derivatives(f, p)
+    want = polynomial_derivatives(f, p, dim)
+    got = ops.apply(want["value"])
     for name in NAMES[dim]:
-        scale = float(jnp.max(jnp.abs(want[name])))
-        err = float(jnp.max(jnp.abs(got[name] - want[name]))) / scale
+        scale = np.max(np.abs(want[name]))
+        err = np.max(np.abs(np.asarray(got[name]) - want[name])) / scale
         assert err < 1e-8, (name, err)
     # One degree more is not reproduced: the test can tell the orders apart.
     g = polynomial(dim, order + 1, seed=5)
-    miss = ops.apply(g(jnp.asarray(p)))["x"] - derivatives(g, p)["x"]
-    assert float(jnp.max(jnp.abs(miss))) > 1e-6
+    exact = polynomial_derivatives(g, p, dim)
+    miss = np.asarray(ops.apply(exact["value"])["x"]) - exact["x"]
+    assert np.max(np.abs(miss)) > 1e-6
 
 
 def _rates(dim, order, sizes, jitter):
@@ -106,15 +127,14 @@ def _rates(dim, order, sizes, jitter):
         p, h, boundary = cloud(n, dim, jitter)
         nbr, mask = table(p, boundary, dim, order)
         ops = mf.operators(p, nbr, None, mask, order=order, kernel=True)
-        got, want = ops.apply(f(jnp.asarray(p))), derivatives(f, p)
+        want = derivatives(f, p)
+        got = jax.tree.map(np.asarray, ops.apply(want["value"]))
         first = [r for r in NAMES[dim] if len(r) == 1]
         second = [r for r in NAMES[dim] if len(r) == 2]
         if jitter:  # random stencils scatter the max norm; the RMS keeps the rate visible
-            err = lambda names: max(
-                float(jnp.sqrt(jnp.mean((got[r] - want[r]) ** 2))) for r in names
-            )
+            err = lambda names: max(np.sqrt(np.mean((got[r] - want[r]) ** 2)) for r in names)
         else:
-            err = lambda names: max(float(jnp.max(jnp.abs(got[r] - want[r]))) for r in names)
+            err = lambda names: max(np.max(np.abs(got[r] - want[r])) for r in names)
         hs.append(h), e1.append(err(first)), e2.append(err(second))
     slope = lambda e: np.polyfit(np.log(hs), np.log(e), 1)[0]
     return slope(e1), slope(e2)
