@@ -181,7 +181,8 @@ def _arpack(matvec, n, k, which, v0, partial=False, *, tol=ARPACK_TOL, ncv=None,
 
     ``partial=True`` returns the converged ones when ARPACK stops short (they bound the
     extreme values from inside) instead of raising. ``ncv`` defaults to
-    ``max(2 k + 1, ARPACK_NCV)``, ``maxiter`` to ``ARPACK_MAXITER``; both are capped by ``n``.
+    ``max(2 k + 1, ARPACK_NCV)`` and is capped at ``n - 1``; ``maxiter`` (restarts) defaults
+    to ``ARPACK_MAXITER``.
     """
     A = spla.LinearOperator((n, n), matvec=matvec, dtype=np.float64)
     ncv = min(n - 1, max(2 * k + 1, ARPACK_NCV) if ncv is None else ncv)
