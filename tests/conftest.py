@@ -15,8 +15,8 @@ os.environ.setdefault("MFPM_JAX_NO_CACHE", "1")
 # The suite is compile-bound: its problems are small and most of its time is XLA compiling
 # programs that then run for milliseconds. Unless MFPM_JAX_TEST_OPTIMIZE=1, XLA skips its
 # expensive LLVM passes (the same floating-point semantics, slower code) and emits fusions
-# with its older elemental emitters, which compile faster (the tests' programs run for
-# milliseconds, so compile time is what counts); the workers of one run share a compilation
+# with its older elemental emitters, which compile faster and run slower (the tests' programs
+# run for milliseconds, so compile time is what counts); the workers of one run share a compilation
 # cache of their own, so a program that several tests build is compiled once. None of it
 # outlives the run.
 _FAST = os.environ.get("MFPM_JAX_TEST_OPTIMIZE", "") in ("", "0")
