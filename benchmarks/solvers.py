@@ -9,6 +9,7 @@ fair measure of work; wall time there mostly measures the queue), fill nnz(facto
 nnz(A), peak RSS, relative residuals and GMRES iterations.
 
     python benchmarks/solvers.py dump kirsch 16000          # -> /tmp/mfpm_solver_mats/...
+    python benchmarks/solvers.py dump kirsch 128000 --order=2  # -> .../kirsch-128000-o2.npz
     python benchmarks/solvers.py cell kirsch-16000 pardiso 1 # one cell, one JSON line
     python benchmarks/solvers.py table kirsch-16000 lame-5000 --solvers superlu,pardiso \
         --threads 1,2                                        # -> results/solvers.csv
@@ -55,7 +56,7 @@ FIELDS = [
 ]
 
 
-def _equilibrated(scene, n):
+def _equilibrated(scene, n, order=None):
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -65,7 +66,7 @@ def _equilibrated(scene, n):
     from mfpm_jax._assembly import matrix_values
 
     s = {"kirsch": mf.scenes.kirsch, "lame": mf.scenes.lame_sphere}[scene](n=n)
-    disc = s.discretize(solver="superlu")
+    disc = s.discretize(solver="superlu", **({} if order is None else {"order": order}))
     st, dim = disc.structure, disc.dim
     lam, mu = disc.problem.material.lame(dim)
     data = np.asarray(matrix_values(st.pattern, st.plan, disc.d2, disc.d1, lam, mu, dim))
@@ -74,14 +75,16 @@ def _equilibrated(scene, n):
     return sp.diags(1 / r) @ A, np.asarray(disc.points), dim
 
 
-def dump(scene, n):
+def dump(scene, n, order=None):
+    """Save the scene's equilibrated matrix (its default Taylor order, or ``--order=p``,
+    which names the file ``<scene>-<n>-o<p>``)."""
     import scipy.sparse as sp
 
     os.makedirs(MATS, exist_ok=True)
-    A, pts, dim = _equilibrated(scene, int(float(n)))
+    A, pts, dim = _equilibrated(scene, int(float(n)), None if order is None else int(order))
     A = A.tocsr()
     A.sum_duplicates()  # canonical CSR (sorted, no duplicates), as build_pattern makes it
-    path = os.path.join(MATS, f"{scene}-{n}.npz")
+    path = os.path.join(MATS, f"{scene}-{n}" + ("" if order is None else f"-o{order}") + ".npz")
     sp.save_npz(path, A.tocsr())
     np.save(path[:-4] + "-points.npy", pts)
     print(f"{path}: {A.shape[0]} dofs, nnz {A.nnz}, dim {dim}")
@@ -239,7 +242,7 @@ if __name__ == "__main__":
     cmd, args = sys.argv[1], [a for a in sys.argv[2:] if not a.startswith("--")]
     opts = dict(a[2:].split("=", 1) for a in sys.argv[2:] if a.startswith("--") and "=" in a)
     if cmd == "dump":
-        dump(*args)
+        dump(*args, order=opts.get("order"))
     elif cmd == "cell":
         cell(args[0], args[1], int(args[2]))
     elif cmd == "table":

@@ -82,6 +82,13 @@ def _parser() -> argparse.ArgumentParser:
         help="degree of the Taylor fit, passed to discretize(order=P) (default: the library's)",
     )
     ap.add_argument(
+        "--boundary-stencils",
+        default=None,
+        choices=("all", "interior"),
+        help="what boundary particles' stencils are drawn from; 'interior' makes the dynamics' "
+        "boundary solve particle-local (default: all particles)",
+    )
+    ap.add_argument(
         "--t-end", type=float, default=None, help="dynamic scenes: end time (default: the scene's)"
     )
     ap.add_argument(
@@ -313,7 +320,12 @@ def _run(args) -> int:
     dynamic = args.scene in DYNAMIC_SCENES
     try:
         scene = make(**kw)
-        opts = {"k": args.k, "weights": args.weights, "order": args.order}
+        opts = {
+            "k": args.k,
+            "weights": args.weights,
+            "order": args.order,
+            "boundary_stencils": args.boundary_stencils,
+        }
         if dynamic:
             # growth_rate from a dense spectrum when it is cheap (up to 1500 interior dofs)
             opts.update(

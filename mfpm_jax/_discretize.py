@@ -24,7 +24,7 @@ from ._operators import (
 )
 from ._problem import Problem
 from ._rows import RowPlan, classify
-from ._stencils import COND_MAX, Stencils, default_k, grow, stencil_table
+from ._stencils import BOUNDARY_STENCILS, COND_MAX, Stencils, default_k, grow, stencil_table
 from ._volumes import voronoi_volumes
 
 __all__ = ["Discretization", "discretize", "WEIGHTS"]
@@ -322,6 +322,7 @@ def discretize(
     *,
     order: int | None = None,
     k_boundary: int | None = None,
+    boundary_stencils: str = "all",
     solver: str = "auto",
 ) -> Discretization:
     """Discretise a problem: tie-complete neighbour tables, volumes, rows and weights.
@@ -348,6 +349,12 @@ def discretize(
             ``k``'s, or ``k`` itself when ``k`` is given. At orders 3 and 4 a stencil whose
             scaled moment matrix has a condition number above 1e8 is also grown, a few
             neighbours at a time; ``disc.k_rows`` and ``disc.stencil_quality()`` show the counts.
+        boundary_stencils: what a boundary particle's stencil is drawn from: ``"all"``
+            particles (the default) or only the ``"interior"`` ones (plus itself). With
+            ``"interior"`` no boundary row couples two boundary particles, so the condensed
+            dynamics inverts its boundary block per particle on the device instead of solving
+            a sparse boundary system on the host every step (benchmarks/README.md,
+            "Interior-only boundary stencils").
         solver: ``"auto"``, ``"pardiso"``, ``"superlu"``, ``"ilu_gmres"``, ``"block_jacobi"``,
             ``"amg"``, or the aliases ``"direct"`` (PARDISO where MKL loads, else SuperLU) and
             ``"iterative"`` (ILU-GMRES). ``"auto"``: 2D direct up to 600k unknowns, ILU-GMRES
@@ -366,6 +373,11 @@ def discretize(
         raise ValueError(f"discretize: `weights` = {weights!r}; use one of {WEIGHTS}.")
     if variant not in ("mfpm", "msph"):
         raise ValueError(f"discretize: `variant` = {variant!r}; use 'mfpm' or 'msph'.")
+    if boundary_stencils not in BOUNDARY_STENCILS:
+        raise ValueError(
+            f"discretize: `boundary_stencils` = {boundary_stencils!r}; use one of "
+            f"{BOUNDARY_STENCILS}."
+        )
     order = check_order(2 if order is None else order, "discretize")
     dim = cloud.dim
     k_in, k_b = default_k(dim, order)
@@ -393,7 +405,15 @@ def discretize(
                 f"{name} >= {need}."
             )
     boundary = np.any(np.asarray(cloud.tags) > 0, axis=1)
-    tree, st = stencil_table(cloud.points, boundary, k_in, k_b, tie_rtol, "discretize")
+    query, st = stencil_table(
+        cloud.points,
+        boundary,
+        k_in,
+        k_b,
+        tie_rtol,
+        "discretize",
+        interior_only=boundary_stencils == "interior",
+    )
     timings = {"neighbours": lap()}
     volumes = None
     if weights == "voronoi":
@@ -406,7 +426,7 @@ def discretize(
     structure = _structure(cloud, st, int(k_in), weights, variant, volumes, plan, order)
     base = jax.block_until_ready(_all_weights(structure, points))
     if order > 2:
-        grown = _grow(tree, cloud.points, st, structure, base[1], tie_rtol)
+        grown = _grow(query, cloud.points, st, structure, base[1], tie_rtol)
         if grown is not st:
             st = grown
             structure = _structure(cloud, st, int(k_in), weights, variant, volumes, plan, order)
@@ -446,7 +466,7 @@ def _structure(cloud, st: Stencils, k, weights, variant, volumes, plan, order) -
     )
 
 
-def _grow(tree, points, st: Stencils, structure: Structure, pivot, tie_rtol) -> Stencils:
+def _grow(query, points, st: Stencils, structure: Structure, pivot, tie_rtol) -> Stencils:
     """Grow the ill-conditioned stencils, screened by their pivot (``cond > COND_MAX``
     implies ``pivot < m / COND_MAX``, see ``build_weights``) and checked exactly on the host."""
     m = len(unknowns(structure.dim, structure.variant, structure.order))
@@ -455,7 +475,7 @@ def _grow(tree, points, st: Stencils, structure: Structure, pivot, tie_rtol) -> 
     if not check.size:
         return st
     grown = grow(
-        tree,
+        query,
         points,
         st,
         check,

@@ -13,6 +13,11 @@ tie-complete table:
   ill-conditioned then raises ``ValueError`` naming the particles and the condition number.
 
 Order 2 keeps one k for every particle and no growth, so its operators are the paper's.
+
+With ``interior_only``, a boundary particle's stencil is itself plus its nearest *interior*
+particles. Its rows then couple no other boundary particle, so the boundary block K_BB of the
+condensed dynamics is particle-local (a ``dim x dim`` block per particle, inverted on the
+device) instead of a sparse system along the whole boundary that needs a host solve per step.
 """
 
 from __future__ import annotations
@@ -26,7 +31,17 @@ from ._checks import check_no_duplicates, check_points, head
 from ._neighbours import DEFAULT_K, _check_k, _cut, _query
 from ._operators import _alpha, min_neighbours, unknowns
 
-__all__ = ["STENCIL_K", "COND_MAX", "Stencils", "default_k", "stencil_table", "grow"]
+__all__ = [
+    "STENCIL_K",
+    "COND_MAX",
+    "Stencils",
+    "default_k",
+    "stencil_table",
+    "grow",
+    "BOUNDARY_STENCILS",
+]
+
+BOUNDARY_STENCILS = ("all", "interior")  # what a boundary particle's stencil is drawn from
 
 # (dim, order) -> (k inside, k on and next to the boundary), self included, chosen by
 # measurement (benchmarks/README.md, "High-order operators"). Order 2 is DEFAULT_K everywhere.
@@ -71,7 +86,9 @@ def default_k(dim: int, order: int) -> tuple[int, int]:
     return STENCIL_K[dim, order]
 
 
-def stencil_table(points, boundary, k: int, k_boundary: int, tie_rtol: float, func: str):
+def stencil_table(
+    points, boundary, k: int, k_boundary: int, tie_rtol: float, func: str, interior_only=False
+):
     """Tie-complete table with ``k`` inside and ``k_boundary`` on and next to the boundary.
 
     Args:
@@ -80,24 +97,67 @@ def stencil_table(points, boundary, k: int, k_boundary: int, tie_rtol: float, fu
         k, k_boundary: counts, self included.
         tie_rtol: as in :func:`mfpm_jax.neighbours`.
         func: caller's name for messages.
+        interior_only: draw the boundary particles' neighbours from the interior particles.
 
     Returns:
-        ``(tree, Stencils)``; the tree serves :func:`grow`.
+        ``(query, Stencils)``; ``query(rows, k_rows)`` (sorted distances and global indices
+        of each row's candidates, self first) serves :func:`grow`.
     """
     p = check_points(points, func)
     n = len(p)
     k, k_boundary = _check_k(k, n, func), _check_k(k_boundary, n, func)
     tree = cKDTree(p)
     check_no_duplicates(p, tree, func)
+    query = _query_all(tree, p, tie_rtol)
+    if interior_only:
+        query = _query_interior(query, p, boundary, max(k, k_boundary), tie_rtol, func)
     k_rows = np.full(n, k, dtype=np.int64)
-    dist, idx = _query(tree, p, np.full(n, max(k, k_boundary)), tie_rtol)
+    rows = np.arange(n)
+    dist, idx = query(rows, np.full(n, max(k, k_boundary)))
     if k_boundary != k:
         # One query serves both cuts: the interior stencil decides who is next to a boundary.
         inner, keep = _cut(dist, idx, k_rows, tie_rtol)
         near = boundary | np.any(boundary[inner] & keep, axis=1)
         k_rows[near] = k_boundary
     nbr, mask = _cut(dist, idx, k_rows, tie_rtol)
-    return tree, Stencils(nbr, mask, k_rows, np.zeros(0, dtype=np.int64))
+    return query, Stencils(nbr, mask, k_rows, np.zeros(0, dtype=np.int64))
+
+
+def _query_all(tree, p, tie_rtol):
+    return lambda rows, k_rows: _query(tree, p[rows], k_rows, tie_rtol)
+
+
+def _query_interior(query_all, p, boundary, k_max, tie_rtol, func):
+    """``query_all`` for interior rows; boundary rows get themselves (distance 0) plus their
+    nearest interior particles, padded with infinite distances to one width."""
+    inner = np.flatnonzero(~boundary)
+    if len(inner) + 1 < k_max:
+        raise ValueError(
+            f"{func}: boundary_stencils='interior' needs at least {k_max - 1} interior particles "
+            f"for the boundary stencils of {k_max} neighbours, but the cloud has {len(inner)}; "
+            f"use boundary_stencils='all' or a finer cloud."
+        )
+    tree_in = cKDTree(p[inner])
+
+    def query(rows, k_rows):
+        rows, k_rows = np.asarray(rows), np.asarray(k_rows)
+        on_b = boundary[rows]
+        if not on_b.any():
+            return query_all(rows, k_rows)
+        parts = [(~on_b, query_all(rows[~on_b], k_rows[~on_b]))] if (~on_b).any() else []
+        rb = rows[on_b]
+        d, i = _query(tree_in, p[rb], np.minimum(k_rows[on_b] - 1, len(inner)), tie_rtol)
+        parts.append(
+            (on_b, (np.hstack([np.zeros((len(rb), 1)), d]), np.hstack([rb[:, None], inner[i]])))
+        )
+        width = max(d.shape[1] for _, (d, _) in parts)
+        dist = np.full((len(rows), width), np.inf)
+        idx = np.repeat(rows[:, None], width, axis=1)
+        for sel, (d, i) in parts:
+            dist[sel, : d.shape[1]], idx[sel, : i.shape[1]] = d, i
+        return dist, idx
+
+    return query
 
 
 def moment_conditions(points, nbr, mask, proj, *, variant: str, order: int, kernel: bool):
@@ -138,12 +198,12 @@ def moment_conditions(points, nbr, mask, proj, *, variant: str, order: int, kern
 
 
 def grow(
-    tree, points, st: Stencils, rows, proj_of, *, variant, order, kernel, tie_rtol, func: str
+    query, points, st: Stencils, rows, proj_of, *, variant, order, kernel, tie_rtol, func: str
 ) -> Stencils:
     """Grow the ill-conditioned stencils among ``rows`` until they pass :data:`COND_MAX`.
 
     Args:
-        tree: the cKDTree of ``points``.
+        query: the candidate query of :func:`stencil_table`.
         points: ``[N, dim]``.
         st: the current table.
         rows: particle indices to check.
@@ -170,8 +230,8 @@ def grow(
     k_rows = st.k_rows.copy()
     new = {}
     for _ in range(GROW_STEPS):
-        k_rows[bad] = np.minimum(k_rows[bad] + GROW_STEP[dim], tree.n)
-        dist, idx = _query(tree, p[bad], k_rows[bad], tie_rtol)
+        k_rows[bad] = np.minimum(k_rows[bad] + GROW_STEP[dim], len(p))
+        dist, idx = query(bad, k_rows[bad])
         nb, mk = _cut(dist, idx, k_rows[bad], tie_rtol, bad)
         cond = moment_conditions(
             p, nb, mk, proj_of(nb, mk), variant=variant, order=order, kernel=kernel

@@ -62,6 +62,14 @@ CASES = {
     "problem type": (lambda: mf.discretize("x"), "`problem` must be an mf.Problem"),
     "weights": (lambda: mf.discretize(_rod(), weights="vor"), "`weights` = 'vor'; use one of"),
     "variant": (lambda: mf.discretize(_rod(), variant="x"), "`variant` = 'x'; use 'mfpm'"),
+    "boundary_stencils": (
+        lambda: mf.discretize(_rod(), boundary_stencils="inner"),
+        "`boundary_stencils` = 'inner'; use one of",
+    ),
+    "boundary_stencils, too few interior particles": (
+        lambda: mf.discretize(_square(n=3), k=6, boundary_stencils="interior"),
+        "use boundary_stencils='all' or a finer cloud",
+    ),
     "knn k": (lambda: mf.knn(_grid_points(), 0), "`k` = 0; it counts the particle itself"),
     # solve_static overrides and values
     "material type": (

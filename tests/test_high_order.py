@@ -2,18 +2,17 @@
 
 import functools
 import itertools
-import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import AX, polynomial, polynomial_derivatives
 
 import mfpm_jax as mf
 from mfpm_jax._operators import unknowns
 from mfpm_jax._stencils import COND_MAX, STENCIL_K
 
-AX = "xyz"
 NAMES = {
     1: ("x", "xx"),
     2: ("x", "y", "xx", "yy", "xy"),
@@ -51,32 +50,6 @@ def _derivatives(f, x):
     out = {"value": f(x)} | {AX[a]: jac[:, a] for a in range(x.shape[1])}
     for a, b in itertools.combinations_with_replacement(range(x.shape[1]), 2):
         out["".join(sorted(AX[a] + AX[b]))] = hes[:, a, b]
-    return out
-
-
-def polynomial(dim, degree, seed=3):
-    """A random polynomial with every monomial of degree <= ``degree``, differentiated by
-    hand: ``f(x, alpha)`` is its ``alpha``-th partial derivative at ``[n, dim]`` points."""
-    exps = [e for e in itertools.product(range(degree + 1), repeat=dim) if sum(e) <= degree]
-    c = np.random.default_rng(seed).normal(size=len(exps))
-
-    def f(x, alpha=(0,) * dim):
-        out = np.zeros(len(x))
-        for ci, e in zip(c, exps):
-            if all(ea >= aa for ea, aa in zip(e, alpha)):
-                factor = np.prod([math.perm(ea, aa) for ea, aa in zip(e, alpha)])
-                out += ci * factor * np.prod([x[:, a] ** (e[a] - alpha[a]) for a in range(dim)], 0)
-        return out
-
-    return f
-
-
-def polynomial_derivatives(f, x, dim):
-    """Values (``"value"``) and first and second derivatives of :func:`polynomial`'s ``f``."""
-    unit = lambda *axes: tuple(sum(1 for b in axes if b == a) for a in range(dim))
-    out = {"value": f(x)} | {AX[a]: f(x, unit(a)) for a in range(dim)}
-    for a, b in itertools.combinations_with_replacement(range(dim), 2):
-        out["".join(sorted(AX[a] + AX[b]))] = f(x, unit(a, b))
     return out
 
 

@@ -70,12 +70,13 @@ class Scene:
     def run(self, **options) -> Report:
         """Solve (or simulate) with the scene's defaults and return a :class:`Report` (API.md).
 
-        Options: ``k``, ``weights``, ``variant``, ``solver`` and ``order`` (passed to
-        ``discretize``, ``order`` only when given); ``timing=False`` skips the second, warm
-        solve of a static scene (``timings["solve"]`` is then the first solve, compile
-        included, and ``timings["compile"]`` is None); dynamic scenes also take ``t_end``,
-        ``dt``, ``save_every``, ``stabilization``, ``progress`` and ``keep_frames`` (store
-        every frame's displacement, so that the last frame can be written out).
+        Options: ``k``, ``weights``, ``variant``, ``solver``, ``order`` and
+        ``boundary_stencils`` (passed to ``discretize``, the last two only when given);
+        ``timing=False`` skips the second, warm solve of a static scene (``timings["solve"]``
+        is then the first solve, compile included, and ``timings["compile"]`` is None);
+        dynamic scenes also take ``t_end``, ``dt``, ``save_every``, ``stabilization``,
+        ``progress`` and ``keep_frames`` (store every frame's displacement, so that the last
+        frame can be written out).
         """
         opts = self.options(**options)
 
@@ -92,8 +93,9 @@ def discretize_kwargs(opts: dict) -> dict:
         "variant": opts.get("variant", "mfpm"),
         "solver": opts.get("solver", "auto"),
     }
-    if opts.get("order") is not None:
-        kw["order"] = opts["order"]
+    for name in ("order", "boundary_stencils"):
+        if opts.get(name) is not None:
+            kw[name] = opts[name]
     return kw
 
 
