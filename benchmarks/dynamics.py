@@ -219,8 +219,10 @@ def _loads(static, arrays):
 def per_step(rows, scene, dim, n, bc, n2, bw, do_scipy=True):
     n1 = max(1, n2 // 4)
     t0 = time.perf_counter()
-    prob = bar_problem(scene, n, bc)
-    disc = mf.discretize(prob, k=9 if dim == 2 else 19)
+    # "<bc>-interior": the same boundaries with interior-only boundary stencils
+    stencils = "interior" if bc.endswith("-interior") else "all"
+    prob = bar_problem(scene, n, bc.removesuffix("-interior"))
+    disc = mf.discretize(prob, k=9 if dim == 2 else 19, boundary_stencils=stencils)
     t_disc = time.perf_counter() - t0
     t0 = time.perf_counter()
     dt = 0.5 * mf.critical_dt(disc, stabilization=None)
@@ -354,8 +356,8 @@ def main():
         default=None,
         metavar="DIM:N:STEPS[:BC]",
         help="per-step rows instead of the default sweep, e.g. 2:1000000:40 "
-        "3:200000:40:traction (BC: traction or displacement; both if "
-        "omitted)",
+        "3:200000:40:traction (BC: traction or displacement, either with -interior for "
+        "interior-only boundary stencils; traction and displacement if omitted)",
     )
     args = ap.parse_args()
     os.makedirs(RESULTS, exist_ok=True)

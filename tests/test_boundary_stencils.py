@@ -4,7 +4,7 @@ exactness, the particle-local boundary block of the dynamics, stability and conv
 import numpy as np
 import pytest
 from helpers import polynomial, polynomial_derivatives
-from test_dynamics import reference_trajectory
+from test_dynamics import fitted_order, reference_trajectory
 
 import mfpm_jax as mf
 from mfpm_jax._condense import blocks
@@ -71,3 +71,28 @@ def test_interior_boundary_stencils_on_the_scenes_have_no_growing_mode(make):
     assert damped.dense and damped.growth_rate <= 1e-6, damped.growth_rate
     # the case needs the damping: the undamped operator grows
     assert mf.stability.spectrum(disc, stabilization=None).growth_rate > 1e-3
+
+
+# (scene, sizes, error, rate band, band of the error over the default stencils' at the largest
+# size): the scenes' full default runs (t_end 3 for the bar, 1 for the annulus). Measured: rates
+# 1.93 and 2.19 (the default stencils: 1.90 and 2.25), error ratios 1.10 and 1.25
+# (benchmarks/README.md, "Interior-only boundary stencils").
+RATE_CASES = [
+    (mf.scenes.impulse_bar, (400, 1000, 2000), "stress_max", (1.6, 2.3), (1.02, 1.2)),
+    (mf.scenes.annulus, (250, 500, 1000), "displacement_l2", (1.85, 2.55), (1.1, 1.4)),
+]
+
+
+@pytest.mark.parametrize(
+    ("scene", "sizes", "error", "band", "ratio_band"), RATE_CASES, ids=["bar", "annulus"]
+)
+def test_interior_boundary_stencils_converge_like_the_default(
+    scene, sizes, error, band, ratio_band
+):
+    reps = [scene(n=n).run(boundary_stencils="interior") for n in sizes]
+    assert all(r.stable for r in reps)
+    errs = [r.errors[error] for r in reps]
+    rate = fitted_order([r.n_particles for r in reps], errs, 2)
+    assert band[0] <= rate <= band[1], (rate, errs)
+    ref = scene(n=sizes[-1]).run().errors[error]
+    assert ratio_band[0] <= errs[-1] / ref <= ratio_band[1], (errs[-1], ref)
