@@ -48,6 +48,10 @@ def bar_u0(x):
 def annulus():
     return mf.discretize(mf.scenes.annulus(n=300).problem, k=13, weights="kernel")
 
+def interior_bar():  # traction boundaries, K_BB particle-local: recovered on each shard
+    p = mf.scenes.impulse_bar(n=150).problem
+    return mf.discretize(p, k=9, weights="kernel", boundary_stencils="interior")
+
 def annulus_v0(x):
     from mfpm_jax.scenes import _exact
     return _exact.annulus_velocity(x, 0.0)
@@ -94,6 +98,7 @@ CASES = {
     "traction_bar": ("traction_bar()", "None", "{'u0': bar_u0}", [(3, "rcb"), (4, "uneven")]),
     "displacement_bar": ("displacement_bar()", "None", "{'u0': bar_u0}", [(4, "rcb"), (2, "rcb")]),
     "annulus": ("annulus()", "None", "{'v0': annulus_v0}", [(2, "rcb"), (3, "uneven")]),
+    "interior_bar": ("interior_bar()", "None", "{'u0': bar_u0}", [(2, "rcb"), (3, "uneven")]),
 }
 
 
