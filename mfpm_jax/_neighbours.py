@@ -135,9 +135,11 @@ def _query(tree, q, k_rows, tie_rtol):
 
 def _keep(dist, k_rows, tie_rtol):
     # The absolute floor keeps exact ties on a grid tied after round-off.
-    r_k = dist[np.arange(len(dist)), np.asarray(k_rows) - 1]
+    # Infinite distances pad a query (interior-only boundary stencils) and are never kept, and
+    # a row asking for more candidates than the query holds keeps all of them.
+    r_k = dist[np.arange(len(dist)), np.minimum(np.asarray(k_rows), dist.shape[1]) - 1]
     cut = r_k * (1.0 + tie_rtol) + 1e-12 * dist[:, 1]
-    return dist <= cut[:, None]
+    return (dist <= cut[:, None]) & np.isfinite(dist)
 
 
 def _cut(dist, idx, k_rows, tie_rtol, rows=None):

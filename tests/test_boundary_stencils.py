@@ -96,3 +96,20 @@ def test_interior_boundary_stencils_converge_like_the_default(
     assert band[0] <= rate <= band[1], (rate, errs)
     ref = scene(n=sizes[-1]).run().errors[error]
     assert ratio_band[0] <= errs[-1] / ref <= ratio_band[1], (errs[-1], ref)
+
+
+def test_a_boundary_stencil_asking_for_more_than_the_interior_holds_gets_all_of_it():
+    # stencil growth may ask a boundary row for more neighbours than there are interior
+    # particles: it gets every interior particle once, and no padding counts as a neighbour
+    from mfpm_jax._neighbours import _cut
+    from mfpm_jax._stencils import stencil_table
+
+    p = np.random.default_rng(0).uniform(size=(30, 2))
+    b = np.arange(30) < 20
+    query, _ = stencil_table(p, b, 6, 6, 1e-6, "test", interior_only=True)
+    rows = np.array([0, 1, 25])  # two boundary rows, one interior row (a wider query)
+    nbr, mask = _cut(*query(rows, np.full(3, 15)), np.full(3, 15), 1e-6, rows)
+    for j, r in enumerate(rows[:2]):
+        got = nbr[j][mask[j]]
+        assert got[0] == r and sorted(got[1:]) == list(range(20, 30)), got
+    assert mask[2].sum() >= 15 and b[nbr[2][mask[2]]].any()  # interior rows draw from all
