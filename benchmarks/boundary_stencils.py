@@ -10,6 +10,8 @@ the warm time of the run (a second ``simulate`` on the same discretisation), per
     python benchmarks/boundary_stencils.py                       # -> results/boundary_stencils.csv
     python benchmarks/boundary_stencils.py --quick               # one small size per scene
     python benchmarks/boundary_stencils.py --user-clouds         # the default-stability clouds
+    python benchmarks/boundary_stencils.py --only impulse_bar --sizes 400,800,1600 --t-end 1 \
+        --out /tmp/bar_t1.csv                                    # before the reflection
 
 ``--user-clouds`` instead prints, for each user-built cloud of
 ``tests/test_default_stability.py`` (library defaults), the growth rate of the default damped
@@ -47,11 +49,11 @@ CASES = {
 }
 
 
-def row(name, make, n, bs):
+def row(name, make, n, bs, t_end=None):
     scene = make(n)
-    rep = scene.run(boundary_stencils=bs, spectrum_max=1500)
+    rep = scene.run(boundary_stencils=bs, spectrum_max=1500, t_end=t_end)
     disc = rep.disc
-    opts = scene.options(boundary_stencils=bs)
+    opts = scene.options(boundary_stencils=bs, t_end=t_end)
     t0 = time.perf_counter()
     traj, _ = simulate_scene(scene, disc, opts)
     jax.block_until_ready(traj.result)
@@ -65,6 +67,7 @@ def row(name, make, n, bs):
     out = dict(
         scene=name,
         n=disc.n,
+        t_end=rep.dt * rep.n_steps,
         boundary_stencils=bs,
         order=disc.order,
         k_bb_particle_local=blocks(disc.structure).block_local,
@@ -102,6 +105,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--user-clouds", action="store_true")
+    ap.add_argument("--sizes", default="", help="comma-separated N (default: per scene)")
+    ap.add_argument("--t-end", type=float, default=None, help="default: the scene's")
     ap.add_argument("--only", default="", help="comma-separated scene names")
     ap.add_argument("--out", default=os.path.join(RESULTS, "boundary_stencils.csv"))
     args = ap.parse_args()
@@ -111,9 +116,11 @@ def main():
     rows = []
     for name in names:
         make, sizes = CASES[name]
+        if args.sizes:
+            sizes = [int(v) for v in args.sizes.split(",")]
         for n in sizes[:1] if args.quick else sizes:
             for bs in ("all", "interior"):
-                r = row(name, make, n, bs)
+                r = row(name, make, n, bs, args.t_end)
                 print(r, flush=True)
                 rows.append(r)
     fields = list(dict.fromkeys(k for r in rows for k in r))

@@ -52,6 +52,7 @@ class Structure:
     order: int = 2
     k_rows: np.ndarray | None = None
     grown: np.ndarray | None = None
+    boundary_stencils: str = "all"
 
     @functools.cached_property
     def proj_weights(self):
@@ -172,7 +173,8 @@ class Discretization:
         return Discretization(self.problem, self.structure, q, *weights)
 
     def stencil_quality(self) -> dict:
-        """Diagnostics: padded width, pivot ratios (~1/cond) and stencil asymmetry.
+        """Diagnostics: padded width, counts, pivot ratios (~1/cond), stencil asymmetry and the
+        ``boundary_stencils`` choice.
 
         Asymmetry of particle i is ``|mean_j d_ij| / h_i``: 0 for point-symmetric stencils.
         """
@@ -195,6 +197,7 @@ class Discretization:
             "k_max": int(k_rows.max()),
             "k_counts": {int(v): int(c) for v, c in zip(*np.unique(k_rows, return_counts=True))},
             "grown": int(0 if grown is None else len(grown)),
+            "boundary_stencils": self.structure.boundary_stencils,
             "min_pivot": float(np.nanmin(piv)),
             "asymmetry_interior_median": float(np.median(asym[inner])) if len(inner) else 0.0,
             "asymmetry_interior_max": float(np.max(asym[inner])) if len(inner) else 0.0,
@@ -438,7 +441,9 @@ def discretize(
     _check(cloud.points, st.neighbours, st.mask, rows, pivot, variant, order)
     pattern = build_pattern(st.neighbours.astype(np.int64), st.mask, plan, dim)
     host = HostSolver(pattern, solver, dim, points=cloud.points)
-    structure = dataclasses.replace(structure, pattern=pattern, solver=host)
+    structure = dataclasses.replace(
+        structure, pattern=pattern, solver=host, boundary_stencils=boundary_stencils
+    )
     timings["assemble"] = lap()
     disc = Discretization(problem, structure, points, *weights_)
     disc.timings = timings

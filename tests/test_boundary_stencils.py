@@ -22,6 +22,8 @@ def test_boundary_stencils_hold_only_interior_particles_and_stay_exact(order):
     prob = mf.scenes.impulse_bar(n=300, jitter=0.2).problem
     disc = mf.discretize(prob, order=order, boundary_stencils="interior")
     ref = mf.discretize(prob, order=order)
+    assert disc.stencil_quality()["boundary_stencils"] == "interior"
+    assert ref.stencil_quality()["boundary_stencils"] == "all"
     b = on_boundary(disc)
     nbr, mask = disc.neighbours, disc.mask
     assert np.array_equal(nbr[:, 0], np.arange(disc.n))
@@ -83,6 +85,19 @@ RATE_CASES = [
 ]
 
 
+def test_interior_boundary_stencils_cost_the_bar_a_fifth_in_error():
+    # the impulse bar before its reflection, as test_dynamics' default-stencil rate test runs
+    # it: interior-only stencils give 1.23x the default's stress_max at 369 particles
+    # (benchmarks/README.md, "Interior-only boundary stencils"); the rates are the slow test below
+    sc = mf.scenes.impulse_bar(n=400)
+    got = sc.run(t_end=1.0, boundary_stencils="interior")
+    ref = sc.run(t_end=1.0)
+    assert got.stable and blocks(got.disc.structure).block_local
+    ratio = got.errors["stress_max"] / ref.errors["stress_max"]
+    assert 1.1 <= ratio <= 1.35, ratio
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("scene", "sizes", "error", "band", "ratio_band"), RATE_CASES, ids=["bar", "annulus"]
 )
