@@ -3,8 +3,7 @@ exactness, the particle-local boundary block of the dynamics, stability and conv
 
 import numpy as np
 import pytest
-from helpers import polynomial, polynomial_derivatives
-from test_dynamics import fitted_order, reference_trajectory
+from helpers import fitted_order, polynomial, polynomial_derivatives, reference_trajectory
 
 import mfpm_jax as mf
 from mfpm_jax._condense import blocks
