@@ -15,6 +15,11 @@ nnz(A), peak RSS, relative residuals and GMRES iterations.
         --threads 1,2                                        # -> results/solvers.csv
     python benchmarks/solvers.py refactor kirsch-16000       # PARDISO ordering reuse
     python benchmarks/solvers.py kbb                         # dynamics K_BB solve per step
+    python benchmarks/solvers.py table lame-50000 --solvers=block_jacobi,block_jacobi_1level \
+        --solves=1 --timeout=1800                            # with and without the coarse space
+
+``block_jacobi_1level`` is block Jacobi without its coarse correction (``HostSolver.coarse``).
+``--solves=`` sets how many solves (and transposed solves) each cell times (default 3).
 
 Threads: ``MKL_NUM_THREADS`` / ``OMP_NUM_THREADS`` set in the child process.
 """
@@ -99,7 +104,7 @@ def _load(name):
     return A, pts, pts.shape[1]
 
 
-def cell(name, solver, threads):
+def cell(name, solver, threads, solves=3):
     """One cell of the table (run in a fresh process by ``table``)."""
     from mfpm_jax._linsolve import _host
 
@@ -108,14 +113,16 @@ def cell(name, solver, threads):
     class P:  # the pattern interface HostSolver needs
         shape, indptr, indices = A.shape, A.indptr, A.indices
 
-    host = _host.HostSolver(P, solver, dim, points=pts)
+    one_level = solver == "block_jacobi_1level"
+    host = _host.HostSolver(P, "block_jacobi" if one_level else solver, dim, points=pts)
+    host.coarse = not one_level
     rng = np.random.default_rng(0)
     b = rng.standard_normal(A.shape[0])
     t0, c0 = time.perf_counter(), time.process_time()
     fac = host.factor(A.data)
     t_f, c_f = time.perf_counter() - t0, time.process_time() - c0
     ts, tt, cs, ct = [], [], [], []
-    for _ in range(3):
+    for _ in range(int(solves)):
         t0, c0 = time.perf_counter(), time.process_time()
         x = fac.solve(b)
         ts.append(time.perf_counter() - t0), cs.append(time.process_time() - c0)
@@ -129,7 +136,7 @@ def cell(name, solver, threads):
         "matrix": name,
         "n_dofs": A.shape[0],
         "nnz": A.nnz,
-        "solver": host.method,
+        "solver": solver if one_level else host.method,
         "threads": threads,
         "t_factor": round(t_f, 3),
         "t_solve": round(float(np.median(ts)), 4),
@@ -171,7 +178,7 @@ def _child(args, threads, timeout):
     return json.loads(lines[-1]), ""
 
 
-def table(names, solvers, threads, timeout=600):
+def table(names, solvers, threads, timeout=600, solves=3):
     os.makedirs(RESULTS, exist_ok=True)
     path = os.path.join(RESULTS, "solvers.csv")
     new = not os.path.exists(path)
@@ -182,7 +189,7 @@ def table(names, solvers, threads, timeout=600):
         for name in names:
             for t in threads:
                 for s in solvers:  # interleaved: the solvers of one matrix run back to back
-                    row, err = _child(["cell", name, s, str(t)], t, timeout)
+                    row, err = _child(["cell", name, s, str(t), str(solves)], t, timeout)
                     if row is None:
                         row = {"matrix": name, "solver": s, "threads": t, "note": err}
                     print(json.dumps(row), flush=True)
@@ -244,13 +251,14 @@ if __name__ == "__main__":
     if cmd == "dump":
         dump(*args, order=opts.get("order"))
     elif cmd == "cell":
-        cell(args[0], args[1], int(args[2]))
+        cell(args[0], args[1], int(args[2]), *args[3:4])
     elif cmd == "table":
         table(
             args,
             opts.get("solvers", "superlu,pardiso").split(","),
             [int(t) for t in opts.get("threads", "1").split(",")],
             int(opts.get("timeout", 600)),
+            int(opts.get("solves", 3)),
         )
     elif cmd == "refactor":
         refactor(args[0])

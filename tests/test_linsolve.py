@@ -169,6 +169,54 @@ def test_block_jacobi_groups_partition_compact_particle_blocks(monkeypatch):
         assert np.prod(np.ptp(x[g[::3] // 3], axis=0)) <= 0.5 * np.prod(np.ptp(x, axis=0))
 
 
+def test_block_jacobi_coarse_correction_balances_every_group_and_component(monkeypatch):
+    from mfpm_jax._linsolve._block_jacobi import coarse_space
+
+    monkeypatch.setattr(_host, "BLOCK_PARTICLES", 300)
+    disc, data = _system("lame")
+    host = HostSolver(
+        disc.structure.pattern,
+        "block_jacobi",
+        3,
+        points=np.asarray(disc.points),
+        cache=FactorCache(),
+    )
+    fac = host.factor(data)
+    A, ndof = fac.A, fac.A.shape[0]
+    assert len(host.groups) == 3 and fac.Z is not None and fac.Z.shape == (ndof, 9)
+    # Z: one unit entry per dof, in the column of its group and component.
+    Z = coarse_space(host.groups, ndof, 3).toarray()
+    assert np.array_equal(Z.sum(1), np.ones(ndof))
+    for i, g in enumerate(host.groups):
+        assert np.array_equal(np.flatnonzero(Z[:, 3 * i + 1]), np.sort(g[g % 3 == 1]))
+    v = np.random.default_rng(3).standard_normal(ndof)
+    for op, tr in ((A, False), (A.T, True)):
+        xc = fac.coarse_correction(v, tr)
+        assert np.abs(Z.T @ (v - op @ xc)).max() <= 1e-10 * np.abs(Z.T @ v).max()
+        # M^-1 v = x_c + B^-1 (v - A x_c), B the block diagonal, with A^T throughout for tr.
+        r = v - op @ xc
+        want = xc.copy()
+        for g in host.groups:
+            want[g] += np.linalg.solve(op[g][:, g].toarray(), r[g])
+        np.testing.assert_allclose(fac.precondition(v, tr), want, rtol=0, atol=1e-9)
+    ref = _superlu.SuperLUFactor(A)
+    for tr in (False, True):
+        np.testing.assert_allclose(fac.solve(v, tr), ref.solve(v, tr), rtol=0, atol=1e-8)
+    host.cache.close()
+
+
+def test_block_jacobi_drops_a_singular_coarse_matrix_and_says_so():
+    from mfpm_jax._linsolve._block_jacobi import BlockJacobiFactor
+
+    n = 20  # a path graph's Laplacian: nonsingular blocks, but Z^T A Z = [[1, -1], [-1, 1]]
+    L = sp.diags([-np.ones(n - 1), np.r_[1, 2 * np.ones(n - 2), 1], -np.ones(n - 1)], [-1, 0, 1])
+    L = L.tocsr()
+    fac = BlockJacobiFactor(L, [np.arange(10), np.arange(10, 20)], _superlu.SuperLUFactor)
+    assert fac.Z is None and "numerically singular" in fac.coarse_dropped
+    v = np.arange(n, dtype=float)
+    np.testing.assert_allclose(L[:10, :10] @ fac.precondition(v, False)[:10], v[:10], atol=1e-12)
+
+
 # -- PARDISO ---------------------------------------------------------------------------------
 
 

@@ -17,7 +17,8 @@ Solvers (``solver=`` of ``discretize``; factor classes, one module each, with
 - ``"superlu"``: ``scipy.sparse.linalg.splu`` (``_superlu.py``), everywhere.
 - ``"ilu_gmres"``: GMRES with SuperLU's incomplete LU (``_ilu.py``).
 - ``"block_jacobi"``: GMRES with exact factors (PARDISO, else SuperLU) of the diagonal blocks
-  of ~1250-particle groups cut by recursive coordinate bisection (``_block_jacobi.py``).
+  of ~1250-particle groups cut by recursive coordinate bisection, and a coarse correction by
+  each group's translations: two-level Schwarz (``_block_jacobi.py``).
 - ``"amg"``: GMRES with pyamg's nonsymmetric smoothed aggregation (``_amg.py``; needs pyamg).
 - Aliases: ``"direct"`` (PARDISO where it loads, else SuperLU), ``"iterative"`` (ILU-GMRES).
 - ``"auto"`` (:func:`choose`): 2D direct up to ``DIRECT_MAX_DOFS`` = 600k unknowns

@@ -1,18 +1,34 @@
 """GMRES preconditioned by exact factors of the diagonal blocks of particle groups.
 
-Non-overlapping additive Schwarz: the groups come from recursive coordinate bisection
-(:func:`bisect`), compact and near-cubic, so a block couples a group's particles with each
-other and drops the coupling across group faces. Each block is factorised by the direct
-solver passed in (PARDISO where it loads, else SuperLU).
+Non-overlapping Schwarz: the groups come from recursive coordinate bisection (:func:`bisect`),
+compact and near-cubic, so a block couples a group's particles with each other and drops the
+coupling across group faces. Each block is factorised by the direct solver passed in (PARDISO
+where it loads, else SuperLU).
+
+The blocks alone cannot move one group against another, so the error's smoothest part, a
+displacement nearly constant over each group, decays slowly, and more slowly with more groups.
+A coarse space corrects it: ``Z`` holds one column per group and displacement component, the
+constant translation of that group (Nicolaides' coarse space), and the preconditioner is the
+two-level multiplicative one,
+
+    x_c = Z (Zᵀ A Z)⁻¹ Zᵀ v,    M⁻¹ v = x_c + B⁻¹ (v - A x_c),
+
+with ``B`` the block diagonal. ``Zᵀ A Z`` is dense and small (groups × dim). Group rotations
+and linear fields were tried as further coarse columns and made GMRES slower on the Lamé
+matrices (benchmarks/README.md, "Two-level block Jacobi").
 """
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
 
 from ._krylov import KrylovFactor
 
-__all__ = ["BlockJacobiFactor", "bisect", "groups_of"]
+__all__ = ["BlockJacobiFactor", "bisect", "coarse_space", "groups_of"]
 
 
 def bisect(points, idx, size):
@@ -35,12 +51,41 @@ def groups_of(points, n: int, dim: int, size: int):
     return [(g[:, None] * dim + np.arange(dim)).ravel() for g in bisect(points, np.arange(n), size)]
 
 
+def coarse_space(groups, ndof: int, dim: int) -> sp.csr_matrix:
+    """``[ndof, len(groups) * dim]``: each group's constant translation along each axis.
+
+    A group's dofs interleave their components (dof = particle * dim + component), as
+    :func:`groups_of` keeps them.
+    """
+    rows = np.concatenate(groups)
+    cols = np.concatenate([i * dim + np.asarray(g) % dim for i, g in enumerate(groups)])
+    return sp.csr_matrix(
+        (np.ones(len(rows)), (rows, cols)), shape=(ndof, len(groups) * dim), dtype=np.float64
+    )
+
+
 class BlockJacobiFactor(KrylovFactor):
+    """Two-level block-Jacobi preconditioner (module docstring) around restarted GMRES.
+
+    Args:
+        A: the matrix (CSR).
+        groups: dof index arrays, one per block.
+        block_factor: makes a factor (``solve(b, transpose)``, ``close()``) of a block.
+        dim: displacement components per particle, for the coarse space.
+        coarse: add the coarse correction (False: the blocks alone). It is dropped, and
+            ``coarse_dropped`` says why, where ``Zᵀ A Z`` is numerically singular.
+        rtol, restart, maxiter: GMRES settings.
+    """
+
     name = "block_jacobi"
 
-    def __init__(self, A, groups, block_factor, rtol=1e-12, restart=200, maxiter=50):
+    def __init__(
+        self, A, groups, block_factor, dim=1, coarse=True, rtol=1e-12, restart=200, maxiter=50
+    ):
         super().__init__(A, rtol, restart, maxiter)
         self.blocks = []
+        self.Z = self._coarse = None
+        self.coarse_dropped = ""
         try:
             for g in groups:
                 try:
@@ -53,14 +98,50 @@ class BlockJacobiFactor(KrylovFactor):
         except BaseException:
             self.close()
             raise
+        if coarse and len(groups) > 1:
+            self._set_coarse(coarse_space(groups, self.A.shape[0], dim))
         self.nbytes = sum(f.nbytes for _, f in self.blocks) + 12 * self.A.nnz
+        if self.Z is not None:
+            self.nbytes += 8 * self._coarse[0].size + 16 * (self.Z.nnz + self._AZ[False].nnz)
         self.fill = sum(f.fill * len(g) for g, f in self.blocks) / max(self.A.shape[0], 1)
 
-    def precondition(self, v, transpose):
+    def _set_coarse(self, Z):
+        AZ = (self.A @ Z).tocsr()  # a few nonzeros per row: the groups a row's stencil touches
+        Ac = (Z.T @ AZ).toarray()
+        with warnings.catch_warnings():  # a singular Ac is detected, and reported, below
+            warnings.simplefilter("ignore", sla.LinAlgWarning)
+            lu, piv = sla.lu_factor(Ac, check_finite=False)
+        d = np.abs(np.diag(lu))
+        if not np.all(np.isfinite(lu)) or d.min() <= 1e-13 * d.max():
+            self.coarse_dropped = (
+                f"the coarse matrix Z^T A Z ({Ac.shape[0]}x{Ac.shape[0]}) is numerically singular"
+            )
+            return
+        self.Z, self.ZT, self._coarse = Z, Z.T.tocsr(), (lu, piv)
+        self._AZ = {False: AZ, True: None}
+
+    def _blocks(self, v, transpose):
         z = np.empty_like(v)
         for g, f in self.blocks:
             z[g] = f.solve(v[g], transpose)
         return z
+
+    def _coarse_solve(self, v, transpose):
+        return sla.lu_solve(self._coarse, self.ZT @ v, trans=int(transpose))
+
+    def coarse_correction(self, v, transpose=False):
+        """``x_c = Z (Zᵀ A Z)⁻¹ Zᵀ v`` (with ``Aᵀ`` where ``transpose``), which leaves the
+        residual ``v - A x_c`` orthogonal to every column of ``Z``."""
+        return self.Z @ self._coarse_solve(v, transpose)
+
+    def precondition(self, v, transpose):
+        if self.Z is None:
+            return self._blocks(v, transpose)
+        y = self._coarse_solve(v, transpose)
+        if self._AZ[transpose] is None:
+            self._AZ[transpose] = (self.A.T @ self.Z).tocsr()
+        # A x_c = (A Z) y: A Z holds a few nonzeros per row, A itself up to ~170 (3D, k = 60)
+        return self.Z @ y + self._blocks(v - self._AZ[transpose] @ y, transpose)
 
     def close(self) -> None:
         for _, f in self.blocks:

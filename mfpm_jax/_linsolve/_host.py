@@ -119,6 +119,7 @@ class HostSolver:
         self.pattern, self.dim, self.rtol = pattern, dim, rtol
         self.method = choose(method, dim, pattern.shape[0])
         self.restart, self.maxiter = 200, 50  # GMRES: Krylov size, restarts
+        self.coarse = True  # block Jacobi: the two-level preconditioner (_block_jacobi.py)
         self.groups = None
         if self.method == "block_jacobi":
             self.groups = groups_of(points, pattern.shape[0] // dim, dim, BLOCK_PARTICLES)
@@ -162,7 +163,7 @@ class HostSolver:
                 return _pardiso.checked_factor(Ab, next(it))
         else:
             block = SuperLUFactor
-        return BlockJacobiFactor(A, self.groups, block, **kw)
+        return BlockJacobiFactor(A, self.groups, block, self.dim, self.coarse, **kw)
 
     def factor(self, data):
         """The factor of the matrix with CSR values ``data`` (kept in the cache)."""
