@@ -1,0 +1,75 @@
+"""Peak and resident memory of each phase of a Lamé-sphere static solve (Linux only).
+
+Each phase runs with the process's peak-RSS mark reset (``/proc/self/clear_refs``), so
+"peak" is that phase's own high-water mark and "after" what stays resident when it ends:
+
+    python benchmarks/memory_phases.py 100000          # N = 1e5 (about 3 minutes, 9 GB)
+    python benchmarks/memory_phases.py 30000 --trim    # glibc malloc_trim(0) before the solve
+
+The phases are those of ``mf.solve_static`` on a concrete discretisation: ``discretize``,
+the rigid-motion check, the right-hand side, the jitted system (CSR values and load), and the
+host solve (factor + one solve).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import gc
+import sys
+import time
+
+import jax
+import numpy as np
+
+import mfpm_jax as mf
+from mfpm_jax import _solve
+
+jax.config.update("jax_enable_x64", True)
+
+
+def _status():
+    out = {}
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(("VmRSS", "VmHWM")):
+                key, value = line.split(":")
+                out[key] = int(value.split()[0]) / 1e6  # kB -> GB
+    return out
+
+
+def phase(name, fn):
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")  # reset VmHWM to the current RSS
+    t0 = time.perf_counter()
+    result = fn()
+    dt = time.perf_counter() - t0
+    s = _status()
+    print(f"{name:14s} {dt:7.1f} s   peak {s['VmHWM']:6.2f} GB   after {s['VmRSS']:6.2f} GB")
+    return result
+
+
+def main(n, trim=False):
+    scene = phase("scene", lambda: mf.scenes.lame_sphere(n=n))
+    disc = phase("discretize", scene.discretize)
+    st = disc.structure
+    sizes = {k: getattr(st.pattern, k).nbytes / 1e9 for k in _solve._PATTERN_ARRAYS}
+    print(f"pattern: {st.pattern.nnz} nonzeros, index arrays {sum(sizes.values()):.2f} GB")
+    phase("rigid check", lambda: _solve.check_rigid_motions(disc))
+    lam, mu = _solve._lame(disc.problem.material, disc.dim, disc.points.dtype)
+    _, bcs, body = _solve.resolve(disc, None, None, None)
+    f = phase("rhs", lambda: _solve.assemble_rhs(disc, bcs, body, 0.0))
+    kernel = _solve._system_kernel(st)
+    data, b = phase("system", lambda: jax.block_until_ready(kernel(disc.d2, disc.d1, lam, mu, f)))
+    if trim:
+        phase("malloc_trim", lambda: ctypes.CDLL("libc.so.6").malloc_trim(0))
+    phase("host solve", lambda: st.solver.solve(np.asarray(data), np.asarray(b), False))
+    fac = st.solver.factor(np.asarray(data))  # the cached factor (equal values)
+    print(f"factor ({type(fac).__name__}): {fac.nbytes / 1e9:.2f} GB counted")
+    gc.collect()
+    live = sum(a.nbytes for a in jax.live_arrays()) / 1e9
+    print(f"live JAX arrays at the end: {live:.2f} GB")
+
+
+if __name__ == "__main__":
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    main(int(float(args[0])) if args else 30000, trim="--trim" in sys.argv)
