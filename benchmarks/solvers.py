@@ -16,9 +16,13 @@ nnz(A), peak RSS, relative residuals and GMRES iterations.
     python benchmarks/solvers.py refactor kirsch-16000       # PARDISO ordering reuse
     python benchmarks/solvers.py kbb                         # dynamics K_BB solve per step
     python benchmarks/solvers.py table lame-50000 --solvers=block_jacobi,block_jacobi_1level \
-        --solves=1 --timeout=1800                            # with and without the coarse space
+        --timeout=1800                                       # with and without the coarse space
+    python benchmarks/solvers.py table lame-50000 --solvers=block_jacobi,block_jacobi_serial \
+        --threads=2 --timeout=1800                           # blocks side by side or not
 
-``block_jacobi_1level`` is block Jacobi without its coarse correction (``HostSolver.coarse``).
+``block_jacobi_1level`` is block Jacobi without its coarse correction (``HostSolver.coarse``),
+``block_jacobi_serial`` factors and solves its blocks one after another, with MKL's threads
+inside each (``HostSolver.block_workers = 1``; the default runs one block per thread).
 ``--solves=`` sets how many solves (and transposed solves) each cell times (default 3).
 
 Threads: ``MKL_NUM_THREADS`` / ``OMP_NUM_THREADS`` set in the child process.
@@ -113,9 +117,11 @@ def cell(name, solver, threads, solves=3):
     class P:  # the pattern interface HostSolver needs
         shape, indptr, indices = A.shape, A.indptr, A.indices
 
-    one_level = solver == "block_jacobi_1level"
-    host = _host.HostSolver(P, "block_jacobi" if one_level else solver, dim, points=pts)
-    host.coarse = not one_level
+    variant = solver if solver in ("block_jacobi_1level", "block_jacobi_serial") else None
+    host = _host.HostSolver(P, "block_jacobi" if variant else solver, dim, points=pts)
+    host.coarse = variant != "block_jacobi_1level"
+    if variant == "block_jacobi_serial":
+        host.block_workers = 1
     rng = np.random.default_rng(0)
     b = rng.standard_normal(A.shape[0])
     t0, c0 = time.perf_counter(), time.process_time()
@@ -136,7 +142,7 @@ def cell(name, solver, threads, solves=3):
         "matrix": name,
         "n_dofs": A.shape[0],
         "nnz": A.nnz,
-        "solver": solver if one_level else host.method,
+        "solver": variant or host.method,
         "threads": threads,
         "t_factor": round(t_f, 3),
         "t_solve": round(float(np.median(ts)), 4),

@@ -217,6 +217,80 @@ def test_block_jacobi_drops_a_singular_coarse_matrix_and_says_so():
     np.testing.assert_allclose(L[:10, :10] @ fac.precondition(v, False)[:10], v[:10], atol=1e-12)
 
 
+class _DenseLU:
+    """A thread-safe block factor for the pool test (scipy's dense LU)."""
+
+    def __init__(self, Ab):
+        import scipy.linalg as sla
+
+        self._lu, self.nbytes, self.fill = sla.lu_factor(Ab.toarray()), 8 * Ab.shape[0] ** 2, 1.0
+
+    def solve(self, b, transpose=False):
+        import scipy.linalg as sla
+
+        return sla.lu_solve(self._lu, b, trans=int(transpose))
+
+    def close(self):
+        pass
+
+
+def test_block_jacobi_pool_factors_side_by_side_and_leaves_failed_blocks_to_the_caller():
+    import concurrent.futures
+
+    from mfpm_jax._linsolve._block_jacobi import BlockJacobiFactor, groups_of
+
+    disc, data = _system("lame")
+    st = disc.structure
+    A = sp.csr_matrix((data, st.pattern.indices, st.pattern.indptr), shape=st.pattern.shape)
+    groups = groups_of(np.asarray(disc.points), len(disc.points), 3, 150)
+    assert len(groups) >= 4
+    here, on = threading.get_ident(), {"try": set(), "block": []}
+
+    def try_factor(i, Ab):  # odd blocks "fail their checks"
+        on["try"].add(threading.get_ident())
+        return None if i % 2 else _DenseLU(Ab)
+
+    def block_factor(Ab):
+        on["block"].append(threading.get_ident())
+        return _superlu.SuperLUFactor(Ab)
+
+    ref = BlockJacobiFactor(A, groups, _superlu.SuperLUFactor, 3)
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        fac = BlockJacobiFactor(A, groups, block_factor, 3, try_factor=try_factor, pool=pool)
+        assert here not in on["try"]
+        assert on["block"] == [here] * (len(groups) // 2)  # SuperLU: on the calling thread
+        kinds = [type(f).__name__ for _, f in fac.blocks]
+        assert kinds == ["SuperLUFactor" if i % 2 else "_DenseLU" for i in range(len(groups))]
+        v = np.random.default_rng(5).standard_normal(A.shape[0])
+        for tr in (False, True):
+            np.testing.assert_allclose(
+                fac.precondition(v, tr), ref.precondition(v, tr), rtol=0, atol=1e-9
+            )
+            np.testing.assert_allclose(fac.solve(v, tr), ref.solve(v, tr), rtol=0, atol=1e-8)
+    fac.close(), ref.close()
+
+
+@needs_pardiso
+def test_block_jacobi_pardiso_blocks_side_by_side_match_one_after_another(monkeypatch):
+    monkeypatch.setattr(_host, "BLOCK_PARTICLES", 150)
+    disc, data = _system("lame")
+    pts = np.asarray(disc.points)
+    v = np.random.default_rng(6).standard_normal(disc.structure.pattern.shape[0])
+    out = {}
+    for workers in (1, 2):
+        host = HostSolver(
+            disc.structure.pattern, "block_jacobi", 3, points=pts, cache=FactorCache()
+        )
+        host.block_workers = workers
+        fac = host.factor(data)
+        assert (fac.pool is None) == (workers == 1) and len(fac.blocks) >= 4
+        assert all(type(f).__name__ == "PardisoFactor" for _, f in fac.blocks)
+        out[workers] = [host.solve(data, v, tr) for tr in (False, True)]
+        host.cache.close()
+    for a, b in zip(out[1], out[2]):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+
+
 # -- PARDISO ---------------------------------------------------------------------------------
 
 

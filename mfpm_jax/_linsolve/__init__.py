@@ -18,7 +18,8 @@ Solvers (``solver=`` of ``discretize``; factor classes, one module each, with
 - ``"ilu_gmres"``: GMRES with SuperLU's incomplete LU (``_ilu.py``).
 - ``"block_jacobi"``: GMRES with exact factors (PARDISO, else SuperLU) of the diagonal blocks
   of ~1250-particle groups cut by recursive coordinate bisection, and a coarse correction by
-  each group's translations: two-level Schwarz (``_block_jacobi.py``).
+  each group's translations: two-level Schwarz (``_block_jacobi.py``). PARDISO blocks are
+  factored and applied side by side, one per thread of ``_pardiso.pool``.
 - ``"amg"``: GMRES with pyamg's nonsymmetric smoothed aggregation (``_amg.py``; needs pyamg).
 - Aliases: ``"direct"`` (PARDISO where it loads, else SuperLU), ``"iterative"`` (ILU-GMRES).
 - ``"auto"`` (:func:`choose`): 2D direct up to ``DIRECT_MAX_DOFS`` = 600k unknowns

@@ -70,32 +70,64 @@ class BlockJacobiFactor(KrylovFactor):
     Args:
         A: the matrix (CSR).
         groups: dof index arrays, one per block.
-        block_factor: makes a factor (``solve(b, transpose)``, ``close()``) of a block.
+        block_factor: makes a factor (``solve(b, transpose)``, ``close()``) of a block, on
+            the calling thread.
         dim: displacement components per particle, for the coarse space.
         coarse: add the coarse correction (False: the blocks alone). It is dropped, and
             ``coarse_dropped`` says why, where ``Zᵀ A Z`` is numerically singular.
         rtol, restart, maxiter: GMRES settings.
+        try_factor: ``try_factor(i, Ab)``, a thread-safe factor of block ``i`` or None, which
+            leaves that block to ``block_factor``; tried first for every block.
+        pool: an executor that runs ``try_factor`` and the block solves side by side (None:
+            one after another); its factors' solves must release the GIL to gain from it.
     """
 
     name = "block_jacobi"
 
     def __init__(
-        self, A, groups, block_factor, dim=1, coarse=True, rtol=1e-12, restart=200, maxiter=50
+        self,
+        A,
+        groups,
+        block_factor,
+        dim=1,
+        coarse=True,
+        rtol=1e-12,
+        restart=200,
+        maxiter=50,
+        *,
+        try_factor=None,
+        pool=None,
     ):
         super().__init__(A, rtol, restart, maxiter)
         self.blocks = []
+        self.pool = pool
         self.Z = self._coarse = None
         self.coarse_dropped = ""
+        tried = [None] * len(groups)
+        subs = None  # all blocks at once only where the pool factors them side by side
         try:
-            for g in groups:
+            if try_factor is not None and pool is not None:
+                subs = [self.A[g][:, g] for g in groups]
+                # a factor made but not returned (another block raised) is freed by its __del__
+                tried = list(pool.map(try_factor, range(len(groups)), subs))
+            for i, g in enumerate(groups):
+                Ab = self.A[g][:, g] if subs is None else subs[i]
+                f, tried[i] = tried[i], None  # self.blocks owns it from here
                 try:
-                    self.blocks.append((g, block_factor(self.A[g][:, g])))
+                    if f is None and try_factor is not None and pool is None:
+                        f = try_factor(i, Ab)
+                    self.blocks.append((g, block_factor(Ab) if f is None else f))
                 except np.linalg.LinAlgError as err:
                     raise np.linalg.LinAlgError(
                         f"a diagonal block of the collocation matrix is singular ({err}); "
                         f"use solver='direct' or 'iterative'."
                     ) from err
+                if subs is not None:
+                    subs[i] = None
         except BaseException:
+            for f in tried:
+                if f is not None:
+                    f.close()
             self.close()
             raise
         if coarse and len(groups) > 1:
@@ -122,8 +154,17 @@ class BlockJacobiFactor(KrylovFactor):
 
     def _blocks(self, v, transpose):
         z = np.empty_like(v)
-        for g, f in self.blocks:
+
+        def one(block):
+            g, f = block
             z[g] = f.solve(v[g], transpose)
+
+        if self.pool is None:
+            for block in self.blocks:
+                one(block)
+        else:
+            for _ in self.pool.map(one, self.blocks):
+                pass
         return z
 
     def _coarse_solve(self, v, transpose):

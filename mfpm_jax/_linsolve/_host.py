@@ -120,6 +120,9 @@ class HostSolver:
         self.method = choose(method, dim, pattern.shape[0])
         self.restart, self.maxiter = 200, 50  # GMRES: Krylov size, restarts
         self.coarse = True  # block Jacobi: the two-level preconditioner (_block_jacobi.py)
+        # PARDISO blocks: threads that factor and solve blocks side by side, one MKL thread
+        # each (None: MKL's thread count, which MKL_NUM_THREADS sets).
+        self.block_workers = None
         self.groups = None
         if self.method == "block_jacobi":
             self.groups = groups_of(points, pattern.shape[0] // dim, dim, BLOCK_PARTICLES)
@@ -157,13 +160,23 @@ class HostSolver:
         if available("pardiso"):
             if self._block_orderings is None:
                 self._block_orderings = [_pardiso.Ordering() for _ in self.groups]
-            it = iter(self._block_orderings)
+            orderings = self._block_orderings
 
-            def block(Ab):
-                return _pardiso.checked_factor(Ab, next(it))
-        else:
-            block = SuperLUFactor
-        return BlockJacobiFactor(A, self.groups, block, self.dim, self.coarse, **kw)
+            def try_factor(i, Ab):  # on a pool thread: no SuperLU there (_cache.py)
+                return _pardiso.checked_factor(Ab, orderings[i], fallback=False)
+
+            workers = _pardiso.max_threads() if self.block_workers is None else self.block_workers
+            return BlockJacobiFactor(
+                A,
+                self.groups,
+                _pardiso.checked_factor,  # a block that failed its checks: SuperLU, here
+                self.dim,
+                self.coarse,
+                **kw,
+                try_factor=try_factor,
+                pool=_pardiso.pool(workers) if workers > 1 else None,
+            )
+        return BlockJacobiFactor(A, self.groups, SuperLUFactor, self.dim, self.coarse, **kw)
 
     def factor(self, data):
         """The factor of the matrix with CSR values ``data`` (kept in the cache)."""

@@ -16,6 +16,7 @@ permutation (``iparm(5) = 2``); later factors of the same pattern pass it back
 
 from __future__ import annotations
 
+import concurrent.futures
 import ctypes
 import glob
 import os
@@ -25,7 +26,7 @@ import threading
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["available", "PardisoFactor", "Ordering", "set_threads"]
+__all__ = ["available", "PardisoFactor", "Ordering", "max_threads", "pool", "set_threads"]
 
 _LIB = None
 _LOAD_ERROR: str | None = None
@@ -109,6 +110,36 @@ def set_threads(n: int) -> None:
     lib = _load()
     if lib is not None:
         lib.MKL_Set_Num_Threads(ctypes.c_int(int(n)))
+
+
+def max_threads() -> int:
+    """The threads MKL would use (``MKL_NUM_THREADS``, :func:`set_threads`, else the cores)."""
+    lib = _load()
+    return 1 if lib is None else max(int(lib.MKL_Get_Max_Threads()), 1)
+
+
+_POOLS: dict = {}
+_POOLS_LOCK = threading.Lock()
+
+
+def _one_mkl_thread():
+    _load().MKL_Set_Num_Threads_Local(ctypes.c_int(1))
+
+
+def pool(workers: int) -> concurrent.futures.ThreadPoolExecutor:
+    """A process-wide pool of ``workers`` threads, each running MKL on one thread.
+
+    For many small factors (block Jacobi's blocks): one factor per thread, side by side, beats
+    MKL's threads inside each small factor (benchmarks/README.md, "Two-level block Jacobi").
+    The ctypes calls release the GIL, and each factor's lock keeps its own calls apart.
+    """
+    key = (os.getpid(), workers)  # a forked child has none of its parent's threads
+    with _POOLS_LOCK:
+        if key not in _POOLS:
+            _POOLS[key] = concurrent.futures.ThreadPoolExecutor(
+                workers, thread_name_prefix="mfpm-pardiso", initializer=_one_mkl_thread
+            )
+        return _POOLS[key]
 
 
 _ERRORS = {
@@ -277,13 +308,17 @@ class PardisoFactor:
 PARDISO_CHECK_RTOL = 1e-10  # largest backward error accepted from a PARDISO factor
 
 
-def checked_factor(A, ordering: Ordering | None = None, rtol: float | None = None):
+def checked_factor(
+    A, ordering: Ordering | None = None, rtol: float | None = None, fallback: bool = True
+):
     """A PARDISO factor of ``A`` that passed its checks, else a SuperLU factor.
 
     PARDISO does not pivot across supernodes: a pivot below ``1e-13 ||A||`` is perturbed
     instead, and the factor is then of a nearby matrix. Such a factor, or one whose normwise
     backward error on a random right-hand side exceeds ``rtol`` (``PARDISO_CHECK_RTOL``), is
-    discarded and the matrix is factorised by SuperLU, which pivots.
+    discarded and the matrix is factorised by SuperLU, which pivots. With ``fallback=False``
+    None is returned instead: a caller on another thread than the factor cache's leaves the
+    SuperLU factor to that thread (``_cache.py``).
     """
     from ._superlu import SuperLUFactor, backward_error
 
@@ -299,6 +334,8 @@ def checked_factor(A, ordering: Ordering | None = None, rtol: float | None = Non
             return fac
         reason = f"{fac.perturbed} perturbed pivots, backward error {eta:.1e}"
         fac.close()
+    if not fallback:
+        return None
     out = SuperLUFactor(A)
     out.fallback_reason = reason
     return out
