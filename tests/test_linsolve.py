@@ -91,12 +91,18 @@ def test_every_solver_agrees_with_superlu_plain_and_transposed(system):
     cache.close()
 
 
-@pytest.mark.parametrize("solver", SOLVERS)
-def test_gradients_through_solve_static_match_central_differences(solver):
+@pytest.mark.parametrize("solver", SOLVERS + ["block_jacobi, several groups"])
+def test_gradients_through_solve_static_match_central_differences(solver, monkeypatch):
     # The scene's k = 21: on k = 13 at N = 300, pyamg's nonsymmetric smoothed aggregation
     # stalls (GMRES at relative residual 2 after 154 iterations).
+    grouped = solver.endswith("groups")  # several blocks: with PARDISO, side by side on the pool
+    if grouped:
+        monkeypatch.setattr(_host, "BLOCK_PARTICLES", 150)
+        solver = "block_jacobi"
     disc = mf.discretize(mf.scenes.kirsch(n=900).problem, k=21, weights="kernel", solver=solver)
     assert disc.structure.solver.method == solver
+    if grouped:
+        assert len(disc.structure.solver.groups) >= 4
 
     def loss(nu):  # nu changes the matrix non-uniformly: the adjoint solve carries it
         mat = mf.Material(E=1e5, nu=nu, plane="stress")
