@@ -121,12 +121,20 @@ def upsert(rows, row):
 # -- runs ----------------------------------------------------------------------------------------
 
 
-def _method(order):
-    """CSV method name of an MFPM row: order 2 keeps the historical "mfpm"."""
-    return "mfpm" if order in (None, 2) else f"mfpm_o{order}"
+def _method(order, radial=1.0):
+    """CSV method name of an MFPM row: order 2 keeps the historical "mfpm"; a Kirsch radial
+    spacing exponent other than the default 1 adds ``_g<exponent>``."""
+    name = "mfpm" if order in (None, 2) else f"mfpm_o{order}"
+    return name if radial == 1.0 else f"{name}_g{radial:g}"
 
 
-def _mfpm_row(scene_name, scene, dim, order=None):
+def _mfpm_methods(rows):
+    """The MFPM methods in ``rows``: the three orders first, then the radial variants."""
+    extra = sorted({r["method"] for r in rows if r["method"].startswith("mfpm_")})
+    return MFPM_METHODS + [m for m in extra if m not in MFPM_METHODS]
+
+
+def _mfpm_row(scene_name, scene, dim, order=None, radial=1.0):
     t0 = time.perf_counter()
     opts = {} if order is None else {"order": order}
     rep = scene.run(**opts)
@@ -146,7 +154,7 @@ def _mfpm_row(scene_name, scene, dim, order=None):
     warm = t2["neighbours"] + t2["volumes"] + t2["assemble"] + t2["operators"] + t2["solve"]
     nan = float("nan")
     row = {
-        "method": _method(order),
+        "method": _method(order, radial),
         "scene": scene_name,
         "n": float(n),
         "n_dofs": float(dim * n),
@@ -177,15 +185,16 @@ def _fmt_row(r):
     )
 
 
-def sweep_kirsch(rows, sizes, deadline, order=2):
+def sweep_kirsch(rows, sizes, deadline, order=2, radial=1.0):
     import mfpm_jax as mf
 
-    print(f"== Kirsch MFPM order {order} (kernel weights, O-grid)", flush=True)
+    print(f"== Kirsch MFPM order {order} (kernel weights, O-grid, radial {radial:g})", flush=True)
     for n in sizes:
         if time.time() > deadline:
             print(f"  deadline reached, skipping N >= {n}", flush=True)
             break
-        row, wall = _mfpm_row("kirsch", mf.scenes.kirsch(n=n), 2, order)
+        scene = mf.scenes.kirsch(n=n, radial_exponent=radial)
+        row, wall = _mfpm_row("kirsch", scene, 2, order, radial)
         upsert(rows, row)
         print(_fmt_row(row) + f"  (size wall {wall:.1f}s)", flush=True)
         if wall > SIZE_CAP_S:
@@ -196,7 +205,10 @@ def sweep_kirsch(rows, sizes, deadline, order=2):
 def sweep_fem(rows, dofs, deadline):
     from fem_kirsch import solve_kirsch_fem
 
-    print("== Kirsch FEM (scikit-fem, spsolve)", flush=True)
+    print(
+        "== Kirsch FEM (scikit-fem; solver: fem_kirsch.spd_solve, PARDISO Cholesky where it loads)",
+        flush=True,
+    )
     for name, order, graded in FEM_METHODS:
         for nd in dofs:
             if time.time() > deadline:
@@ -306,7 +318,7 @@ def _sif_ratios(mf_c, p2g, method):
 def analyse(rows):
     print("\n== Convergence orders (slope of log error vs log h; h ~ N^(-1/2) 2D, N^(-1/3) 3D)")
     orders = {}
-    for method in MFPM_METHODS + [m for m, _, _ in FEM_METHODS]:
+    for method in _mfpm_methods(rows) + [m for m, _, _ in FEM_METHODS]:
         c = curve(rows, method, "kirsch")
         if len(c) < 2:
             continue
@@ -339,7 +351,7 @@ def analyse(rows):
         )
 
     print("\n== Time to reach a hole-edge stress error (warm; FEM: its total)")
-    for method in list(MFPM_METHODS) + [m for m, _, _ in FEM_METHODS]:
+    for method in _mfpm_methods(rows) + [m for m, _, _ in FEM_METHODS]:
         c = curve(rows, method, "kirsch")
         if c and all(math.isfinite(r["hole_stress_max"]) for r in c):
             e = [r["hole_stress_max"] for r in c]
@@ -350,10 +362,10 @@ def analyse(rows):
 
     p2g = curve(rows, "fem_p2_graded", "kirsch")
     ratios = {}
-    for method in MFPM_METHODS:
+    for method in _mfpm_methods(rows):
         if curve(rows, method, "kirsch"):
             ratios[method] = _sif_ratios(curve(rows, method, "kirsch"), p2g, method)
-    for method in MFPM_METHODS:
+    for method in _mfpm_methods(rows):
         mf_c = curve(rows, method, "kirsch")
         if not mf_c:
             continue
@@ -388,6 +400,8 @@ def plot_kirsch(rows, path):
         "mfpm_o3": ("C3", "MFPM order 3"),
         "mfpm_o4": ("C4", "MFPM order 4"),
     }
+    for i, m in enumerate(_mfpm_methods(rows)[len(MFPM_METHODS) :]):
+        mf_styles[m] = (f"C{5 + i}", f"MFPM {m[5:]}")
     for row_i, q in enumerate(("sif_error", "displacement_l2")):
         a0, a1 = ax[row_i]
         for m, (col, lab) in mf_styles.items():
@@ -475,6 +489,12 @@ def main(argv=None):
     ap.add_argument("--kirsch-orders", default="2,3,4", help="Taylor orders of the Kirsch sweep")
     ap.add_argument("--lame-orders", default="2", help="Taylor orders of the Lame sweep")
     ap.add_argument(
+        "--kirsch-radial",
+        default="1",
+        help="comma list of Kirsch radial spacing exponents (rows other than 1 are named "
+        "mfpm_o<p>_g<value>)",
+    )
+    ap.add_argument(
         "--single-run",
         action="store_true",
         help="one run per MFPM size, warm = its second solve (Lame 1e5: two runs "
@@ -500,7 +520,9 @@ def main(argv=None):
             sweep_fem(rows, FEM_DOFS_QUICK if args.quick else FEM_DOFS, deadline)
         if "kirsch" in parts:
             for order in [int(v) for v in args.kirsch_orders.split(",")]:
-                sweep_kirsch(rows, KIRSCH_N_QUICK if args.quick else KIRSCH_N, deadline, order)
+                sizes = KIRSCH_N_QUICK if args.quick else KIRSCH_N
+                for g in [float(v) for v in args.kirsch_radial.split(",")]:
+                    sweep_kirsch(rows, sizes, deadline, order, g)
         if "lame" in parts:
             for order in [int(v) for v in args.lame_orders.split(",")]:
                 sweep_lame(rows, LAME_N_QUICK if args.quick else LAME_N, deadline, order)
