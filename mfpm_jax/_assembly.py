@@ -52,13 +52,17 @@ def second_names(dim: int) -> tuple[str, ...]:
     return tuple(dict.fromkeys(second_name(c, e) for c in range(dim) for e in range(c, dim)))
 
 
+INDEX_INT32_LIMIT = 2**31  # index arrays are int32 when every index is below this
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Pattern:
     """Fixed sparsity of K (host arrays) and the map from block values to CSR data.
 
     Attributes:
         shape: ``(N dim, N dim)``.
-        indptr, indices: CSR structure (int32 / int64 numpy).
+        indptr, indices: CSR structure (numpy; like every index array here int32 where all
+            indices fit, else int64).
         row_ids: ``[nnz]`` row of each CSR entry (for JAX matvecs).
         n_keep, t_keep: flat positions kept from the dense Navier ``[nI, dim, K, dim]`` and
             traction ``[nT, K, dim]`` value blocks (padding dropped).
@@ -109,17 +113,21 @@ def build_pattern(nbr: np.ndarray, mask: np.ndarray, plan: RowPlan, dim: int) ->
     if np.any(counts == 0):
         missing = np.flatnonzero(counts == 0)[:5]
         raise RuntimeError(f"internal: equations {missing} have no entries")
-    indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    indptr = np.concatenate([[0], np.cumsum(counts)])
     t_unique = np.searchsorted(plan.traction_particles, tp)
+    # int32 wherever every index fits (the flat value blocks included): half the memory of the
+    # nnz-long arrays, and scipy keeps int32 CSR indices as they are (no conversion copy).
+    biggest = max(len(rows), ndof, int(np.prod(shape_n)), rows_t.size)
+    idx = np.int32 if biggest < INDEX_INT32_LIMIT else np.int64
     return Pattern(
         (ndof, ndof),
-        indptr,
-        c_u.astype(np.int64),
-        r_u.astype(np.int64),
-        n_keep,
-        t_keep,
-        to_csr.astype(np.int64),
-        t_unique,
+        indptr.astype(idx),
+        c_u.astype(idx),
+        r_u.astype(idx),
+        n_keep.astype(idx),
+        t_keep.astype(idx),
+        to_csr.astype(idx),
+        t_unique.astype(idx),
     )
 
 

@@ -307,3 +307,25 @@ def test_numpy_boundary_function_solves_as_its_jax_twin():
     ]
     assert float(jnp.max(jnp.abs(u[1]))) > 1e-2
     np.testing.assert_allclose(u[0], u[1], rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(u[1]))))
+
+
+def test_pattern_indices_are_int32_where_they_fit_and_int64_beyond(monkeypatch):
+    """The index arrays halve in int32; past the int32 range (forced here by lowering the
+    limit) they are int64, and both give the same matrix and solution."""
+    from mfpm_jax import _assembly
+
+    problem = mf.scenes.kirsch(n=300).problem
+    names = ("indptr", "indices", "row_ids", "n_keep", "t_keep", "to_csr", "t_unique")
+    out = {}
+    for limit, dtype in ((2**31, np.int32), (100, np.int64)):
+        monkeypatch.setattr(_assembly, "INDEX_INT32_LIMIT", limit)
+        disc = mf.discretize(problem)
+        p = disc.structure.pattern
+        assert all(getattr(p, a).dtype == dtype for a in names), [
+            getattr(p, a).dtype for a in names
+        ]
+        out[dtype] = (p, np.asarray(mf.solve_static(disc).displacement))
+    (p32, u32), (p64, u64) = out[np.int32], out[np.int64]
+    for a in names:
+        np.testing.assert_array_equal(getattr(p32, a), getattr(p64, a))
+    np.testing.assert_allclose(u32, u64, rtol=0, atol=1e-12 * np.abs(u64).max())
