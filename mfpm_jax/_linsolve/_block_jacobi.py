@@ -13,9 +13,9 @@ two-level multiplicative one,
 
     x_c = Z (Zᵀ A Z)⁻¹ Zᵀ v,    M⁻¹ v = x_c + B⁻¹ (v - A x_c),
 
-with ``B`` the block diagonal. ``Zᵀ A Z`` is dense and small (groups × dim). Group rotations
-and linear fields were tried as further coarse columns and made GMRES slower on the Lamé
-matrices (benchmarks/README.md, "Two-level block Jacobi").
+with ``B`` the block diagonal. ``Zᵀ A Z`` is dense and small (groups × dim). Translations
+alone: group rotations and linear fields as further coarse columns make GMRES slower on the
+Lamé matrices (benchmarks/README.md, "Two-level block Jacobi").
 """
 
 from __future__ import annotations
@@ -71,13 +71,13 @@ class BlockJacobiFactor(KrylovFactor):
         A: the matrix (CSR).
         groups: dof index arrays, one per block.
         block_factor: makes a factor (``solve(b, transpose)``, ``close()``) of a block, on
-            the calling thread.
+            the calling thread: of every block, or of those ``try_factor`` left.
         dim: displacement components per particle, for the coarse space.
         coarse: add the coarse correction (False: the blocks alone). It is dropped, and
             ``coarse_dropped`` says why, where ``Zᵀ A Z`` is numerically singular.
         rtol, restart, maxiter: GMRES settings.
         try_factor: ``try_factor(i, Ab)``, a thread-safe factor of block ``i`` or None, which
-            leaves that block to ``block_factor``; tried first for every block.
+            leaves that block to ``block_factor``; tried first, on every block.
         pool: an executor that runs ``try_factor`` and the block solves side by side (None:
             one after another); its factors' solves must release the GIL to gain from it.
     """
@@ -103,27 +103,25 @@ class BlockJacobiFactor(KrylovFactor):
         self.pool = pool
         self.Z = self._coarse = None
         self.coarse_dropped = ""
-        tried = [None] * len(groups)
-        subs = None  # all blocks at once only where the pool factors them side by side
+        tried = []
         try:
-            if try_factor is not None and pool is not None:
-                subs = [self.A[g][:, g] for g in groups]
+            if try_factor is not None:
+                # the pool submits every block at once; the serial map cuts them out one by one
+                subs = (self.A[g][:, g] for g in groups)
+                run = map if pool is None else pool.map
                 # a factor made but not returned (another block raised) is freed by its __del__
-                tried = list(pool.map(try_factor, range(len(groups)), subs))
+                tried = list(run(try_factor, range(len(groups)), subs))
             for i, g in enumerate(groups):
-                Ab = self.A[g][:, g] if subs is None else subs[i]
-                f, tried[i] = tried[i], None  # self.blocks owns it from here
+                f = tried[i] if tried else None
+                if tried:
+                    tried[i] = None  # self.blocks owns it from here
                 try:
-                    if f is None and try_factor is not None and pool is None:
-                        f = try_factor(i, Ab)
-                    self.blocks.append((g, block_factor(Ab) if f is None else f))
+                    self.blocks.append((g, block_factor(self.A[g][:, g]) if f is None else f))
                 except np.linalg.LinAlgError as err:
                     raise np.linalg.LinAlgError(
                         f"a diagonal block of the collocation matrix is singular ({err}); "
                         f"use solver='direct' or 'iterative'."
                     ) from err
-                if subs is not None:
-                    subs[i] = None
         except BaseException:
             for f in tried:
                 if f is not None:

@@ -169,7 +169,7 @@ class HostSolver:
             return BlockJacobiFactor(
                 A,
                 self.groups,
-                _pardiso.checked_factor,  # a block that failed its checks: SuperLU, here
+                SuperLUFactor,  # the blocks PARDISO's checks rejected, on this thread
                 self.dim,
                 self.coarse,
                 **kw,
