@@ -20,6 +20,7 @@
     python benchmarks/dynamics.py --skip-wp  # per-step sweep -> results/dynamics.csv
     python benchmarks/dynamics.py --only-wp  # work-precision -> results/dynamics_wp.csv + png
     python benchmarks/dynamics.py            # both (-> dynamics.csv)
+    python benchmarks/dynamics.py --boundary 100000:200  # K_BB recovery -> dynamics_boundary.csv
     python benchmarks/dynamics.py --quick    # < 1 min smoke run
 """
 
@@ -343,6 +344,46 @@ def plot(rows, path):
     fig.savefig(path, dpi=120)
 
 
+def boundary_rows(n, n2, path):
+    """Per-step time of the 2D traction bar with each K_BB recovery (``boundary_solver``),
+    undamped and with the default Caughey damping: marginal (T(n2) - T(n2 / 4)) / (3 n2 / 4)
+    of whole warm ``simulate`` calls, medians of 3, all in one process."""
+    obs = lambda t, u: u[0, 0]  # noqa: E731
+    disc = mf.discretize(bar_problem(mf.scenes.impulse_bar, n, "traction"), k=9)
+    nB = len(blocks(disc.structure).B)
+    out = []
+    for stab in (None, "caughey"):
+        dt = 0.5 * mf.critical_dt(disc, stabilization=stab)
+        for m in ("dense", "host", "gmres"):
+
+            def run(k, m=m, dt=dt, stab=stab):
+                tr = mf.simulate(
+                    disc, k * dt, dt=dt, save_every=k, observe=obs, throw=False,
+                    stabilization=stab, boundary_solver=m, check_stability="off",
+                )  # fmt: skip
+                return jax.block_until_ready(tr.observed)
+
+            n1 = max(1, n2 // 4)
+            run(n1), run(n2)  # compile both
+            t1, t2 = med(lambda: run(n1)), med(lambda: run(n2))
+            step = (t2 - t1) / (n2 - n1)
+            r = {"n": disc.n, "nB": nB, "stabilization": str(stab), "boundary_solver": m,
+                 "t_step_ms": 1e3 * step}  # fmt: skip
+            out.append(r)
+            print(r, flush=True)
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, list(out[0]))
+        w.writeheader()
+        w.writerows(out)
+    for stab in ("None", "caughey"):
+        ref = next(r["t_step_ms"] for r in out if r["stabilization"] == stab and
+                   r["boundary_solver"] == "host")  # fmt: skip
+        for r in out:
+            if r["stabilization"] == stab:
+                print(f"{stab:8s} {r['boundary_solver']:6s} {r['t_step_ms']:8.3f} ms/step "
+                      f"({r['t_step_ms'] / ref:.2f}x host)")  # fmt: skip
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
@@ -359,8 +400,18 @@ def main():
         "3:200000:40:traction (BC: traction or displacement, either with -interior for "
         "interior-only boundary stencils; traction and displacement if omitted)",
     )
+    ap.add_argument(
+        "--boundary",
+        metavar="N:STEPS",
+        help="only the K_BB recovery table (dense / host / gmres) of the 2D traction bar "
+        "-> results/dynamics_boundary.csv",
+    )
     args = ap.parse_args()
     os.makedirs(RESULTS, exist_ok=True)
+    if args.boundary:
+        n, st = (int(v) for v in args.boundary.split(":"))
+        boundary_rows(n, st, os.path.join(RESULTS, "dynamics_boundary.csv"))
+        return
     rows = []
     bw = copy_bandwidth()
     print(f"copy bandwidth {bw / 1e9:.2f} GB/s (read+write)", flush=True)

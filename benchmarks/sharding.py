@@ -20,6 +20,8 @@ available).
     python benchmarks/sharding.py             # N = 2e4 -> results/sharding.csv
     python benchmarks/sharding.py --n 100000
     python benchmarks/sharding.py --quick     # N = 2e3, a smoke run
+    python benchmarks/sharding.py --n 100000 --bc traction --boundary-solver gmres \\
+        --out benchmarks/results/sharding_gmres.csv  # K_BB by GMRES on every shard
 """
 
 from __future__ import annotations
@@ -42,13 +44,14 @@ import numpy as np  # noqa: E402
 from jax.sharding import Mesh  # noqa: E402
 
 import mfpm_jax as mf  # noqa: E402
-from mfpm_jax._shard_run import compiled_chunk  # noqa: E402
+from mfpm_jax._shard_run import compiled_chunk, shard_boundary_method  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
 FIELDS = [
     "bc",
     "damping",
+    "boundary_solver",
     "n",
     "P",
     "own_interior_max",
@@ -133,15 +136,25 @@ def main():
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default=os.path.join(RESULTS, "sharding.csv"))
+    ap.add_argument(
+        "--boundary-solver",
+        default="auto",
+        choices=("auto", "dense", "gmres"),
+        help="K_BB recovery of the traction rows, sharded and single-device (default auto)",
+    )
+    ap.add_argument("--bc", default="traction,displacement", help="comma-separated variants")
     a = ap.parse_args()
+    bs = a.boundary_solver
     n, steps = (2000, 50) if a.quick else (a.n, a.steps)
     bw = copy_bandwidth()
     rows = []
-    for bc in ("traction", "displacement"):
+    for bc in a.bc.split(","):
         disc = bar(n, bc)
         for damping in (None, "caughey"):
             dt = 0.9 * mf.critical_dt(disc, stabilization=damping)
-            one = lambda k: mf.simulate(disc, k * dt, dt=dt, save_every=k, stabilization=damping)
+            one = lambda k: mf.simulate(
+                disc, k * dt, dt=dt, save_every=k, stabilization=damping, boundary_solver=bs
+            )
             for k in (steps // 2, steps):
                 one(k)  # compile
             t_single = (
@@ -150,13 +163,16 @@ def main():
             for P in (1, 2, 4):
                 sh = mf.shard(disc, Mesh(np.array(jax.devices()[:P]), ("p",)))
                 hb = sh.halo_bytes()
-                comp, args = compiled_chunk(sh, dt, damping, save_every=steps, m=1)
+                comp, args = compiled_chunk(
+                    sh, dt, damping, save_every=steps, m=1, boundary_solver=bs
+                )
                 coll = step_collectives(comp.as_text())
                 t = med(lambda: comp(*args)) / steps
                 moved = coll["collective-permute"][1] + coll["all-gather"][1]
                 row = {
                     "bc": bc,
                     "damping": str(damping),
+                    "boundary_solver": shard_boundary_method(sh, bs),
                     "n": disc.n,
                     "P": P,
                     "own_interior_max": sh.nI,

@@ -30,10 +30,31 @@ import tempfile
 
 import numpy as np
 
-__all__ = ["FORMAT", "write_segment", "write_state", "read", "clear"]
+__all__ = ["FORMAT", "fingerprint", "write_segment", "write_state", "read", "clear"]
 
 FORMAT = "mfpm_jax.simulate.checkpoint/1"
 MANIFEST = "manifest.json"
+
+
+def fingerprint(disc, t_end, dt, n_steps, save_every, chunk, res, material, observe) -> dict:
+    """What a checkpoint must match to be resumed: the run's arguments after resolution.
+
+    The device count and the boundary solver are not in it: they change the trajectory only
+    at round-off, so a state written by ``mf.simulate`` on one device resumes on a mesh of any
+    size and back.
+    """
+    return {
+        "n": disc.n,
+        "dim": disc.dim,
+        "t_end": t_end,
+        "dt": dt,
+        "n_steps": n_steps,
+        "save_every": save_every,
+        "chunk": chunk,
+        "stabilization": [res.kind, res.beta, res.gamma, res.p],
+        "material": [float(material.E), float(material.nu), float(material.rho), material.plane],
+        "observe": observe is not None,
+    }
 
 
 def _atomic(path, write):

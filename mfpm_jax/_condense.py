@@ -17,13 +17,24 @@ and on par with a scipy CSR product (2D bar N = 1e5, 3D bar N = 2e4;
 * skipped when every boundary row is a value row on the particle's own dofs (pure
   displacement / symmetry-normal boundaries): K_BB is block diagonal and its dim x dim blocks are
   inverted once, in JAX, so the per-step cost is a batched tiny matvec;
-* a dense inverse of K_BB, built in JAX once per chunk, when K_BB is small
-  (``nB <= DENSE_BB_MAX``): a per-step matvec of at most ~5 MB is cheaper than a host round
-  trip (about 0.4 ms a step, measured on the 2D bar at N = 1e3), and it vmaps and
-  differentiates natively;
+* a dense inverse of K_BB, built in JAX once per operator, when K_BB is small
+  (``nB <= DENSE_BB_MAX``): its per-step matvec is cheaper than a host round trip and a
+  sparse triangular solve up to about 2 000 rows, and it vmaps and differentiates natively;
 * otherwise a sparse LU of K_BB on the host, reused every step (``pure_callback``; exact to
   round-off and transposable for gradients). K_BB has O(N^(1/2)) rows in 2D and O(N^(2/3)) in
-  3D, so its solve stays a small part of a step.
+  3D, so its solve stays a small part of a step;
+* or, on request (``boundary_solver="gmres"``), restarted GMRES on the device with the
+  particle-block Jacobi preconditioner (the inverses of K_BB's ``dim x dim`` diagonal blocks),
+  to a relative residual of ``GMRES_RTOL`` times the unit round-off, warm-started from the
+  previous step's boundary values where the scheme keeps them. No host call and no
+  ``nB^2`` array: it is the recovery for accelerators and for boundaries too large for a dense
+  inverse. Gradients go through ``custom_linear_solve`` (a transposed GMRES). A solve whose
+  relative residual stays above the square root of the round-off returns NaN, which the step's
+  blow-up check reports as a non-finite state. On one CPU it is slower than the host LU
+  (benchmarks/README.md, "Boundary recovery: dense inverse, host LU, device GMRES").
+
+``boundary_method`` resolves a requested ``boundary_solver`` (``BOUNDARY_SOLVERS``) to the
+method a structure uses: ``"block"``, ``"dense"``, ``"host"`` or ``"gmres"``.
 """
 
 from __future__ import annotations
@@ -46,11 +57,42 @@ __all__ = [
     "condensed_arrays",
     "condensed_apply",
     "navier_blocks",
+    "boundary_method",
+    "BOUNDARY_SOLVERS",
     "DENSE_BB_MAX",
 ]
 
-# Largest K_BB (rows) inverted densely; above it the host sparse LU is used per step.
-DENSE_BB_MAX = 800
+# Largest K_BB (rows) inverted densely by default; above it the host sparse LU is used per
+# step. The crossover of the two per-step costs is near 2 000 rows on the 2D traction bar
+# (benchmarks/README.md, "Boundary recovery"); the inverse is 18 MB at this bound.
+DENSE_BB_MAX = 1500
+BOUNDARY_SOLVERS = ("auto", "dense", "host", "gmres")
+# GMRES on K_BB: Krylov basis size and restarts (the 2D bar's K_BB needs 17-22 iterations
+# at any N with the particle-block Jacobi preconditioner) and the target relative residual
+# in units of the dtype's round-off.
+GMRES_RESTART = 30
+GMRES_MAXITER = 5
+GMRES_RTOL = 10.0
+
+
+def boundary_method(structure: Structure, requested: str = "auto") -> str:
+    """The K_BB recovery a structure uses for ``boundary_solver=requested``:
+    ``"block"`` (K_BB block-local: per-particle inverses, whatever was requested),
+    ``"dense"``, ``"host"`` or ``"gmres"``; ``"auto"`` is ``"dense"`` up to
+    ``DENSE_BB_MAX`` boundary rows and ``"host"`` above."""
+    bl = blocks(structure)
+    if requested == "block" and bl.block_local:  # already resolved
+        return "block"
+    if requested not in BOUNDARY_SOLVERS:
+        raise ValueError(
+            f'`boundary_solver` = {requested!r}; use one of {BOUNDARY_SOLVERS} ("auto" '
+            "picks a dense inverse for small boundaries and the host sparse LU above)."
+        )
+    if bl.block_local:
+        return "block"
+    if requested == "auto":
+        return "dense" if len(bl.B) <= DENSE_BB_MAX else "host"
+    return requested
 
 
 def _sub_pattern(rows_local, cols_local, n_rows, n_cols) -> Pattern:
@@ -81,7 +123,6 @@ class Blocks:
         block_local: K_BB couples only dofs of the same particle.
         bb_block: ``(particle_index, c, e)`` of each K_BB entry for the block inverse.
         n_bp: number of boundary particles.
-        bb_solver: host LU for a general K_BB above ``DENSE_BB_MAX`` rows (else None).
         ell: ``{"BI": (pos, col)}`` padded-row layout of K_BI.
         nav_idx: ``[nI_particles, W]`` int32 neighbours of each interior particle, as rows of
             ``concatenate([s_I, s_B]).reshape(-1, dim)``; W is the largest interior neighbour
@@ -98,7 +139,6 @@ class Blocks:
     block_local: bool
     bb_block: tuple
     n_bp: int
-    bb_solver: HostSolver | None
     ell: dict
     nav_idx: np.ndarray
     nav_valid: np.ndarray
@@ -125,11 +165,6 @@ def blocks(structure: Structure) -> Blocks:
     rb_, cb_ = r[pos["BB"]], c[pos["BB"]]
     block_local = bool(np.all(rb_ // dim == cb_ // dim))
     bpart_loc = np.searchsorted(bparts, rb_ // dim)
-    solver = None
-    if not block_local and len(B) > DENSE_BB_MAX:
-        sub = _sub_pattern(rows["BB"], cols["BB"], len(B), len(B))
-        # K_BB is small (boundary rows only); keep enough LUs for a vmapped batch of materials
-        solver = HostSolver(sub, "direct", dim, cache_size=256)
     ell = {"BI": _ell(rows["BI"], cols["BI"], len(B))}
     # Interior particles come first in I (particle-major, ascending), boundary ones in B.
     interior = structure.plan.interior
@@ -150,10 +185,70 @@ def blocks(structure: Structure) -> Blocks:
         block_local,
         (bpart_loc, rb_ % dim, cb_ % dim),
         len(bparts),
-        solver,
         ell,
         nav_idx,
         mask[:, :width],
+    )
+
+
+@functools.lru_cache(maxsize=8)
+def bb_host_solver(structure: Structure) -> HostSolver:
+    """The host LU of a general K_BB (its pattern; factors cached by values)."""
+    bl = blocks(structure)
+    nB = len(bl.B)
+    sub = _sub_pattern(bl.rows["BB"], bl.cols["BB"], nB, nB)
+    # K_BB is small (boundary rows only); keep enough LUs for a vmapped batch of materials
+    return HostSolver(sub, "direct", structure.dim, cache_size=256)
+
+
+@functools.lru_cache(maxsize=8)
+def bb_gmres_tables(structure: Structure):
+    """``(ell, diag)``: the padded-row layout ``(pos, col)`` of K_BB, and the K_BB entries on
+    each boundary particle's own dofs as ``(entry, particle, c, e)`` for the block Jacobi."""
+    bl = blocks(structure)
+    dim = structure.dim
+    ell = _ell(bl.rows["BB"], bl.cols["BB"], len(bl.B))
+    pb, cc, ee = bl.bb_block
+    rb, cb = bl.B[bl.rows["BB"]], bl.B[bl.cols["BB"]]
+    same = np.flatnonzero(rb // dim == cb // dim)
+    return ell, (same, pb[same], cc[same], ee[same])
+
+
+def gmres_bb(vals, cols, jac, r, guess=None):
+    """``K_BB^{-1} r`` by preconditioned restarted GMRES (JAX; ``custom_linear_solve`` for
+    gradients). ``vals``/``cols``: K_BB's padded rows; ``jac``: ``[n_bp, dim, dim]`` inverses
+    of its particle diagonal blocks; ``guess``: an initial iterate (not differentiated)."""
+    dim = jac.shape[-1]
+    eps = float(jnp.finfo(r.dtype).eps)
+    jac_t = jnp.swapaxes(jac, -1, -2)
+    x0 = None if guess is None else jax.lax.stop_gradient(guess)
+
+    def matvec(x):
+        return _ell_matvec(vals, cols, x)
+
+    def run(mv, b, blocks_, start):
+        def prec(v):
+            return jnp.einsum("pce,pe->pc", blocks_, v.reshape(-1, dim)).reshape(-1)
+
+        x, _ = jax.scipy.sparse.linalg.gmres(
+            mv,
+            b,
+            x0=start,
+            tol=GMRES_RTOL * eps,
+            atol=0.0,
+            restart=GMRES_RESTART,
+            maxiter=GMRES_MAXITER,
+            M=prec,
+            solve_method="incremental",
+        )
+        bad = jnp.linalg.norm(mv(x) - b) > np.sqrt(eps) * jnp.linalg.norm(b)
+        return jnp.where(bad, jnp.nan, x)
+
+    return jax.lax.custom_linear_solve(
+        matvec,
+        r,
+        solve=lambda mv, b: run(mv, b, jac, x0),
+        transpose_solve=lambda mv, b: run(mv, b, jac_t, None),
     )
 
 
@@ -187,10 +282,12 @@ def navier_blocks(structure: Structure, d2: dict, lam, mu):
     return blk.reshape(blk.shape[0], dim, -1)
 
 
-@functools.lru_cache(maxsize=8)
-def _builder(structure: Structure):
-    """One jitted build of the condensed blocks per structure: called eagerly (critical_dt,
-    spectra) it compiles once, instead of once per primitive; under a trace it inlines."""
+@functools.lru_cache(maxsize=16)
+def _builder(structure: Structure, method: str = "auto"):
+    """One jitted build of the condensed blocks per structure and K_BB method: called eagerly
+    (critical_dt, spectra) it compiles once, instead of once per primitive; under a trace it
+    inlines."""
+    method = boundary_method(structure, method)
     bl = blocks(structure)
     nB, dim = len(bl.B), structure.dim
 
@@ -212,12 +309,17 @@ def _builder(structure: Structure):
         )
         dBB = dBB / scale[bl.rows["BB"]]
         dBI = dBI / scale[bl.rows["BI"]]
-        if bl.block_local:
+        if method == "block":
             pb, cc, ee = bl.bb_block
             bb = jnp.linalg.inv(jnp.zeros((bl.n_bp, dim, dim), data.dtype).at[pb, cc, ee].add(dBB))
-        elif bl.bb_solver is None:  # small general K_BB: dense inverse, once per operator build
+        elif method == "dense":  # small general K_BB: dense inverse, once per operator build
             K_BB = jnp.zeros((nB, nB), data.dtype).at[bl.rows["BB"], bl.cols["BB"]].add(dBB)
             bb = jnp.linalg.inv(K_BB)
+        elif method == "gmres":
+            (pos, _), (sel, pb, cc, ee) = bb_gmres_tables(structure)
+            D = jnp.zeros((bl.n_bp, dim, dim), data.dtype).at[pb, cc, ee].add(dBB[sel])
+            vals = jnp.concatenate([dBB, jnp.zeros((1,), dBB.dtype)])[pos]
+            bb = {"vals": vals, "jac": jnp.linalg.inv(D)}
         else:
             bb = dBB  # the host LU is built (and cached) from the values
         return {
@@ -230,46 +332,56 @@ def _builder(structure: Structure):
     return build
 
 
-def condensed_operator(structure: Structure, d2, d1, lam, mu):
+def condensed_operator(structure: Structure, d2, d1, lam, mu, method: str = "auto"):
     """Closures for the condensed dynamics (JAX, traceable in the material).
 
     Returns:
-        ``(boundary, accel_I)`` where ``boundary(s_I, g) -> s_B`` solves the boundary rows and
+        ``(boundary, accel_I)`` where ``boundary(s_I, g, guess=None) -> s_B`` solves the
+        boundary rows (``guess``: a starting iterate, used by ``method="gmres"`` only) and
         ``accel_I(s_I, s_B) -> K_II s_I + K_IB s_B`` is the elastic force on interior dofs.
     """
-    return condensed_apply(structure, condensed_arrays(structure, d2, d1, lam, mu))
+    arr = condensed_arrays(structure, d2, d1, lam, mu, method)
+    return condensed_apply(structure, arr, method)
 
 
-def condensed_arrays(structure: Structure, d2, d1, lam, mu) -> dict:
+def condensed_arrays(structure: Structure, d2, d1, lam, mu, method: str = "auto") -> dict:
     """The arrays behind :func:`condensed_operator` (JAX, traceable in the material):
     ``nav`` ``[nI_particles, dim, W dim]`` Navier blocks, ``BI`` padded K_BI rows, ``scale``
-    ``[nB]`` boundary-row equilibration and ``bb`` (the K_BB inverse, block inverses or values
-    for the host LU). Built once, they can be passed to a jitted step as arguments."""
-    return _builder(structure)(d2, d1, lam, mu)
+    ``[nB]`` boundary-row equilibration and ``bb`` (the K_BB inverse, block inverses, values
+    for the host LU, or ``{"vals", "jac"}`` for GMRES, as ``boundary_method`` says). Built
+    once, they can be passed to a jitted step as arguments."""
+    return _builder(structure, method)(d2, d1, lam, mu)
 
 
-def condensed_apply(structure: Structure, arr: dict):
+def condensed_apply(structure: Structure, arr: dict, method: str = "auto"):
     """``(boundary, accel_I)`` closures of :func:`condensed_operator` over prebuilt
-    :func:`condensed_arrays`."""
+    :func:`condensed_arrays` (built with the same ``method``)."""
     bl = blocks(structure)
     dim, bb = structure.dim, arr["bb"]
-    if bl.block_local:
+    method = boundary_method(structure, method)
+    if method == "block":
 
-        def solve_bb(r):
+        def solve_bb(r, guess):
             return jnp.einsum("pce,pe->pc", bb, r.reshape(bl.n_bp, dim)).reshape(-1)
-    elif bl.bb_solver is None:
+    elif method == "dense":
 
-        def solve_bb(r):
+        def solve_bb(r, guess):
             return bb @ r
-    else:
+    elif method == "gmres":
+        cBB = bb_gmres_tables(structure)[0][1]
 
-        def solve_bb(r):
-            return linear_solve(bl.bb_solver, bb, r)
+        def solve_bb(r, guess):
+            return gmres_bb(bb["vals"], cBB, bb["jac"], r, guess)
+    else:
+        host = bb_host_solver(structure)
+
+        def solve_bb(r, guess):
+            return linear_solve(host, bb, r)
 
     cBI, nav_idx = bl.ell["BI"][1], bl.nav_idx
 
-    def boundary(s_I, g):
-        return solve_bb(g / arr["scale"] - _ell_matvec(arr["BI"], cBI, s_I))
+    def boundary(s_I, g, guess=None):
+        return solve_bb(g / arr["scale"] - _ell_matvec(arr["BI"], cBI, s_I), guess)
 
     def force_I(s_I, s_B):
         # One contraction over the flattened (neighbour, component) axis: as a four-index

@@ -23,6 +23,7 @@ import numpy as np
 
 from . import _checkpoint
 from ._checks import is_traced
+from ._condense import BOUNDARY_SOLVERS
 from ._discretize import Discretization
 from ._driver import kernels
 from ._prepare import (
@@ -131,22 +132,6 @@ def _bar(frac, elapsed):
     sys.stderr.flush()
 
 
-def _fingerprint(disc, base, plan, save_every, chunk, observe, material):
-    res = plan.res
-    return {
-        "n": disc.n,
-        "dim": disc.dim,
-        "t_end": plan.t_end,
-        "dt": plan.dt,
-        "n_steps": plan.n_steps,
-        "save_every": save_every,
-        "chunk": chunk,
-        "stabilization": [res.kind, res.beta, res.gamma, res.p],
-        "material": [float(material.E), float(material.nu), float(material.rho), material.plane],
-        "observe": observe is not None,
-    }
-
-
 def simulate(
     problem_or_disc,
     t_end,
@@ -170,6 +155,7 @@ def simulate(
     checkpoint_every: int = 1,
     max_steps: int = MAX_STEPS,
     check_stability: str = "warn",
+    boundary_solver: str = "auto",
 ) -> Trajectory:
     """Central-difference time stepping of the condensed collocated system.
 
@@ -209,8 +195,9 @@ def simulate(
             number of steps (plus the saved outputs) instead of linearly.
         mesh: a ``jax.sharding.Mesh`` with one particle axis: the run is sharded over its
             devices (and processes under ``jax.distributed``) by
-            :func:`mfpm_jax.simulate_sharded`, with the same results; ``max_steps``,
-            ``progress`` and checkpoints are single-device options.
+            :func:`mfpm_jax.simulate_sharded`, with the same results (to round-off);
+            ``max_steps`` and ``check_stability`` are single-device options. A checkpoint
+            written with or without a mesh resumes on any device count.
         checkpoint_dir: a directory to write the run's state to every ``checkpoint_every``
             chunks and after the last full chunk (format: ``mfpm_jax/_checkpoint.py``; the
             state is stored in the cloud's particle order). A ``KeyboardInterrupt`` during the
@@ -239,6 +226,16 @@ def simulate(
             ``jit`` / ``grad`` / ``vmap``, when the material, loads or initial values are
             traced (the in-run growth bound still applies), and with ``mesh=``. Its cost is in
             benchmarks/README.md ("Stable defaults").
+        boundary_solver: how each step recovers the boundary dofs where the boundary rows
+            couple particles (traction boundaries; pure displacement / symmetry boundaries
+            always use per-particle inverses): ``"auto"`` (the default: ``"dense"`` up to 1 500
+            boundary rows, ``"host"`` above; on a mesh ``"dense"`` while its rows fit
+            ``SHARD_DENSE_BB_BYTES`` per device, ``"gmres"`` above), ``"dense"`` (an inverse
+            of K_BB built once in JAX), ``"host"`` (a sparse LU on the host, one callback a
+            solve; not offered on a mesh) or ``"gmres"`` (block-Jacobi GMRES on the device,
+            warm-started, to 10 eps relative residual: no host call and no
+            ``nB^2`` array, for accelerators and large boundaries; slower than the host LU
+            on a CPU). ``mfpm_jax/_condense.py`` has the details.
 
     Returns:
         :class:`Trajectory`.
@@ -250,11 +247,6 @@ def simulate(
     can occur then.
     """
     if mesh is not None:
-        if checkpoint_dir is not None or resume:
-            raise ValueError(
-                "simulate: `checkpoint_dir=` / `resume=` are not available with "
-                "`mesh=`; checkpoint single-device runs, or drop mesh=."
-            )
         from ._shard_run import simulate_sharded
 
         return simulate_sharded(
@@ -272,6 +264,11 @@ def simulate(
             throw=throw,
             stabilization=stabilization,
             chunk=chunk,
+            boundary_solver=boundary_solver,
+            progress=progress,
+            checkpoint_dir=checkpoint_dir,
+            resume=resume,
+            checkpoint_every=checkpoint_every,
         )
     disc = as_discretization(problem_or_disc)
     material, bcs, body_force = resolve(disc, material, bcs, body_force)
@@ -285,6 +282,11 @@ def simulate(
         raise ValueError(
             "simulate: `resume=True` needs `checkpoint_dir=` (the directory a "
             "previous call wrote its checkpoint to)."
+        )
+    if boundary_solver not in BOUNDARY_SOLVERS:
+        raise ValueError(
+            f"simulate: `boundary_solver` = {boundary_solver!r}; use one of "
+            f'{BOUNDARY_SOLVERS} ("auto" picks by the boundary\'s size).'
         )
     if check_stability not in CHECKS:
         raise ValueError(
@@ -302,7 +304,7 @@ def simulate(
     _check_growth(check_stability, disc, material, bcs, body_force, plan, U0, V0)
     scale = displacement_scale(disc, material, bcs, body_force, plan.t_end, U0, V0)
     bound = jnp.inf if scale is None else GROWTH_BOUND * scale
-    prep = prepare(disc, material, plan, save_every, checkpoint, bound)
+    prep = prepare(disc, material, plan, save_every, checkpoint, bound, boundary_solver)
     arrays, load_static = split_static((bcs, body_force))
     traced = is_traced((jax.tree_util.tree_leaves(prep), U0, V0, arrays))
     if traced and checkpoint_dir is not None:
@@ -322,7 +324,9 @@ def simulate(
     fp = None
     if checkpoint_dir is not None:
         os.makedirs(checkpoint_dir, exist_ok=True)
-        fp = _fingerprint(disc, base, plan, save_every, chunk, observe, material)
+        fp = _checkpoint.fingerprint(
+            disc, plan.t_end, plan.dt, plan.n_steps, save_every, chunk, plan.res, material, observe
+        )
         loaded = _checkpoint.read(checkpoint_dir, fp) if resume else None
         if loaded is None:
             _checkpoint.clear(checkpoint_dir)

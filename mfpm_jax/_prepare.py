@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._checks import eager, head, is_traced
-from ._condense import blocks, condensed_arrays
+from ._condense import blocks, boundary_method, condensed_arrays
 from ._problem import evaluate
 from ._solve import body_force_at, boundary_rhs
 from ._spectral import critical_dt
@@ -104,6 +104,7 @@ class Static:
         kind, p: the resolved stabilisation (``"none"``, ``"rayleigh"``, ``"caughey"``,
             ``"hyperviscosity"``) and its power.
         remat: ``jax.checkpoint`` the saved groups (simulate's ``checkpoint=``).
+        boundary_solver: the resolved K_BB recovery (``_condense.boundary_method``).
     """
 
     layout: Layout
@@ -112,6 +113,7 @@ class Static:
     kind: str
     p: int
     remat: bool
+    boundary_solver: str = "auto"
 
 
 @functools.partial(
@@ -340,21 +342,24 @@ def _hyperviscosity(disc, res):
     return w, scale
 
 
-def prepare(disc, material, plan: Plan, save_every: int, remat: bool, bound) -> Prepared:
+def prepare(
+    disc, material, plan: Plan, save_every: int, remat: bool, bound, boundary_solver="auto"
+) -> Prepared:
     """The :class:`Prepared` arrays of a run (JAX; traced when the material or points are).
 
     The condensed operator is built here once, eagerly when everything is concrete (one
     compiled call), instead of inside every jitted chunk.
     """
+    method = boundary_method(disc.structure, boundary_solver)
     lay = layout(disc.structure)
     res = plan.res
     x = disc.points
     lam, mu = material.lame(disc.dim)
     dtype = x.dtype
     lam, mu = jnp.asarray(lam, dtype), jnp.asarray(mu, dtype)
-    ops = condensed_arrays(disc.structure, disc.d2, disc.d1, lam, mu)
+    ops = condensed_arrays(disc.structure, disc.d2, disc.d1, lam, mu, method)
     hv = _hyperviscosity(disc, res) if res.kind == "hyperviscosity" else None
-    static = Static(lay, plan.dt, int(save_every), res.kind, res.p, bool(remat))
+    static = Static(lay, plan.dt, int(save_every), res.kind, res.p, bool(remat), method)
     return Prepared(
         ops,
         x,

@@ -13,6 +13,9 @@ mesh for statics.
 from __future__ import annotations
 
 import math
+import os
+import sys
+import time
 
 import jax
 import jax.numpy as jnp
@@ -20,7 +23,9 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from . import _checkpoint
 from ._checks import is_traced
+from ._condense import BOUNDARY_SOLVERS, blocks, boundary_method
 from ._problem import evaluate
 from ._shard import Sharded, shard
 from ._shard_step import State, operator_values, program
@@ -30,6 +35,29 @@ from ._stabilize import DEFAULT_STABILIZATION, as_stabilization, resolve_stabili
 __all__ = ["simulate_sharded", "state_to_particles", "state_from_particles"]
 
 PROGRAM_CACHE = 8  # compiled programs kept per partition (least recently used dropped)
+# Largest per-device share of the dense K_BB inverse rows ("auto" switches to GMRES above)
+SHARD_DENSE_BB_BYTES = 256 * 2**20
+
+
+def shard_boundary_method(sh: Sharded, requested: str = "auto") -> str:
+    """The K_BB recovery of a sharded run: ``"block"``, ``"dense"`` or ``"gmres"``
+    (``"auto"``: dense rows while they fit ``SHARD_DENSE_BB_BYTES`` per device)."""
+    disc = sh.disc
+    if requested not in BOUNDARY_SOLVERS:
+        raise ValueError(
+            f"simulate_sharded: `boundary_solver` = {requested!r}; use one of {BOUNDARY_SOLVERS}."
+        )
+    if requested == "host":
+        raise ValueError(
+            "simulate_sharded: `boundary_solver='host'` is not offered on a mesh (a host "
+            "callback would run on one device with the gathered operand); use 'auto', "
+            "'dense' or 'gmres'."
+        )
+    method = boundary_method(disc.structure, requested)
+    if requested == "auto" and method != "block":
+        nB = len(blocks(disc.structure).B)
+        method = "dense" if nB * nB * 8 / sh.P <= SHARD_DENSE_BB_BYTES else "gmres"
+    return method
 
 
 def _initial(value, x, dim):
@@ -126,6 +154,11 @@ def simulate_sharded(
     stabilization=DEFAULT_STABILIZATION,
     *,
     chunk: int | None = None,
+    boundary_solver: str = "auto",
+    progress=False,
+    checkpoint_dir=None,
+    resume: bool = False,
+    checkpoint_every: int = 1,
 ):
     """:func:`mfpm_jax.simulate` with the particles partitioned over a device mesh.
 
@@ -144,12 +177,19 @@ def simulate_sharded(
         observe: optional ``f(t, u) -> pytree``, applied to each saved frame after it is
             gathered in particle order.
         chunk: saved frames per jitted chunk (the blow-up check runs once per chunk).
+        boundary_solver: ``"auto"``, ``"dense"`` or ``"gmres"`` (:func:`mfpm_jax.simulate`;
+            ``"host"`` is not offered on a mesh).
+        progress, checkpoint_dir, resume, checkpoint_every: as :func:`mfpm_jax.simulate`
+            (host runs only). The checkpoint stores the state in the cloud's particle order,
+            so a run checkpointed on P devices resumes on any other number, or on one device
+            with ``mf.simulate``, and back. With ``observe`` there is no checkpoint on a mesh
+            (the observer runs on the frames at the end).
 
     Returns:
         :class:`mfpm_jax.Trajectory`. ``mf.solve_static`` has no mesh form: statics run on
         one host (module docstring).
     """
-    from ._dynamics import GROWTH_BOUND, SAFETY, Trajectory, critical_dt
+    from ._dynamics import GROWTH_BOUND, SAFETY, Trajectory, _bar, critical_dt
 
     if isinstance(disc_or_sharded, Sharded):
         sh = disc_or_sharded
@@ -170,6 +210,26 @@ def simulate_sharded(
             cache[mesh] = shard(disc, mesh)
         sh = cache[mesh]
     disc = sh.disc
+    method = shard_boundary_method(sh, boundary_solver)
+    if (
+        isinstance(checkpoint_every, bool)
+        or int(checkpoint_every) != checkpoint_every
+        or checkpoint_every < 1
+    ):
+        raise ValueError(
+            f"simulate_sharded: `checkpoint_every` = {checkpoint_every!r}; use an int >= 1."
+        )
+    if resume and checkpoint_dir is None:
+        raise ValueError(
+            "simulate_sharded: `resume=True` needs `checkpoint_dir=` (the directory a "
+            "previous call wrote its checkpoint to)."
+        )
+    if checkpoint_dir is not None and observe is not None:
+        raise ValueError(
+            "simulate_sharded: `checkpoint_dir=` with `observe=` is not offered on a mesh "
+            "(frames are observed after the run); drop observe= and apply it to "
+            "traj.displacement, or run on one device."
+        )
     material, bcs, body_force = resolve(disc, material, bcs, body_force)
     t_end = float(t_end)
     if not (t_end > 0 and math.isfinite(t_end)):
@@ -214,7 +274,7 @@ def simulate_sharded(
         jnp.asarray(bound, dtype),
     )
     traced = is_traced((U0, V0, params))
-    start_fn, chunk_fn, frames_fn = _functions(sh, res, dt, save_every, bcs, body_force)
+    start_fn, chunk_fn, frames_fn = _functions(sh, res, dt, save_every, bcs, body_force, method)
 
     if traced:
         # Under grad / jit there is no host between chunks: one chunk holds the whole run,
@@ -222,12 +282,17 @@ def simulate_sharded(
         # not cached: its closure may hold the caller's tracers (load values).
         def run(params, U0, V0):
             T, d = sh.tables, (disc.d2, disc.d1, x)
-            V = operator_values(sh, disc.d2, disc.d1, params[0], params[1])
+            V = operator_values(sh, disc.d2, disc.d1, params[0], params[1], method=method)
             c, fI, fB = start_fn(V, d, T, params, U0, V0)
             c, gI, gB, status, failed = chunk_fn(V, d, T, params, c, n_saves, rest)
             frames = frames_fn(jnp.concatenate([fI, gI]), jnp.concatenate([fB, gB]))
             return frames, status[0], failed[0]
 
+        if checkpoint_dir is not None:
+            raise ValueError(
+                "simulate_sharded: `checkpoint_dir=` is host-only, but this call is traced "
+                "(jit / grad / vmap); checkpoint outside the transformation."
+            )
         frames, status, failed = jax.jit(run)(params, U0, V0)
         times = np.concatenate(
             [np.arange(n_saves + 1) * save_every * dt, [n_steps * dt] if rest else []]
@@ -237,7 +302,7 @@ def simulate_sharded(
         )
 
     dev = _device_data(sh)
-    key = (id(bcs), id(body_force), dt, save_every, res.key)
+    key = (id(bcs), id(body_force), dt, save_every, res.key, method)
     progs = disc._cache.setdefault("shard_programs", {})
     if key not in progs or progs[key][0] is not sh:
         rep = NamedSharding(sh.mesh, P())
@@ -256,26 +321,103 @@ def simulate_sharded(
     U0r, V0r = sh.replicate((np.asarray(U0), np.asarray(V0)))
     # the values on the host, from the single-device build (compiled once per structure)
     # (lam, mu as material.lame gives them, as critical_dt passed them: no new compile)
-    V = sh.put(operator_values(sh, disc.d2, disc.d1, lam, mu, xp=np))
+    V = sh.put(operator_values(sh, disc.d2, disc.d1, lam, mu, xp=np, method=method))
     c, fI, fB = start_j(V, dev["d"], dev["T"], params, U0r, V0r)
-    frames, times = [host((fI, fB))], [np.zeros(1)]
-    chunk = chunk or max(1, min(n_saves, 200))
-    done, status, failed = 0, 0, -1
-    while True:
-        m = min(chunk, n_saves - done)
-        n_last = rest if done + m == n_saves else 0
-        if m == 0 and n_last == 0:
-            break
-        c, fI, fB, st, fl = chunk_j(V, dev["d"], dev["T"], params, c, m, n_last)
+    frames = [host((fI, fB))]
+    chunk = int(chunk or max(1, min(n_saves, 200)))
+    done, status, failed, segments, written = 0, 0, -1, [], 0
+    damped = res.kind != "none"
+    fp = None
+    if checkpoint_dir is not None:
+        os.makedirs(checkpoint_dir, exist_ok=True)
+        fp = _checkpoint.fingerprint(
+            disc, t_end, dt, n_steps, save_every, chunk, res, material, observe
+        )
+        loaded = _checkpoint.read(checkpoint_dir, fp) if resume else None
+        if loaded is None:
+            _checkpoint.clear(checkpoint_dir)
+        else:
+            c, frames, done, segments = _restore(sh, loaded, damped)
+            written = len(frames)
+            status, failed = int(loaded[0]["status"]), int(loaded[0]["failed"])
+
+    def save(c, n_done, n_frames):
+        nonlocal written
+        if n_frames > written:
+            new = np.concatenate(frames[written:n_frames])
+            segments.append(_checkpoint.write_segment(checkpoint_dir, len(segments), [new]))
+            written = n_frames
+        saved = state_to_particles(sh, c)
+        progress_ = {
+            "saves_done": int(n_done),
+            "step": saved["step"],
+            "status": saved["status"],
+            "failed": saved["failed"],
+        }
+        return _checkpoint.write_state(
+            checkpoint_dir, fp, progress_, *_fields(disc, saved), segments
+        )
+
+    def times_of(n_done, tail):
+        return np.concatenate(
+            [np.zeros(1), (1 + np.arange(n_done)) * save_every * dt]
+            + ([np.array([n_steps * dt])] if tail else [])
+        )
+
+    t0, committed, since, tail = time.perf_counter(), (c, done, len(frames)), 0, False
+    try:
+        while done < n_saves and status == 0:
+            m = min(chunk, n_saves - done)
+            c, fI, fB, st, fl = chunk_j(V, dev["d"], dev["T"], params, c, m, 0)
+            frames.append(host((fI, fB)))
+            done += m
+            status, failed = int(np.asarray(st)[0]), int(np.asarray(fl)[0])
+            committed = (c, done, len(frames))
+            since += 1
+            if (
+                checkpoint_dir is not None
+                and status == 0
+                and (since >= checkpoint_every or done == n_saves)
+            ):
+                save(*committed)
+                since = 0
+            if callable(progress):
+                progress(done * save_every, n_steps)
+            elif progress:
+                _bar(done / max(n_saves, 1), time.perf_counter() - t0)
+    except KeyboardInterrupt as err:
+        c_, n_done, n_frames = committed
+        partial = _trajectory(
+            Trajectory,
+            disc,
+            material,
+            dt,
+            n_steps,
+            times_of(n_done, False),
+            jnp.asarray(np.concatenate(frames[:n_frames])),
+            observe,
+            jnp.int32(status),
+            jnp.int32(failed),
+        )
+        if checkpoint_dir is None:
+            err.trajectory = partial
+            raise
+        path = save(c_, n_done, n_frames)
+        new = KeyboardInterrupt(
+            f"simulate interrupted at step {n_done * save_every} of {n_steps}; the state is "
+            f"saved in {path}; call simulate again with the same arguments and resume=True "
+            "to continue (on any number of devices)."
+        )
+        new.trajectory, new.checkpoint = partial, path
+        raise new from err
+    if rest and status == 0:
+        c, fI, fB, st, fl = chunk_j(V, dev["d"], dev["T"], params, c, 0, rest)
         frames.append(host((fI, fB)))
-        times.append((done + 1 + np.arange(m)) * save_every * dt)
-        if n_last:
-            times.append(np.array([n_steps * dt]))
-        done += m
         status, failed = int(np.asarray(st)[0]), int(np.asarray(fl)[0])
-        if status != 0 or n_last or done == n_saves:
-            break
-    frames, times = np.concatenate(frames), np.concatenate(times)
+        tail = True
+    if progress is True:
+        sys.stderr.write("\n")
+    frames, times = np.concatenate(frames), times_of(done, tail)
     if status != 0:  # keep the frames saved before the failing step (all finite)
         keep = max(int(np.searchsorted(times, (failed - 0.5) * dt)), 1)
         frames, times = frames[:keep], times[:keep]
@@ -307,9 +449,36 @@ def simulate_sharded(
     return traj
 
 
-def _functions(sh, res, dt, save_every, bcs, body_force):
+def _fields(disc, saved):
+    """``(u_prev, u_cur)`` ``[N, dim]`` in the cloud's order from :func:`state_to_particles`
+    (the checkpoint's state, as the single-device run writes it)."""
+    interior = disc.plan.interior
+    u_prev, u_cur = np.zeros((disc.n, disc.dim)), np.zeros((disc.n, disc.dim))
+    u_prev[interior], u_cur[interior] = saved["s_prev"], saved["s_cur"]
+    if saved["sB_prev"] is not None:
+        u_prev[np.setdiff1d(np.arange(disc.n), interior)] = saved["sB_prev"]
+    return u_prev, u_cur
+
+
+def _restore(sh, loaded, damped):
+    """``(state, frames, saves_done, segment names)`` from :func:`_checkpoint.read`."""
+    progress, u_prev, u_cur, segs = loaded
+    disc = sh.disc
+    interior = disc.plan.interior
+    saved = {
+        "s_prev": u_prev[interior],
+        "s_cur": u_cur[interior],
+        "sB_prev": u_prev[np.setdiff1d(np.arange(disc.n), interior)] if damped else None,
+        **{k: int(progress[k]) for k in ("status", "failed", "step")},
+    }
+    frames = [np.asarray(seg[0]) for seg in segs]
+    names = [f"frames-{i:06d}.npz" for i in range(len(segs))]
+    return state_from_particles(sh, saved), frames, int(progress["saves_done"]), names
+
+
+def _functions(sh, res, dt, save_every, bcs, body_force, method="dense"):
     """``(start_fn, chunk_fn, frames_fn)``: the program on global arrays (jit each)."""
-    start, run_chunk = program(sh, res, dt, save_every, bcs, body_force)
+    start, run_chunk = program(sh, res, dt, save_every, bcs, body_force, method)
     perm = _particle_order(sh)
     dim = sh.disc.dim
 
@@ -332,18 +501,24 @@ def _functions(sh, res, dt, save_every, bcs, body_force):
 
 
 def compiled_chunk(
-    sh: Sharded, dt: float, stabilization=DEFAULT_STABILIZATION, save_every: int = 1, m: int = 1
+    sh: Sharded,
+    dt: float,
+    stabilization=DEFAULT_STABILIZATION,
+    save_every: int = 1,
+    m: int = 1,
+    boundary_solver: str = "auto",
 ):
     """``(compiled, args)``: the jitted chunk of ``m`` saved groups on the problem's own
     material and loads, compiled, and arguments to call it with (for HLO checks and
     per-step timing; single process)."""
     disc = sh.disc
+    method = shard_boundary_method(sh, boundary_solver)
     material, bcs, body_force = resolve(disc, None, None, None)
     res = resolve_stabilization(disc, material, as_stabilization(stabilization))
-    start_fn, chunk_fn, _ = _functions(sh, res, float(dt), save_every, bcs, body_force)
+    start_fn, chunk_fn, _ = _functions(sh, res, float(dt), save_every, bcs, body_force, method)
     lam, mu = material.lame(disc.dim)
     dev = _device_data(sh)
-    V = sh.put(operator_values(sh, disc.d2, disc.d1, lam, mu, xp=np))
+    V = sh.put(operator_values(sh, disc.d2, disc.d1, lam, mu, xp=np, method=method))
     x = disc.points
     params = tuple(jnp.asarray(v, x.dtype) for v in (lam, mu, material.rho, jnp.inf))
     U0 = sh.replicate(np.zeros((len(disc.plan.interior), disc.dim)))

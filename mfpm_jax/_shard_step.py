@@ -12,10 +12,14 @@ Boundary recovery on the shard that owns the boundary particle:
 * displacement / symmetry-normal boundaries (K_BB block-local): each particle's ``dim x dim``
   inverse, no communication;
 * traction boundaries (K_BB couples particles along the whole boundary): the boundary
-  residual r_B is all-gathered (boundary-sized, ``P nB dim`` values, never the state) and each
-  shard applies its own rows of the dense inverse of K_BB, built once per chunk in JAX. This
-  is exact to round-off and differentiable natively; its memory is ``nB_total^2 / P`` per
-  device, so it suits boundaries up to a few thousand dofs.
+  residual r_B is all-gathered (boundary-sized, ``P nB dim`` values, never the state), then
+  - ``"dense"``: each shard applies its own rows of the dense inverse of K_BB, built once per
+    chunk in JAX. This is exact to round-off and differentiable natively; its memory is
+    ``nB_total^2 / P`` per device, so it suits boundaries up to a few thousand dofs;
+  - ``"gmres"``: every shard runs the same block-Jacobi GMRES on the whole K_BB (its padded
+    rows, ``nnz(K_BB)`` per device; ``_condense.gmres_bb``) and keeps its own dofs. The
+    boundary work is repeated on each shard, which costs little beside the interior force
+    while the boundary is O(N^(1/2)) of the particles in 2D and O(N^(2/3)) in 3D.
 
 Caughey damping ``C = beta (-A)^p`` applies A to the half-step velocity with its boundary
 values and then with homogeneous boundary data, as the single-device step; the last force
@@ -35,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import PartitionSpec as P
 
-from ._condense import _builder, blocks
+from ._condense import _builder, bb_gmres_tables, blocks, boundary_method, gmres_bb
 from ._problem import evaluate
 from ._solve import boundary_rhs
 
@@ -64,18 +68,19 @@ class State(NamedTuple):
     step: jax.Array
 
 
-def operator_values(sh, d2, d1, lam, mu, xp=jnp):
+def operator_values(sh, d2, d1, lam, mu, xp=jnp, method="dense"):
     """Per-shard operator values ``[P, ...]`` from the material.
 
     The global condensed blocks (``_condense._builder``, the single-device step's own build)
     are gathered into the shards' slots with the host tables. With ``xp=numpy`` the gather
     runs on the host (concrete values: nothing more to compile), with ``jax.numpy`` it is
-    traced (gradients flow to the material).
+    traced (gradients flow to the material). ``method``: the resolved K_BB recovery
+    (``"block"``, ``"dense"`` or ``"gmres"``).
     """
     disc, T = sh.disc, sh.tables
     s, dim = disc.structure, disc.dim
     bl = blocks(s)
-    arr = _builder(s)(d2, d1, lam, mu)
+    arr = _builder(s, "gmres" if method == "gmres" else "auto")(d2, d1, lam, mu)
     if xp is np:
         arr = jax.tree_util.tree_map(np.asarray, arr)
     nB_dofs = len(bl.B)
@@ -86,11 +91,19 @@ def operator_values(sh, d2, d1, lam, mu, xp=jnp):
     BI = xp.where(bvalid[:, :, None], arr["BI"][own], 0.0)
     scale = xp.where(bvalid, arr["scale"][own], 1.0)
     out = {"nav": nav, "BI": BI, "scale": scale}
+    # columns in the all-gathered order (shard-major slots); padding columns are zero
+    gathered = np.where(bvalid, own, nB_dofs).reshape(-1)
     if bl.block_local:
         eye = np.eye(dim)
         out["bb"] = xp.where(T["B_valid"][:, :, None, None], arr["bb"][T["B_rows"]], eye)
+    elif method == "gmres":
+        for name, a in (("bbv", arr["bb"]["vals"]), ("bbj", arr["bb"]["jac"])):
+            out[name] = xp.broadcast_to(a[None], (Pn,) + a.shape)
+        # where each all-gathered slot goes in K_BB's order (padding: a dropped sentinel)
+        out["bb_at"] = np.broadcast_to(gathered[None], (Pn, len(gathered)))
+        out["bb_own"] = np.where(bvalid, own, nB_dofs)
     else:
-        if bl.bb_solver is None:
+        if boundary_method(s) == "dense":
             inv = arr["bb"]  # the dense inverse the single-device step uses
         elif xp is np:
             K = np.zeros((nB_dofs, nB_dofs))
@@ -99,14 +112,12 @@ def operator_values(sh, d2, d1, lam, mu, xp=jnp):
         else:
             K = jnp.zeros((nB_dofs, nB_dofs), nav.dtype)
             inv = jnp.linalg.inv(K.at[bl.rows["BB"], bl.cols["BB"]].add(arr["bb"]))
-        # columns in the all-gathered order (shard-major slots); padding columns are zero
-        gathered = np.where(bvalid, own, nB_dofs).reshape(-1)
         inv = xp.concatenate([inv, xp.zeros((nB_dofs, 1), inv.dtype)], axis=1)
         out["kbb"] = xp.where(bvalid[:, :, None], inv[own][:, :, gathered], 0.0)
     return out
 
 
-def program(sh, res, dt, save_every, bcs, body_force):
+def program(sh, res, dt, save_every, bcs, body_force, method="dense"):
     """``(start, chunk)`` of the sharded leapfrog, both pure (jit them, or trace under grad).
 
     ``start(V, T, R, U0, V0) -> (State, frame_I, frame_B)`` takes the Taylor start step;
@@ -126,6 +137,7 @@ def program(sh, res, dt, save_every, bcs, body_force):
     damped = res.kind in ("rayleigh", "caughey")
     beta = res.beta
     rounds = {"I": sh.rounds_I, "B": sh.rounds_B}
+    cBB = bb_gmres_tables(disc.structure)[0][1] if method == "gmres" else None
 
     def local(V, T, R):
         """The per-shard kernels (inside shard_map: every leaf is one shard's block)."""
@@ -164,6 +176,10 @@ def program(sh, res, dt, save_every, bcs, body_force):
             if bl.block_local:
                 return jnp.einsum("pce,pe->pc", V["bb"], r.reshape(nB, dim))
             r_all = jax.lax.all_gather(r, axis, tiled=True)  # [P nB dim]: boundary-sized
+            if method == "gmres":
+                r_glob = jnp.zeros((len(bl.B) + 1,), r.dtype).at[V["bb_at"]].set(r_all)
+                x = gmres_bb(V["bbv"], cBB, V["bbj"], r_glob[:-1])
+                return jnp.concatenate([x, jnp.zeros((1,), x.dtype)])[V["bb_own"]].reshape(nB, dim)
             return (V["kbb"] @ r_all).reshape(nB, dim)
 
         def force(xI_, hI, xB, hB):

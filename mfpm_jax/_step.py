@@ -67,7 +67,7 @@ def full_field(prep, s_I, s_B):
 
 
 def _operator(prep):
-    return condensed_apply(prep.static.layout.structure, prep.ops)
+    return condensed_apply(prep.static.layout.structure, prep.ops, prep.static.boundary_solver)
 
 
 def boundary_values(prep, loads, s_I, t):
@@ -99,7 +99,8 @@ def _accel_damped(prep, loads, s_cur, s_prev, sB_prev, t):
     # A s - C v = A (s + beta w) shares the step's force evaluation.
     st, dt = prep.static, prep.static.dt
     boundary, force = _operator(prep)
-    s_B = boundary(s_cur, _g_boundary(prep, loads, t))
+    # the previous step's boundary values start an iterative K_BB solve
+    s_B = boundary(s_cur, _g_boundary(prep, loads, t), sB_prev)
     v_I, v_B = (s_cur - s_prev) / dt, (s_B - sB_prev) / dt
     f = _body(prep, loads, t)
     if st.kind in ("rayleigh", "caughey"):

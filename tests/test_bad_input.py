@@ -117,6 +117,10 @@ CASES = {
     "t_end": (lambda: mf.simulate(_rod(), -1.0), "`t_end` = -1.0; use a finite time > 0"),
     "save_every": (lambda: mf.simulate(_rod(), 1.0, save_every=0), "`save_every` = 0"),
     "dt too large": (lambda: mf.simulate(_rod(), 1.0, dt=10.0), "exceeds the critical step"),
+    "boundary_solver": (
+        lambda: mf.simulate(_rod(), 1.0, boundary_solver="lu"),
+        "`boundary_solver` = 'lu'; use one of ('auto', 'dense', 'host', 'gmres')",
+    ),
     "NaN traction, simulate": (
         lambda: mf.simulate(_rod(), 0.1, bcs={1: mf.Displacement(0.0), 2: mf.Traction(np.inf)}),
         "boundary tag 2 (Traction value) is NaN or inf",

@@ -377,3 +377,49 @@ def test_simulate_refuses_absurd_runs_and_non_finite_initial_values(bar150):
         mf.simulate(bar150, 0.1, u0=u0)
     with pytest.raises(ValueError, match="`v0` is NaN or inf"):
         mf.simulate(bar150, 0.1, v0=lambda x: x / 0.0)
+
+
+@pytest.mark.parametrize("stabilization", [None, "caughey"])
+def test_boundary_solvers_give_the_same_run(bar150, stabilization):
+    # the traction bar's K_BB couples particles: dense inverse, host LU and device GMRES
+    # (solved to 10 eps relative residual each step) follow the same trajectory
+    dt = 0.9 * mf.critical_dt(bar150, stabilization=stabilization)
+    u0 = lambda x: jnp.stack([0.01 * jnp.sin(np.pi * x[:, 0]) * x[:, 1], 0 * x[:, 0]], axis=1)
+    run = lambda m: mf.simulate(
+        bar150, 100 * dt, dt=dt, save_every=10, u0=u0, stabilization=stabilization,
+        boundary_solver=m,
+    )  # fmt: skip
+    ref = run("dense")
+    scale = np.abs(np.asarray(ref.displacement)).max()
+    assert scale > 1e-4 and int(ref.result) == 0
+    for m in ("host", "gmres"):
+        tr = run(m)
+        err = np.abs(np.asarray(tr.displacement) - np.asarray(ref.displacement)).max() / scale
+        assert int(tr.result) == 0 and err <= 1e-11, (m, err)
+
+
+def test_gmres_boundary_solve_gradient_matches_the_direct_one(bar150):
+    dt = 0.9 * mf.critical_dt(bar150)
+    u0 = lambda x: jnp.stack([0.01 * jnp.sin(np.pi * x[:, 0]) * x[:, 1], 0 * x[:, 0]], axis=1)
+
+    def loss(E, m):
+        mat = mf.Material(E=E, nu=0.0, rho=100.0)
+        tr = mf.simulate(bar150, 30 * dt, dt=dt, material=mat, u0=u0, boundary_solver=m)
+        return jnp.sum(tr.displacement[-1] ** 2)
+
+    g_dense, g_gmres = (jax.grad(loss)(100.0, m) for m in ("dense", "gmres"))
+    assert abs(g_dense) > 0
+    np.testing.assert_allclose(g_gmres, g_dense, rtol=1e-10)
+
+
+def test_gmres_boundary_solve_that_does_not_converge_is_a_reported_failure(monkeypatch):
+    # two Krylov vectors cannot reach the tolerance: the step reports a non-finite state
+    # instead of running on with an inexact boundary
+    from mfpm_jax import _condense
+
+    monkeypatch.setattr(_condense, "GMRES_RESTART", 2)
+    monkeypatch.setattr(_condense, "GMRES_MAXITER", 1)
+    disc = mf.discretize(mf.scenes.impulse_bar(n=120).problem, k=9)
+    dt = 0.9 * mf.critical_dt(disc)
+    tr = mf.simulate(disc, 20 * dt, dt=dt, boundary_solver="gmres", throw=False)
+    assert int(tr.result) == 1 and 0 <= int(tr.failed_step) <= 2

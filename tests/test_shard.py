@@ -204,6 +204,37 @@ def test_compiled_step_gathers_no_state_sized_array():
     assert any(op == "all-gather" for op, _ in out["traction"]["ops"])
 
 
+def test_sharded_gmres_boundary_recovery_equals_single_device():
+    # boundary_solver="gmres" on a mesh: every shard solves the whole K_BB by GMRES from the
+    # all-gathered residual; "auto" switches to it when the dense rows exceed the byte bound
+    out = run_body("""
+        import re
+        from mfpm_jax import _shard_run
+        disc = traction_bar()
+        dt = 0.9 * mf.critical_dt(disc)
+        kw = dict(dt=dt, save_every=7, u0=bar_u0)
+        one = mf.simulate(disc, 100 * dt, boundary_solver="gmres", **kw)
+        dense = mf.simulate(disc, 100 * dt, **kw)
+        sh = mf.shard(disc, mesh(3))
+        auto_before = _shard_run.shard_boundary_method(sh)
+        _shard_run.SHARD_DENSE_BB_BYTES = 0
+        auto_after = _shard_run.shard_boundary_method(sh)
+        tr = mf.simulate(disc, 100 * dt, mesh=mesh(3), **kw)  # "auto", now GMRES
+        comp, _ = _shard_run.compiled_chunk(sh, dt, boundary_solver="gmres")
+        gathers = [int(np.prod([int(v) for v in m.group(1).split(",") if v]))
+                   for m in re.finditer(r"= \\w+\\[([0-9,]*)\\][^=\\n]* all-gather(-start)?\\(",
+                                        comp.as_text())]
+        print(json.dumps({"rel": rel(tr.displacement, one.displacement),
+                          "rel_dense": rel(tr.displacement, dense.displacement),
+                          "result": int(tr.result), "auto": [auto_before, auto_after],
+                          "gathers": gathers, "boundary": sh.P * sh.nB * disc.dim,
+                          "state": sh.P * sh.nI * disc.dim}))
+    """)
+    assert out["auto"] == ["dense", "gmres"], out
+    assert out["result"] == 0 and out["rel"] <= 1e-12 and out["rel_dense"] <= 1e-11, out
+    assert out["gathers"] and all(n == out["boundary"] < out["state"] for n in out["gathers"]), out
+
+
 def _free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -334,3 +365,57 @@ def test_state_round_trips_through_particle_order_across_device_counts():
     assert out["err"] == 0.0 and out["ints"] == [0, -1, 37], out
     assert out["devices"] == 4 and out["shape4"] != out["shape2"], out
     assert out["pad"] == 0.0, out
+
+
+def test_checkpoint_on_one_device_count_resumes_on_another(tmp_path):
+    # a sharded run stopped after 3 chunks resumes bit-identically on the same mesh, and to
+    # round-off on 2 devices and on one device (mf.simulate); a single-device checkpoint
+    # resumes on a mesh. Caughey damping: the state carries boundary values too.
+    out = run_body(f"""
+        import pathlib
+        disc = traction_bar()
+        dt = 0.9 * mf.critical_dt(disc)
+        kw = dict(dt=dt, save_every=2, chunk=5, u0=bar_u0)
+        t_end = 103 * dt  # 51 frames in 11 chunks, then a tail step
+        ref = mf.simulate(disc, t_end, mesh=mesh(3), **kw)
+        one = mf.simulate(disc, t_end, **kw)
+
+        def stop(after):
+            calls = []
+            def progress(step, n):
+                calls.append(step)
+                if len(calls) == after:
+                    raise KeyboardInterrupt
+            return progress
+
+        def interrupted(d, **extra):
+            try:
+                mf.simulate(disc, t_end, checkpoint_dir=d, progress=stop(3), **kw, **extra)
+            except KeyboardInterrupt as err:
+                return len(err.trajectory.times), str(err)
+            raise AssertionError("not interrupted")
+
+        res = {{}}
+        base = pathlib.Path({str(tmp_path)!r})
+        for name, first, second in (("same", 3, 3), ("fewer", 3, 2), ("to_one", 3, 1),
+                                    ("from_one", 1, 4)):
+            d = base / name
+            first_kw = dict(mesh=mesh(first)) if first > 1 else {{}}
+            n_frames, msg = interrupted(d, **first_kw)
+            second_kw = dict(mesh=mesh(second)) if second > 1 else {{}}
+            got = mf.simulate(disc, t_end, checkpoint_dir=d, resume=True, **kw, **second_kw)
+            target = ref if second > 1 else one
+            res[name] = {{"frames_at_stop": n_frames, "msg": "resume=True" in msg,
+                         "rel": rel(got.displacement, target.displacement),
+                         "times": rel(got.times, target.times), "n": len(got.times),
+                         "result": int(got.result)}}
+        res["ref_frames"] = len(ref.times)
+        res["scale"] = float(np.abs(np.asarray(ref.displacement)).max())
+        print(json.dumps(res))
+    """)
+    assert out["ref_frames"] == 53 and out["scale"] > 1e-4, out
+    for name in ("same", "fewer", "to_one", "from_one"):
+        r = out[name]
+        assert r["frames_at_stop"] == 16 and r["msg"], (name, r)  # 1 + 3 chunks of 5
+        assert r["n"] == 53 and r["times"] == 0.0 and r["result"] == 0, (name, r)
+        assert r["rel"] <= (0.0 if name == "same" else 1e-12), (name, r)
