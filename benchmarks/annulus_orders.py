@@ -6,10 +6,17 @@ the critical step). Prints the error, step count and process CPU of each run and
 rate in h ~ N^(-1/2) (benchmarks/README.md, "High-order operators").
 
     python benchmarks/annulus_orders.py --orders 2,3,4 --n 500,1000,2000
+    python benchmarks/annulus_orders.py --orders 2,4 --n 1000,2000,4000,8000 --warm
+
+``--warm`` also times a warm repeat of each run in the same process: a second
+``scene.discretize`` (the operator kernels compiled) plus a second simulate on the first
+discretisation (its step compiled, its critical step cached), wall seconds; and prints, per
+order, the warm time each error level costs (log-log interpolation between the sizes).
 """
 
 import argparse
 import resource
+import time
 
 import jax
 
@@ -28,23 +35,59 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--orders", default="2,3,4")
     ap.add_argument("--n", default="500,1000,2000")
+    ap.add_argument("--warm", action="store_true", help="also time a warm repeat of each run")
     args = ap.parse_args()
     sizes = [int(n) for n in args.n.split(",")]
+    curves = {}
     for order in (int(p) for p in args.orders.split(",")):
-        ns, es = [], []
+        ns, es, ws = [], [], []
         for n in sizes:
             c0 = cpu()
-            rep = mf.scenes.annulus(n=n).run(order=order)
+            scene = mf.scenes.annulus(n=n)
+            rep = scene.run(order=order)
             ns.append(rep.n_particles)
             es.append(rep.errors["displacement_l2"])
+            warm = ""
+            if args.warm:
+                opts = scene.options(order=order)
+                t0 = time.perf_counter()
+                scene.discretize(order=order)
+                t1 = time.perf_counter()
+                traj = mf.simulate(  # as simulate_scene calls it, without the scoring
+                    rep.disc,
+                    opts["t_end"],
+                    dt=opts.get("dt"),
+                    save_every=opts.get("save_every") or 1,
+                    throw=False,
+                    stabilization=opts.get("stabilization"),
+                    **scene.simulate_kwargs(rep.disc, False),
+                )
+                jax.block_until_ready(traj.result)
+                t2 = time.perf_counter()
+                ws.append(t2 - t0)
+                warm = f" warm {t2 - t0:.2f} s (discretize {t1 - t0:.2f}, simulate {t2 - t1:.2f})"
             print(
                 f"order {order} N {rep.n_particles} k {rep.k} displacement_l2 {es[-1]:.3e} "
-                f"steps {rep.n_steps} dt {rep.dt:.3e} stable {rep.stable} cpu {cpu() - c0:.1f} s",
+                f"steps {rep.n_steps} dt {rep.dt:.3e} stable {rep.stable} cpu {cpu() - c0:.1f} s"
+                + warm,
                 flush=True,
             )
         if len(ns) > 1:
             rate = np.polyfit(np.log(np.asarray(ns, float) ** -0.5), np.log(es), 1)[0]
             print(f"order {order}: fitted rate {rate:.2f} over N = {ns}", flush=True)
+        curves[order] = (es, ws)
+    if args.warm:
+        for target in (3e-3, 1e-3, 5e-4, 3e-4):
+            row = []
+            for order, (es, ws) in curves.items():
+                le, lw = np.log(es[::-1]), np.log(ws[::-1])  # errors ascending
+                t = (
+                    np.exp(np.interp(np.log(target), le, lw))
+                    if le[0] <= np.log(target) <= le[-1]
+                    else None
+                )
+                row.append(f"order {order}: " + (f"{t:.2f} s" if t else "out of range"))
+            print(f"warm time to displacement_l2 {target:g}: " + ", ".join(row), flush=True)
 
 
 if __name__ == "__main__":

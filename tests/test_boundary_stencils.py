@@ -75,12 +75,20 @@ def test_interior_boundary_stencils_on_the_scenes_have_no_growing_mode(make):
 
 
 # (scene, sizes, error, rate band, band of the error over the default stencils' at the largest
-# size): the scenes' full default runs (t_end 3 for the bar, 1 for the annulus). Measured: rates
-# 1.93 and 2.19 (the default stencils: 1.90 and 2.25), error ratios 1.10 and 1.25
-# (benchmarks/README.md, "Interior-only boundary stencils").
+# size, run options): the scenes' full runs at Taylor order 2 (t_end 3 for the bar, 1 for the
+# annulus), where the study was made. Measured: rates 1.93 and 2.19 (the default stencils: 1.90
+# and 2.25), error ratios 1.10 and 1.25 (benchmarks/README.md, "Interior-only boundary
+# stencils").
 RATE_CASES = [
-    (mf.scenes.impulse_bar, (400, 1000, 2000), "stress_max", (1.6, 2.3), (1.02, 1.2)),
-    (mf.scenes.annulus, (250, 500, 1000), "displacement_l2", (1.85, 2.55), (1.1, 1.4)),
+    (mf.scenes.impulse_bar, (400, 1000, 2000), "stress_max", (1.6, 2.3), (1.02, 1.2), {}),
+    (
+        mf.scenes.annulus,
+        (250, 500, 1000),
+        "displacement_l2",
+        (1.85, 2.55),
+        (1.1, 1.4),
+        {"order": 2},
+    ),
 ]
 
 
@@ -98,17 +106,17 @@ def test_interior_boundary_stencils_cost_the_bar_a_fifth_in_error():
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    ("scene", "sizes", "error", "band", "ratio_band"), RATE_CASES, ids=["bar", "annulus"]
+    ("scene", "sizes", "error", "band", "ratio_band", "opts"), RATE_CASES, ids=["bar", "annulus"]
 )
 def test_interior_boundary_stencils_converge_like_the_default(
-    scene, sizes, error, band, ratio_band
+    scene, sizes, error, band, ratio_band, opts
 ):
-    reps = [scene(n=n).run(boundary_stencils="interior") for n in sizes]
+    reps = [scene(n=n).run(boundary_stencils="interior", **opts) for n in sizes]
     assert all(r.stable for r in reps)
     errs = [r.errors[error] for r in reps]
     rate = fitted_order([r.n_particles for r in reps], errs, 2)
     assert band[0] <= rate <= band[1], (rate, errs)
-    ref = scene(n=sizes[-1]).run().errors[error]
+    ref = scene(n=sizes[-1]).run(**opts).errors[error]
     assert ratio_band[0] <= errs[-1] / ref <= ratio_band[1], (errs[-1], ref)
 
 

@@ -89,16 +89,17 @@ def test_impulse_bar_before_reflection_converges_and_stays_bounded_after():
     assert fitted_order([r["n_particles"] for r in full], e_full, 2) >= 1.5, e_full
 
 
-def test_annulus_converges():
+@pytest.mark.parametrize(("order", "band"), [(4, (2.5, 3.4)), (2, (1.9, 2.6))])
+def test_annulus_converges(order, band):
     ns, errs = [], []
     for n in (250, 500, 1000):
-        rep = mf.scenes.annulus(n=n).run()
+        rep = mf.scenes.annulus(n=n).run(order=order)
         assert rep["stable"]
         ns.append(rep["n_particles"])
         errs.append(rep["errors"]["displacement_l2"])
-    # Scene defaults k = 13, kernel weights: measured 6.4e-2, 3.4e-2, 1.6e-2, 7.6e-3, order 2.17
-    # (k = 9 / voronoi gave 1.74).
-    assert fitted_order(ns, errs, 2) >= 1.8, errs
+    # Measured at 270 / 510 / 1 011 particles: order 4 (the scene's default) 2.1e-2, 8.2e-3,
+    # 3.0e-3, rate 2.94; order 2 (k = 13, kernel) 2.5e-2, 1.2e-2, 5.6e-3, rate 2.25.
+    assert band[0] <= fitted_order(ns, errs, 2) <= band[1], errs
     assert all(b < a for a, b in zip(errs, errs[1:])), errs
 
 

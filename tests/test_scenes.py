@@ -54,7 +54,8 @@ def test_scene_discretize_is_the_discretisation_run_uses(kirsch_report):
     scores = scene.errors(kirsch_report.disc, kirsch_report.solution)  # what run() reported
     assert isinstance(scores, mf.scenes.Scores) and scores.errors == kirsch_report.errors
     ann = mf.scenes.annulus(n=200)  # every scene resolves its k per order the same way
-    assert ann.options()["k"] == 13 and ann.options(order=3)["k"] is None
+    assert ann.options()["order"] == 4 and ann.options()["k"] is None  # order 4's stencils
+    assert ann.options(order=2)["k"] == 13 and ann.options(order=3)["k"] is None
     assert ann.options(order=3, k=25)["k"] == 25
     assert mf.scenes.default_k("impulse_bar", jitter=0.2) == 13
     assert mf.scenes.default_k("impulse_bar") == 9

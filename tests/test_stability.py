@@ -74,9 +74,10 @@ def test_damped_spectrum_agrees_with_first_order_block_matrix(small_bar, kind):
 
 
 # The criterion: with the default stabilisation (Caughey, C = beta A^2) and each
-# scene's default k and weights, max Re mu <= 1e-6 on every dynamic scene, structured and
+# scene's own discretisation, max Re mu <= 1e-6 on every dynamic scene, structured and
 # 0.2-jittered, at two resolutions. Measured: 0 (every mode decays) in all 12 cases, while the
-# plain scheme grows at 0.08-1.2 per unit time; the damped step is 0.45-0.69 of the plain one.
+# plain scheme grows at 0.08-1.2 per unit time; the damped step is 0.45-0.69 of the plain one
+# at order 2 (bar, bar3d) and 0.24-0.26 on the order-4 annulus (N = 300).
 DEFAULT_CASES = [
     (mf.scenes.impulse_bar, (150, 300)),
     (mf.scenes.annulus, (150, 270)),
@@ -91,12 +92,15 @@ def test_default_stabilization_removes_growing_modes(scene, ns, jitter):
         sc = scene(n=n, jitter=jitter)
         opts = sc.options()
         assert opts["stabilization"] == "caughey"
-        disc = mf.discretize(sc.problem, k=opts["k"], weights=opts["weights"])
+        disc = sc.discretize()  # the scene's own discretisation (k, weights, Taylor order)
         plain = mf.stability.spectrum(disc, stabilization=None)
         damped = mf.stability.spectrum(disc, stabilization=opts["stabilization"])
         assert plain.growth_rate > 0.01  # the plain scheme grows (bar3d n = 300: 0.043)
         assert damped.growth_rate <= 1e-6, (n, jitter, damped.growth_rate)
-        assert 0.3 * plain.critical_dt < damped.critical_dt < plain.critical_dt
+        low = 0.2 if opts.get("order") == 4 else 0.3  # order 4: the damping is stiffer
+        assert low * plain.critical_dt < damped.critical_dt < plain.critical_dt, (
+            damped.critical_dt / plain.critical_dt
+        )
 
 
 @pytest.mark.parametrize("jitter", [0.0, 0.2])
@@ -199,12 +203,12 @@ def test_long_free_vibration_keeps_energy():
 
 @pytest.mark.slow
 def test_long_annulus_run_keeps_energy_history():
-    # 2e4 steps of the forced annulus (t ~ 781, 781 periods of the exact s(x) sin(2 pi t)) with
-    # the scene defaults. Energy = strain energy (same quadrature as above) + kinetic energy
-    # (central differences of the saved frames); the exact history is the same discrete energy
-    # of the exact field. Measured: max deviation over the last period 0.65 % of the peak
-    # energy (first period 1.3 %: the spatial error, not drift); at 270 particles 1.8 %
-    # (first 2.8 %). Without damping the run blows up (growth past the bound).
+    # 2e4 steps of the forced annulus (t ~ 394 at the scene's Taylor order 4, 394 periods of
+    # the exact s(x) sin(2 pi t)) with the scene defaults. Energy = strain energy (same
+    # quadrature as above) + kinetic energy (central differences of the saved frames); the
+    # exact history is the same discrete energy of the exact field. Measured: max deviation
+    # over the last period 0.60 % of the peak energy (order 2, k = 13, t ~ 781: 0.65 %, first
+    # period 1.3 %: the spatial error, not drift). Without damping the run blows up.
     from mfpm_jax.scenes import _exact
 
     sc = mf.scenes.annulus(n=510)

@@ -13,12 +13,14 @@ from ._report import Scores
 
 __all__ = ["annulus", "ANNULUS_DEFAULTS"]
 
-# k = 13 with kernel weights and the default Caughey damping: second order at fixed CFL, and
-# better than k = 9 / voronoi (benchmarks/README.md, Stability).
+# Taylor order 4 with the library's order-4 stencils, kernel weights and the default Caughey
+# damping: at equal warm time 3-4x more accurate than order 2, structured and 0.2-jittered,
+# and stable with the damping on both (benchmarks/README.md, "Annulus at orders 2, 3 and 4").
+# At order 2, k = 13 (second order at fixed CFL, better than k = 9 / voronoi; Stability).
 ANNULUS_DEFAULTS = {
     "k": {2: 13},
     "weights": "kernel",
-    "order": None,
+    "order": 4,
     "t_end": 1.0,
     "dt": None,
     "save_every": None,
