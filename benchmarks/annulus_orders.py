@@ -1,12 +1,15 @@
-"""The annulus (2D dynamics) at Taylor orders 2, 3 and 4: error per unknown and CPU per run.
+"""A dynamic scene (the annulus, or the impulse bar) at Taylor orders 2, 3 and 4: error per
+unknown and CPU per run.
 
 Each run is ``mf.scenes.annulus(n=n).run(order=p)`` with the scene's defaults (k measured at
 order 2, the library's default stencils at orders 3 and 4; default Caughey damping; dt from
 the critical step). Prints the error, step count and process CPU of each run and the fitted
-rate in h ~ N^(-1/2) (benchmarks/README.md, "High-order operators").
+rate in h ~ N^(-1/dim) (benchmarks/README.md, "High-order operators").
 
     python benchmarks/annulus_orders.py --orders 2,3,4 --n 500,1000,2000
     python benchmarks/annulus_orders.py --orders 2,4 --n 1000,2000,4000,8000 --warm
+    python benchmarks/annulus_orders.py --scene impulse_bar --orders 2,4 --n 1000,2000,4000,8000 \\
+        --warm
 
 ``--warm`` also times a warm repeat of each run in the same process: a second
 ``scene.discretize`` (the operator kernels compiled) plus a second simulate on the first
@@ -36,17 +39,24 @@ def main():
     ap.add_argument("--orders", default="2,3,4")
     ap.add_argument("--n", default="500,1000,2000")
     ap.add_argument("--warm", action="store_true", help="also time a warm repeat of each run")
+    ap.add_argument(
+        "--scene",
+        default="annulus",
+        choices=("annulus", "impulse_bar", "impulse_bar_3d"),
+        help="the dynamic scene (error: displacement_l2 for the annulus, stress_max for the bar)",
+    )
     args = ap.parse_args()
     sizes = [int(n) for n in args.n.split(",")]
     curves = {}
+    key = "displacement_l2" if args.scene == "annulus" else "stress_max"
     for order in (int(p) for p in args.orders.split(",")):
         ns, es, ws = [], [], []
         for n in sizes:
             c0 = cpu()
-            scene = mf.scenes.annulus(n=n)
+            scene = getattr(mf.scenes, args.scene)(n=n)
             rep = scene.run(order=order)
             ns.append(rep.n_particles)
-            es.append(rep.errors["displacement_l2"])
+            es.append(rep.errors[key])
             warm = ""
             if args.warm:
                 opts = scene.options(order=order)
@@ -67,17 +77,20 @@ def main():
                 ws.append(t2 - t0)
                 warm = f" warm {t2 - t0:.2f} s (discretize {t1 - t0:.2f}, simulate {t2 - t1:.2f})"
             print(
-                f"order {order} N {rep.n_particles} k {rep.k} displacement_l2 {es[-1]:.3e} "
+                f"order {order} N {rep.n_particles} k {rep.k} {key} {es[-1]:.3e} "
                 f"steps {rep.n_steps} dt {rep.dt:.3e} stable {rep.stable} cpu {cpu() - c0:.1f} s"
                 + warm,
                 flush=True,
             )
         if len(ns) > 1:
-            rate = np.polyfit(np.log(np.asarray(ns, float) ** -0.5), np.log(es), 1)[0]
+            rate = np.polyfit(np.log(np.asarray(ns, float) ** (-1 / rep.disc.dim)), np.log(es), 1)[
+                0
+            ]
             print(f"order {order}: fitted rate {rate:.2f} over N = {ns}", flush=True)
         curves[order] = (es, ws)
     if args.warm:
-        for target in (3e-3, 1e-3, 5e-4, 3e-4):
+        targets = (3e-3, 1e-3, 5e-4, 3e-4) if args.scene == "annulus" else (0.1, 5e-2, 2e-2)
+        for target in targets:
             row = []
             for order, (es, ws) in curves.items():
                 le, lw = np.log(es[::-1]), np.log(ws[::-1])  # errors ascending
@@ -87,7 +100,7 @@ def main():
                     else None
                 )
                 row.append(f"order {order}: " + (f"{t:.2f} s" if t else "out of range"))
-            print(f"warm time to displacement_l2 {target:g}: " + ", ".join(row), flush=True)
+            print(f"warm time to {key} {target:g}: " + ", ".join(row), flush=True)
 
 
 if __name__ == "__main__":
