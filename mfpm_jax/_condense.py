@@ -198,7 +198,11 @@ def bb_host_solver(structure: Structure) -> HostSolver:
     nB = len(bl.B)
     sub = _sub_pattern(bl.rows["BB"], bl.cols["BB"], nB, nB)
     # K_BB is small (boundary rows only); keep enough LUs for a vmapped batch of materials
-    return HostSolver(sub, "direct", structure.dim, cache_size=256)
+    solver = HostSolver(sub, "direct", structure.dim, cache_size=256)
+    # Its solves repeat every step from XLA's callback thread: one MKL thread is faster there
+    # (benchmarks/README.md, "Boundary recovery").
+    solver.solve_threads = 1
+    return solver
 
 
 @functools.lru_cache(maxsize=8)

@@ -337,6 +337,21 @@ def test_pardiso_solves_a_nonsymmetric_system_and_its_transpose():
 
 
 @needs_pardiso
+def test_local_mkl_threads_are_restored_for_the_calling_thread():
+    # the dynamics' K_BB solves run PARDISO on one MKL thread from the callback thread; the
+    # caller's own setting (e.g. a static solve on the main thread) must come back after
+    before = _pardiso.max_threads()
+    _pardiso.set_threads(2)
+    try:
+        assert _pardiso.max_threads() == 2
+        with _pardiso.local_threads(1):
+            assert _pardiso.max_threads() == 1
+        assert _pardiso.max_threads() == 2
+    finally:
+        _pardiso.set_threads(before)
+
+
+@needs_pardiso
 def test_pardiso_falls_back_to_superlu_when_the_checks_fail(monkeypatch):
     A = _nonsymmetric()
     f = _pardiso.checked_factor(A, _pardiso.Ordering())

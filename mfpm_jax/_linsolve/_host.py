@@ -123,6 +123,8 @@ class HostSolver:
         # PARDISO blocks: threads that factor and solve blocks side by side, one MKL thread
         # each (None: MKL's thread count, which MKL_NUM_THREADS sets).
         self.block_workers = None
+        # PARDISO solves: MKL threads in the calling thread (None: MKL's count).
+        self.solve_threads = None
         self.groups = None
         if self.method == "block_jacobi":
             self.groups = groups_of(points, pattern.shape[0] // dim, dim, BLOCK_PARTICLES)
@@ -196,6 +198,9 @@ class HostSolver:
         fac = self.factor(data)
         if hasattr(fac, "rtol"):  # iterative: this solver's current settings
             fac.rtol, fac.restart, fac.maxiter = self.rtol, self.restart, self.maxiter
+        if self.solve_threads is not None and self.method == "pardiso":
+            with _pardiso.local_threads(self.solve_threads):
+                return fac.solve(b, trans)
         return fac.solve(b, trans)
 
 

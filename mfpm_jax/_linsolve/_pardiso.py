@@ -17,6 +17,7 @@ permutation (``iparm(5) = 2``); later factors of the same pattern pass it back
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import ctypes
 import glob
 import os
@@ -26,7 +27,15 @@ import threading
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["available", "PardisoFactor", "Ordering", "max_threads", "pool", "set_threads"]
+__all__ = [
+    "available",
+    "PardisoFactor",
+    "Ordering",
+    "max_threads",
+    "pool",
+    "set_threads",
+    "local_threads",
+]
 
 _LIB = None
 _LOAD_ERROR: str | None = None
@@ -124,6 +133,22 @@ _POOLS_LOCK = threading.Lock()
 
 def _one_mkl_thread():
     _load().MKL_Set_Num_Threads_Local(ctypes.c_int(1))
+
+
+@contextlib.contextmanager
+def local_threads(n: int):
+    """MKL on ``n`` threads in the calling thread only, restored on exit (a no-op without
+    MKL). For small solves repeated from a JAX host callback, where waking MKL's threads
+    beside XLA's costs more than they give."""
+    lib = _load()
+    if lib is None:
+        yield
+        return
+    prev = int(lib.MKL_Set_Num_Threads_Local(ctypes.c_int(int(n))))
+    try:
+        yield
+    finally:
+        lib.MKL_Set_Num_Threads_Local(ctypes.c_int(prev))
 
 
 def pool(workers: int) -> concurrent.futures.ThreadPoolExecutor:
