@@ -30,7 +30,15 @@ import tempfile
 
 import numpy as np
 
-__all__ = ["FORMAT", "fingerprint", "write_segment", "write_state", "read", "clear"]
+__all__ = [
+    "FORMAT",
+    "fingerprint",
+    "write_segment",
+    "write_state",
+    "read",
+    "clear",
+    "interrupted",
+]
 
 FORMAT = "mfpm_jax.simulate.checkpoint/1"
 MANIFEST = "manifest.json"
@@ -55,6 +63,18 @@ def fingerprint(disc, t_end, dt, n_steps, save_every, chunk, res, material, obse
         "material": [float(material.E), float(material.nu), float(material.rho), material.plane],
         "observe": observe is not None,
     }
+
+
+def interrupted(path, step, n_steps, trajectory) -> KeyboardInterrupt:
+    """The ``KeyboardInterrupt`` a checkpointed run re-raises: it names the checkpoint and
+    carries the frames so far (``.trajectory``) and the manifest's path (``.checkpoint``)."""
+    err = KeyboardInterrupt(
+        f"simulate interrupted at step {step} of {n_steps}; the state is saved in {path}; "
+        "call simulate again with the same arguments and resume=True to continue (on any "
+        "number of devices)."
+    )
+    err.trajectory, err.checkpoint = trajectory, path
+    return err
 
 
 def _atomic(path, write):

@@ -58,6 +58,7 @@ __all__ = [
     "condensed_apply",
     "navier_blocks",
     "boundary_method",
+    "check_boundary_solver",
     "BOUNDARY_SOLVERS",
     "DENSE_BB_MAX",
 ]
@@ -75,6 +76,15 @@ GMRES_MAXITER = 5
 GMRES_RTOL = 10.0
 
 
+def check_boundary_solver(requested, caller: str) -> None:
+    """``ValueError`` naming ``caller`` unless ``requested`` is one of ``BOUNDARY_SOLVERS``."""
+    if requested not in BOUNDARY_SOLVERS:
+        raise ValueError(
+            f'{caller}: `boundary_solver` = {requested!r}; use one of {BOUNDARY_SOLVERS} ("auto" '
+            "picks a dense inverse for small boundaries and the host sparse LU above)."
+        )
+
+
 def boundary_method(structure: Structure, requested: str = "auto") -> str:
     """The K_BB recovery a structure uses for ``boundary_solver=requested``:
     ``"block"`` (K_BB block-local: per-particle inverses, whatever was requested),
@@ -83,11 +93,7 @@ def boundary_method(structure: Structure, requested: str = "auto") -> str:
     bl = blocks(structure)
     if requested == "block" and bl.block_local:  # already resolved
         return "block"
-    if requested not in BOUNDARY_SOLVERS:
-        raise ValueError(
-            f'`boundary_solver` = {requested!r}; use one of {BOUNDARY_SOLVERS} ("auto" '
-            "picks a dense inverse for small boundaries and the host sparse LU above)."
-        )
+    check_boundary_solver(requested, "boundary_method")
     if bl.block_local:
         return "block"
     if requested == "auto":
@@ -286,12 +292,15 @@ def navier_blocks(structure: Structure, d2: dict, lam, mu):
     return blk.reshape(blk.shape[0], dim, -1)
 
 
-@functools.lru_cache(maxsize=16)
 def _builder(structure: Structure, method: str = "auto"):
-    """One jitted build of the condensed blocks per structure and K_BB method: called eagerly
-    (critical_dt, spectra) it compiles once, instead of once per primitive; under a trace it
-    inlines."""
-    method = boundary_method(structure, method)
+    """One jitted build of the condensed blocks per structure and resolved K_BB method (so
+    ``"auto"`` and the method it resolves to share one compile): called eagerly (critical_dt,
+    spectra) it compiles once, instead of once per primitive; under a trace it inlines."""
+    return _resolved_builder(structure, boundary_method(structure, method))
+
+
+@functools.lru_cache(maxsize=16)
+def _resolved_builder(structure: Structure, method: str):
     bl = blocks(structure)
     nB, dim = len(bl.B), structure.dim
 

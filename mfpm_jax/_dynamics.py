@@ -23,7 +23,7 @@ import numpy as np
 
 from . import _checkpoint
 from ._checks import is_traced
-from ._condense import BOUNDARY_SOLVERS
+from ._condense import check_boundary_solver
 from ._discretize import Discretization
 from ._driver import kernels
 from ._prepare import (
@@ -283,11 +283,7 @@ def simulate(
             "simulate: `resume=True` needs `checkpoint_dir=` (the directory a "
             "previous call wrote its checkpoint to)."
         )
-    if boundary_solver not in BOUNDARY_SOLVERS:
-        raise ValueError(
-            f"simulate: `boundary_solver` = {boundary_solver!r}; use one of "
-            f'{BOUNDARY_SOLVERS} ("auto" picks by the boundary\'s size).'
-        )
+    check_boundary_solver(boundary_solver, "simulate")  # before the eigensolve
     if check_stability not in CHECKS:
         raise ValueError(
             f"simulate: `check_stability` = {check_stability!r}; use one of {CHECKS} "
@@ -404,13 +400,7 @@ def simulate(
             err.trajectory = partial
             raise
         path = save(st, n_done, n_frames)
-        new = KeyboardInterrupt(
-            f"simulate interrupted at step {int(st.step)} of {plan.n_steps}; the state is "
-            f"saved in {path}; call simulate again with the same arguments and resume=True "
-            f"to continue."
-        )
-        new.trajectory, new.checkpoint = partial, path
-        raise new from err
+        raise _checkpoint.interrupted(path, int(st.step), plan.n_steps, partial) from err
     if rest and not fail:
         state, frame = K.tail(prep, state, arrays, rest)
         frames.append(frame)

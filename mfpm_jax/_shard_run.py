@@ -25,7 +25,7 @@ from jax.sharding import PartitionSpec as P
 
 from . import _checkpoint
 from ._checks import is_traced
-from ._condense import BOUNDARY_SOLVERS, blocks, boundary_method
+from ._condense import blocks, boundary_method, check_boundary_solver
 from ._problem import evaluate
 from ._shard import Sharded, shard
 from ._shard_step import State, operator_values, program
@@ -43,10 +43,7 @@ def shard_boundary_method(sh: Sharded, requested: str = "auto") -> str:
     """The K_BB recovery of a sharded run: ``"block"``, ``"dense"`` or ``"gmres"``
     (``"auto"``: dense rows while they fit ``SHARD_DENSE_BB_BYTES`` per device)."""
     disc = sh.disc
-    if requested not in BOUNDARY_SOLVERS:
-        raise ValueError(
-            f"simulate_sharded: `boundary_solver` = {requested!r}; use one of {BOUNDARY_SOLVERS}."
-        )
+    check_boundary_solver(requested, "simulate_sharded")
     if requested == "host":
         raise ValueError(
             "simulate_sharded: `boundary_solver='host'` is not offered on a mesh (a host "
@@ -403,13 +400,7 @@ def simulate_sharded(
             err.trajectory = partial
             raise
         path = save(c_, n_done, n_frames)
-        new = KeyboardInterrupt(
-            f"simulate interrupted at step {n_done * save_every} of {n_steps}; the state is "
-            f"saved in {path}; call simulate again with the same arguments and resume=True "
-            "to continue (on any number of devices)."
-        )
-        new.trajectory, new.checkpoint = partial, path
-        raise new from err
+        raise _checkpoint.interrupted(path, n_done * save_every, n_steps, partial) from err
     if rest and status == 0:
         c, fI, fB, st, fl = chunk_j(V, dev["d"], dev["T"], params, c, 0, rest)
         frames.append(host((fI, fB)))
