@@ -39,6 +39,7 @@ def main():
     ap.add_argument("--orders", default="2,3,4")
     ap.add_argument("--n", default="500,1000,2000")
     ap.add_argument("--warm", action="store_true", help="also time a warm repeat of each run")
+    ap.add_argument("--jitter", type=float, default=0.0, help="interior jitter (units of h)")
     ap.add_argument(
         "--scene",
         default="annulus",
@@ -53,7 +54,7 @@ def main():
         ns, es, ws = [], [], []
         for n in sizes:
             c0 = cpu()
-            scene = getattr(mf.scenes, args.scene)(n=n)
+            scene = getattr(mf.scenes, args.scene)(n=n, jitter=args.jitter)
             rep = scene.run(order=order)
             ns.append(rep.n_particles)
             es.append(rep.errors[key])

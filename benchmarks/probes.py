@@ -10,6 +10,8 @@ python benchmarks/probes.py force_layout    # interior force layouts vs scipy CS
 python benchmarks/probes.py callback_cost   # per-step cost of the host K_BB solve (2D bar)
 python benchmarks/probes.py splu_ordering [--rss]  # SuperLU orderings: time, fill, error
 python benchmarks/probes.py solver_3d [3310 10094]  # Lame k=60: direct / ILU / block Jacobi
+python benchmarks/probes.py boundary_gmres [--float32]  # K_BB dense / host / gmres agreement
+python benchmarks/probes.py annulus_spectra  # annulus growth and critical step, orders 2 / 4
 """
 
 import sys
@@ -405,6 +407,66 @@ def solver_3d():
             del host
 
 
+def boundary_gmres():
+    """Trajectories of the 2D traction bar (N = 1 065, 150 steps, dt = 0.9 critical) with
+    each ``boundary_solver`` against the dense inverse, undamped and Caughey; the gradient of
+    a 40-step loss in E (float64 only); with ``--float32``, 200 steps in float32."""
+    import jax.numpy as jnp
+
+    f32 = "--float32" in sys.argv
+    jax.config.update("jax_enable_x64", not f32)
+    disc = mf.discretize(mf.scenes.impulse_bar(n=1000).problem, k=9)
+    u0 = lambda x: jnp.stack([0.01 * jnp.sin(np.pi * x[:, 0]) * x[:, 1], 0 * x[:, 0]], 1)  # noqa: E731
+    for stab in ("caughey", None):
+        dt = 0.9 * mf.critical_dt(disc, stabilization=stab)
+        n = 200 if f32 else 150
+        run = {
+            m: np.asarray(
+                mf.simulate(
+                    disc, n * dt, dt=dt, save_every=10, u0=u0, stabilization=stab,
+                    boundary_solver=m,
+                ).displacement,
+                np.float64,
+            )
+            for m in ("dense", "host", "gmres")
+        }  # fmt: skip
+        ref = run["dense"]
+        for m in ("host", "gmres"):
+            err = np.abs(run[m] - ref).max() / np.abs(ref).max()
+            print(f"{stab} {n} steps {m} vs dense: {err:.2e}", flush=True)
+    if f32:
+        return
+    dt = 0.9 * mf.critical_dt(disc)
+
+    def loss(E, m):
+        mat = mf.Material(E=E, nu=disc.problem.material.nu, rho=disc.problem.material.rho)
+        tr = mf.simulate(disc, 40 * dt, dt=dt, material=mat, u0=u0, boundary_solver=m)
+        return jnp.sum(tr.displacement[-1] ** 2)
+
+    E0 = float(disc.problem.material.E)
+    g = {m: float(jax.grad(loss)(E0, m)) for m in ("dense", "gmres")}
+    print(f"grad E: dense {g['dense']:.15e} gmres {g['gmres']:.15e} "
+          f"rel {abs(g['gmres'] - g['dense']) / abs(g['dense']):.1e}")  # fmt: skip
+
+
+def annulus_spectra():
+    """Growth rate and critical step of the annulus scene (N = 300), plain and with the
+    default Caughey damping, at Taylor orders 2 and 4, structured and jittered 0.2."""
+    jax.config.update("jax_enable_x64", True)
+    for jitter, seed in ((0.0, 0), (0.2, 0), (0.2, 1)):
+        sc = mf.scenes.annulus(n=300, jitter=jitter, seed=seed)
+        for order in (2, 4):
+            disc = sc.discretize(order=order)
+            plain = mf.stability.spectrum(disc, stabilization=None)
+            damped = mf.stability.spectrum(disc, stabilization="caughey")
+            print(
+                f"jitter {jitter} seed {seed} order {order} k {disc.k}: growth plain "
+                f"{plain.growth_rate:.3g} damped {damped.growth_rate:.3g}; critical step "
+                f"damped / plain {damped.critical_dt / plain.critical_dt:.3f}",
+                flush=True,
+            )
+
+
 if __name__ == "__main__":
     probes = {
         "annulus_order": annulus_order,
@@ -417,5 +479,7 @@ if __name__ == "__main__":
         "callback_cost": callback_cost,
         "splu_ordering": splu_ordering,
         "solver_3d": solver_3d,
+        "boundary_gmres": boundary_gmres,
+        "annulus_spectra": annulus_spectra,
     }
     probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()
