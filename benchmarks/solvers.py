@@ -19,10 +19,13 @@ nnz(A), peak RSS, relative residuals and GMRES iterations.
         --timeout=1800                                       # with and without the coarse space
     python benchmarks/solvers.py table lame-50000 --solvers=block_jacobi,block_jacobi_serial \
         --threads=2 --timeout=1800                           # blocks side by side or not
+    python benchmarks/solvers.py table lame-50000 --solvers=block_jacobi_g1250,block_jacobi_g600 \
+        --threads=2 --solves=1                               # block size
 
 ``block_jacobi_1level`` is block Jacobi without its coarse correction (``HostSolver.coarse``),
 ``block_jacobi_serial`` factors and solves its blocks one after another, with MKL's threads
 inside each (``HostSolver.block_workers = 1``; the default runs one block per thread).
+``block_jacobi_g<m>`` uses groups of m particles instead of ``_host.BLOCK_PARTICLES``.
 ``--solves=`` sets how many solves (and transposed solves) each cell times (default 3).
 
 Threads: ``MKL_NUM_THREADS`` / ``OMP_NUM_THREADS`` set in the child process.
@@ -110,18 +113,21 @@ def _load(name):
 
 def cell(name, solver, threads, solves=3):
     """One cell of the table (run in a fresh process by ``table``)."""
-    from mfpm_jax._linsolve import _host
+    from mfpm_jax._linsolve import _block_jacobi, _host
 
     A, pts, dim = _load(name)
 
     class P:  # the pattern interface HostSolver needs
         shape, indptr, indices = A.shape, A.indptr, A.indices
 
-    variant = solver if solver in ("block_jacobi_1level", "block_jacobi_serial") else None
+    variant = solver if solver.startswith("block_jacobi_") else None
     host = _host.HostSolver(P, "block_jacobi" if variant else solver, dim, points=pts)
     host.coarse = variant != "block_jacobi_1level"
     if variant == "block_jacobi_serial":
         host.block_workers = 1
+    if variant and variant.startswith("block_jacobi_g"):  # groups of this many particles
+        size = int(variant[len("block_jacobi_g") :])
+        host.groups = _block_jacobi.groups_of(pts, A.shape[0] // dim, dim, size)
     rng = np.random.default_rng(0)
     b = rng.standard_normal(A.shape[0])
     t0, c0 = time.perf_counter(), time.process_time()
@@ -138,6 +144,8 @@ def cell(name, solver, threads, solves=3):
     res = float(np.linalg.norm(A @ x - b) / np.linalg.norm(b))
     res_t = float(np.linalg.norm(A.T @ xt - b) / np.linalg.norm(b))
     note = getattr(fac, "fallback_reason", "")
+    if variant and variant.startswith("block_jacobi_g"):
+        note = f"{len(host.groups)} groups, factor {fac.nbytes / 1e9:.2f} GB counted; " + note
     out = {
         "matrix": name,
         "n_dofs": A.shape[0],

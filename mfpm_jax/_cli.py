@@ -30,6 +30,9 @@ SCENE_DIM = {
     "annulus": 2,
 }
 EXIT_BLOWUP, EXIT_USAGE, EXIT_INTERRUPT = 1, 2, 130
+# simulate's boundary_solver values (_condense.BOUNDARY_SOLVERS), spelled out here so that
+# parsing the command line imports no JAX; a test keeps the two equal.
+BOUNDARY_SOLVERS = ("auto", "dense", "host", "gmres")
 
 
 class UserError(Exception):
@@ -102,6 +105,14 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         choices=("caughey", "rayleigh", "hyperviscosity", "none"),
         help="dynamic scenes: velocity damping (default caughey; none = plain)",
+    )
+    ap.add_argument(
+        "--boundary-solver",
+        default=None,
+        choices=BOUNDARY_SOLVERS,
+        help="dynamic scenes: how each step recovers the traction-boundary values (default "
+        "auto: a dense inverse for small boundaries, else the host LU; gmres runs on the "
+        "device)",
     )
     ap.add_argument(
         "--json",
@@ -236,7 +247,7 @@ def _precheck(args) -> None:
             f"{', '.join(STATIC_SCENES + DYNAMIC_SCENES)} or bench."
         )
     if args.scene in STATIC_SCENES:
-        for flag in ("t_end", "dt", "stabilization"):
+        for flag in ("t_end", "dt", "stabilization", "boundary_solver"):
             if getattr(args, flag) is not None:
                 raise UserError(
                     f"--{flag.replace('_', '-')} applies to the dynamic scenes "
@@ -334,6 +345,7 @@ def _run(args) -> int:
                 progress=args.json != "-",
                 spectrum_max=1500,
                 stabilization=args.stabilization,
+                boundary_solver=args.boundary_solver,
                 keep_frames=bool(args.vtk),
             )
         rep = scene.run(**opts)

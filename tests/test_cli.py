@@ -83,6 +83,7 @@ BAD = [
     (["lame_sphere", "--max-memory", "0.5"], "more than the --max-memory limit"),
     (["kirsch", "--max-memory", "0"], "give a size in GB > 0"),
     (["kirsch", "--dt", "0.1"], "--dt applies to the dynamic scenes"),
+    (["kirsch", "--boundary-solver", "gmres"], "--boundary-solver applies to the dynamic scenes"),
     (["impulse_bar", "--t-end", "nan"], "--t-end nan: give a finite number"),
     (["kirsch", "--n", "1"], "at least 2 particles"),
 ]
@@ -120,6 +121,24 @@ def test_order_is_passed_only_when_given(fake_kirsch, capsys):
     assert fake_kirsch[0]["order"] == 3
     assert fake_kirsch[1]["order"] is None  # Scene.run drops None: the scene's default
     assert "sif_error" in capsys.readouterr().out
+
+
+def test_boundary_solver_reaches_simulate(capsys, monkeypatch):
+    from mfpm_jax._condense import BOUNDARY_SOLVERS
+    from mfpm_jax.scenes import _base
+
+    assert _cli.BOUNDARY_SOLVERS == BOUNDARY_SOLVERS
+    seen = []
+
+    def simulate(disc, t_end, **kw):
+        seen.append(kw["boundary_solver"])
+        raise ValueError("stand-in simulate: stop here")
+
+    monkeypatch.setattr(_base, "simulate", simulate)
+    assert main(["impulse_bar", "--n", "60", "--boundary-solver", "gmres"]) == 2
+    _one_line_error(capsys, "stand-in simulate")
+    assert main(["impulse_bar", "--n", "60"]) == 2
+    assert seen == ["gmres", "auto"]
 
 
 def test_ctrl_c_exits_130_with_one_line(fake_kirsch, capsys):

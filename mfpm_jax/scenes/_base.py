@@ -75,8 +75,8 @@ class Scene:
         ``timing=False`` skips the second, warm solve of a static scene (``timings["solve"]``
         is then the first solve, compile included, and ``timings["compile"]`` is None);
         dynamic scenes also take ``t_end``, ``dt``, ``save_every``, ``stabilization``,
-        ``progress`` and ``keep_frames`` (store every frame's displacement, so that the last
-        frame can be written out).
+        ``boundary_solver`` (``simulate``'s), ``progress`` and ``keep_frames`` (store every
+        frame's displacement, so that the last frame can be written out).
         """
         opts = self.options(**options)
 
@@ -169,6 +169,7 @@ def simulate_scene(scene: Scene, disc, opts: dict):
         throw=False,
         progress=opts.get("progress", False),
         stabilization=opts.get("stabilization"),
+        boundary_solver=opts.get("boundary_solver") or "auto",
         **extra,
     )
     if opts.get("keep_frames") and "observe" in extra:
