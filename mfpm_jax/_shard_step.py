@@ -170,17 +170,27 @@ def program(sh, res, dt, save_every, bcs, body_force, method="dense"):
             b = evaluate(body_force, xI, t, dim)
             return jnp.where(T["I_valid"][:, None], b, 0.0)
 
-        def boundary(xI_, hI, g):
+        def glob(v_all):  # all-gathered shard rows -> K_BB's rows (padding to the sentinel)
+            return jnp.zeros((len(bl.B) + 1,), v_all.dtype).at[V["bb_at"]].set(v_all)[:-1]
+
+        def boundary(xI_, hI, g, guess=None):
             ext = jnp.concatenate([xI_, hI]).reshape(-1)
             r = g / V["scale"] - jnp.sum(V["BI"] * ext[T["BI"]], axis=1)
             if bl.block_local:
                 return jnp.einsum("pce,pe->pc", V["bb"], r.reshape(nB, dim))
-            r_all = jax.lax.all_gather(r, axis, tiled=True)  # [P nB dim]: boundary-sized
-            if method == "gmres":
-                r_glob = jnp.zeros((len(bl.B) + 1,), r.dtype).at[V["bb_at"]].set(r_all)
-                x = gmres_bb(V["bbv"], cBB, V["bbj"], r_glob[:-1])
-                return jnp.concatenate([x, jnp.zeros((1,), x.dtype)])[V["bb_own"]].reshape(nB, dim)
-            return (V["kbb"] @ r_all).reshape(nB, dim)
+            if method != "gmres":
+                r_all = jax.lax.all_gather(r, axis, tiled=True)  # [P nB dim]: boundary-sized
+                return (V["kbb"] @ r_all).reshape(nB, dim)
+            if guess is None:
+                x = gmres_bb(V["bbv"], cBB, V["bbj"], glob(jax.lax.all_gather(r, axis, tiled=True)))
+            else:
+                # the previous step's boundary values start GMRES, as on one device; they
+                # travel in the residual's all-gather (one collective, twice its size)
+                both = jax.lax.all_gather(
+                    jnp.stack([r, guess.reshape(-1)]), axis, axis=1, tiled=True
+                )
+                x = gmres_bb(V["bbv"], cBB, V["bbj"], glob(both[0]), glob(both[1]))
+            return jnp.concatenate([x, jnp.zeros((1,), x.dtype)])[V["bb_own"]].reshape(nB, dim)
 
         def force(xI_, hI, xB, hB):
             G = jnp.concatenate([xI_, xB, hI, hB])[T["nav"]]  # [nI, W, dim]
@@ -195,7 +205,7 @@ def program(sh, res, dt, save_every, bcs, body_force, method="dense"):
 
         def accel_damped(s, s_prev, sB_prev, t):
             hI = exchange(s, "I")
-            sB = boundary(s, hI, g_own(t))
+            sB = boundary(s, hI, g_own(t), sB_prev)
             wI, wB = (s - s_prev) / dt, (sB - sB_prev) / dt
             hwI = None
             for _ in range(res.p - 1):

@@ -232,7 +232,10 @@ def test_sharded_gmres_boundary_recovery_equals_single_device():
     """)
     assert out["auto"] == ["dense", "gmres"], out
     assert out["result"] == 0 and out["rel"] <= 1e-12 and out["rel_dense"] <= 1e-11, out
-    assert out["gathers"] and all(n == out["boundary"] < out["state"] for n in out["gathers"]), out
+    # boundary-sized gathers only: the residual, and in the damped step the residual with the
+    # previous boundary values that warm-start GMRES (one gather, twice the size)
+    b = out["boundary"]
+    assert set(out["gathers"]) == {b, 2 * b} and out["state"] not in (b, 2 * b), out
 
 
 def _free_port():
