@@ -12,6 +12,7 @@ python benchmarks/probes.py splu_ordering [--rss]  # SuperLU orderings: time, fi
 python benchmarks/probes.py solver_3d [3310 10094]  # Lame k=60: direct / ILU / block Jacobi
 python benchmarks/probes.py boundary_gmres [--float32]  # K_BB dense / host / gmres agreement
 python benchmarks/probes.py annulus_spectra  # annulus growth and critical step, orders 2 / 4
+python benchmarks/probes.py warm_resolve [8000]  # Kirsch: solve_static with a new E, 4 times
 """
 
 import sys
@@ -467,6 +468,26 @@ def annulus_spectra():
             )
 
 
+def warm_resolve():
+    """The Kirsch scene's warm re-solve: ``solve_static`` with a slightly different E (a new
+    factorisation of the same pattern), four times after a first solve; wall seconds each."""
+    import dataclasses
+
+    jax.config.update("jax_enable_x64", True)
+    n = int(sys.argv[2]) if len(sys.argv) > 2 else 8000
+    sc = mf.scenes.kirsch(n=n)
+    disc = sc.discretize()
+    jax.block_until_ready(mf.solve_static(disc).displacement)
+    mat = sc.problem.material
+    ts = []
+    for i in range(4):
+        m = dataclasses.replace(mat, E=mat.E * (1 + 1e-12 * (i + 1)))
+        t0 = time.perf_counter()
+        jax.block_until_ready(mf.solve_static(disc, material=m).displacement)
+        ts.append(time.perf_counter() - t0)
+    print(f"Kirsch N = {disc.n}: warm re-solves {', '.join(f'{t:.3f}' for t in ts)} s")
+
+
 if __name__ == "__main__":
     probes = {
         "annulus_order": annulus_order,
@@ -481,5 +502,6 @@ if __name__ == "__main__":
         "solver_3d": solver_3d,
         "boundary_gmres": boundary_gmres,
         "annulus_spectra": annulus_spectra,
+        "warm_resolve": warm_resolve,
     }
     probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()

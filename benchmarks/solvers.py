@@ -13,7 +13,7 @@ nnz(A), peak RSS, relative residuals and GMRES iterations.
     python benchmarks/solvers.py cell kirsch-16000 pardiso 1 # one cell, one JSON line
     python benchmarks/solvers.py table kirsch-16000 lame-5000 --solvers superlu,pardiso \
         --threads 1,2                                        # -> results/solvers.csv
-    python benchmarks/solvers.py refactor kirsch-16000       # PARDISO ordering reuse
+    python benchmarks/solvers.py refactor kirsch-16000       # PARDISO analysis reuse
     python benchmarks/solvers.py kbb                         # dynamics K_BB solve per step
     python benchmarks/solvers.py table lame-50000 --solvers=block_jacobi,block_jacobi_1level \
         --timeout=1800                                       # with and without the coarse space
@@ -212,28 +212,42 @@ def table(names, solvers, threads, timeout=600, solves=3):
 
 
 def refactor(name, repeats=3):
-    """PARDISO: a new factor of the same pattern, with and without the kept ordering."""
+    """PARDISO: a new factor of the same pattern (values perturbed by up to 1 %, entry by
+    entry): from scratch, with the kept permutation only (phase 11 and 22), and on the kept
+    analysis (phase 22 alone, the library's path). The variants alternate within each repeat."""
     from mfpm_jax._linsolve import _pardiso
 
     A, _, _ = _load(name)
-    for label, reuse in (("fresh ordering", False), ("kept ordering", True)):
-        ts, cs = [], []
-        for i in range(repeats):
-            o = _pardiso.Ordering()
-            if reuse:
-                _pardiso.PardisoFactor(A, o).close()
-            B = A.copy()
-            B.data *= 1.0 + 0.01 * (i + 1)
+    rng = np.random.default_rng(0)
+    first = _pardiso.Ordering()
+    _pardiso.PardisoFactor(A, first).close()  # its handle stays offered for the pattern
+    variants = ("fresh ordering", "kept permutation", "kept analysis")
+    times = {v: ([], []) for v in variants}
+    resid = {}
+    b = np.ones(A.shape[0])
+    for _ in range(repeats):
+        B = A.copy()
+        B.data *= 1.0 + 0.01 * rng.random(B.nnz)
+        for label in variants:
+            o = None
+            if label == "kept permutation":
+                o = _pardiso.Ordering()
+                o.perm = first.perm
+            elif label == "kept analysis":
+                o = first
             t0, c0 = time.perf_counter(), time.process_time()
-            f = _pardiso.PardisoFactor(B, o if reuse else None)
-            ts.append(time.perf_counter() - t0), cs.append(time.process_time() - c0)
-            b = np.ones(A.shape[0])
-            res = np.linalg.norm(B @ f.solve(b) - b) / np.linalg.norm(b)
+            f = _pardiso.PardisoFactor(B, o)
+            times[label][0].append(time.perf_counter() - t0)
+            times[label][1].append(time.process_time() - c0)
+            assert f.reused_analysis == (label == "kept analysis")
+            resid[label] = np.linalg.norm(B @ f.solve(b) - b) / np.linalg.norm(b)
             f.close()
+    for label in variants:
+        ts, cs = times[label]
         print(
             f"{name}: PARDISO factor with {label}: median wall {np.median(ts):.3f} s, CPU "
             f"{np.median(cs):.3f} s (CPU runs {', '.join(f'{t:.3f}' for t in cs)}), "
-            f"residual {res:.1e}",
+            f"residual {resid[label]:.1e}",
             flush=True,
         )
 

@@ -337,6 +337,53 @@ def test_pardiso_solves_a_nonsymmetric_system_and_its_transpose():
 
 
 @needs_pardiso
+def test_pardiso_factors_of_one_pattern_share_its_analysis():
+    # New values of a kept pattern run only the numeric factorisation, in a slot of the first
+    # factor's handle; every factor stays right while the others are made, used and closed.
+    import concurrent.futures
+
+    A = _nonsymmetric()
+    rng = np.random.default_rng(3)
+    b = rng.standard_normal(A.shape[0])
+    order = _pardiso.Ordering()
+    mats, facs = [], []
+    for i in range(_pardiso.MAXFCT + 2):
+        B = A.copy()
+        B.data *= 1 + 0.5 * rng.random(B.nnz)
+        mats.append(B), facs.append(_pardiso.PardisoFactor(B, order))
+    reused = [f.reused_analysis for f in facs]
+    # slots 1..MAXFCT on the first handle, then a fresh analysis that the next one joins
+    assert reused == [False] + [True] * (_pardiso.MAXFCT - 1) + [False, True], reused
+    assert all(f.reused_ordering for f in facs[1:])
+    facs[0].close()  # the handle stays for the others
+    with concurrent.futures.ThreadPoolExecutor(4) as ex:  # solves on one handle take turns
+        xs = list(ex.map(lambda i: facs[i].solve(b, i % 2 == 1), range(1, len(facs))))
+    for i, x in enumerate(xs, 1):
+        M = mats[i].T if i % 2 else mats[i]
+        np.testing.assert_allclose(M @ x, b, atol=1e-11)
+    for f in facs:
+        f.close()
+    # Values whose pivots the first values' matching cannot take: analysed afresh, right.
+    n = 200
+    perm = np.random.default_rng(4).permutation(n)
+    P = sp.csr_matrix((np.ones(n), (np.arange(n), perm)), shape=(n, n))
+    pattern = (sp.eye(n) + P + _nonsymmetric(n, 5)).tocsr()
+    pattern.sum_duplicates()
+    rows = np.repeat(np.arange(n), np.diff(pattern.indptr))
+    on_diag, on_perm = pattern.indices == rows, pattern.indices == perm[rows]
+    strong_diag, strong_perm = pattern.copy(), pattern.copy()  # one pattern, two value sets
+    strong_diag.data = np.where(on_diag, 10.0, 1e-3)
+    strong_perm.data = np.where(on_perm, 10.0, np.where(on_diag, 0.0, 1e-3))
+    order = _pardiso.Ordering()
+    f = _pardiso.PardisoFactor(strong_diag, order)
+    assert _pardiso.PardisoFactor(strong_diag * 2, order).reused_analysis  # same pattern
+    g = _pardiso.PardisoFactor(strong_perm, order)
+    assert not g.reused_analysis and g.perturbed == 0
+    np.testing.assert_allclose(strong_perm @ g.solve(b[:n]), b[:n], atol=1e-10)
+    f.close(), g.close()
+
+
+@needs_pardiso
 def test_local_mkl_threads_are_restored_for_the_calling_thread():
     # the dynamics' K_BB solves run PARDISO on one MKL thread from the callback thread; the
     # caller's own setting (e.g. a static solve on the main thread) must come back after

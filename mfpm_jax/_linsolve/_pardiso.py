@@ -9,9 +9,15 @@ its PARDISO handle (64 pointers) and frees it explicitly (phase -1), CSR is pass
 expects it (zero-based, ``iparm(35) = 1``), and ``iparm(12) = 2`` selects ``A^T x = b`` on the
 same factor.
 
-The ordering: the first factor of a pattern runs METIS (``iparm(2) = 2``) and returns its
-permutation (``iparm(5) = 2``); later factors of the same pattern pass it back
-(``iparm(5) = 1``), so only the cheaper parts of the analysis and the numeric factorisation run.
+The analysis: the first factor of a pattern runs METIS (``iparm(2) = 2``) and the symbolic
+analysis (phase 11) on a handle that its :class:`Ordering` then shares. Later factors of the same
+pattern with other values (a new material, a Newton or optimiser step) run only the numeric
+factorisation (phase 22) on that handle, each in a numeric slot of its own (``mnum``, up to
+``MAXFCT`` factors alive at once), and free just their slot (phase 0); the handle goes (phase -1)
+with the last factor once the ordering has let it go. The scaling and matching of the analysis
+were computed from the first values: a later factor with perturbed pivots is redone with an
+analysis of its own values (on a handle of its own, with the kept permutation,
+``iparm(5) = 1``), and :func:`checked_factor`'s checks apply to every factor either way.
 """
 
 from __future__ import annotations
@@ -186,12 +192,105 @@ class PardisoError(RuntimeError):
     pass
 
 
+MAXFCT = 8  # numeric factors one analysis (one PARDISO handle) holds at once
+
+
+class _Handle:
+    """One PARDISO handle: a pattern's symbolic analysis and its numeric factors (slots 1 to
+    ``MAXFCT``). Every call on it holds its lock: PARDISO's calls on one handle must not
+    interleave, whichever factor makes them."""
+
+    def __init__(self, lib, mtype: int, n: int, ia, ja, iparm):
+        self.lib, self.mtype, self.n = lib, mtype, n
+        self.ia, self.ja = ia, ja
+        self.iparm = iparm.copy()  # the analysis' settings, for the factors that join it
+        self.pt = np.zeros(64, np.int64)  # the opaque handle: 64 pointers
+        self.lock = threading.Lock()
+        self.free = list(range(MAXFCT, 0, -1))  # pop() gives slot 1 first
+        self.live = 0  # slots holding a factor
+        self.offered = False  # an Ordering hands it to new factors of the pattern
+        self.alive = True  # until phase -1
+
+    def call(self, phase, mnum, a, perm, iparm, b=None, x=None, nrhs=1):
+        i32 = ctypes.c_int32
+        err = i32(0)
+        null = ctypes.c_void_p()
+        ptr = lambda v: null if v is None else v.ctypes.data_as(ctypes.c_void_p)
+        self.lib.pardiso(
+            ptr(self.pt),
+            ctypes.byref(i32(MAXFCT)),
+            ctypes.byref(i32(mnum)),
+            ctypes.byref(i32(self.mtype)),
+            ctypes.byref(i32(phase)),
+            ctypes.byref(i32(self.n)),
+            ptr(a),
+            ptr(self.ia),
+            ptr(self.ja),
+            ptr(perm),
+            ctypes.byref(i32(nrhs)),
+            ptr(iparm),
+            ctypes.byref(i32(0)),
+            ptr(b),
+            ptr(x),
+            ctypes.byref(err),
+        )
+        return err.value
+
+    def take(self) -> int | None:
+        """A free numeric slot, or None when all ``MAXFCT`` hold factors."""
+        with self.lock:
+            if not self.alive or not self.free:
+                return None
+            self.live += 1
+            return self.free.pop()
+
+    def release(self, mnum: int) -> None:
+        """Free slot ``mnum``'s factor (phase 0), and the handle with its last factor once no
+        ordering offers it."""
+        with self.lock:
+            if not self.alive:
+                return
+            self.call(0, mnum, None, None, self.iparm.copy())
+            self.live -= 1
+            self.free.append(mnum)
+            if self.live == 0 and not self.offered:
+                self._free_all()
+
+    def withdraw(self) -> None:
+        """No new factors join; the handle goes with its last factor (now, if none is left)."""
+        with self.lock:
+            self.offered = False
+            if self.alive and self.live == 0:
+                self._free_all()
+
+    def _free_all(self):
+        self.alive = False
+        self.call(-1, 1, None, None, self.iparm.copy())
+
+
 class Ordering:
-    """The fill-reducing permutation of one sparsity pattern, computed by the first factor."""
+    """One sparsity pattern's fill-reducing permutation and its shared PARDISO analysis
+    (module docstring), made by the pattern's first factor."""
 
     def __init__(self):
         self.perm: np.ndarray | None = None
+        self.handle: _Handle | None = None
         self.lock = threading.Lock()
+
+    def offer(self, handle: _Handle) -> None:
+        with self.lock:
+            old, self.handle = self.handle, handle
+            handle.offered = True
+        if old is not None:
+            old.withdraw()
+
+    def __del__(self):
+        h = getattr(self, "handle", None)
+        if h is not None:
+            try:
+                h.withdraw()
+            except Exception:  # noqa: BLE001 -- interpreter shutdown
+                pass
 
 
 class PardisoFactor:
@@ -204,6 +303,8 @@ class PardisoFactor:
         perturbed: pivots PARDISO perturbed (``iparm(14)``): nonzero means the factor is of
             a nearby matrix and the caller must check the solution.
         fill: nnz(L + U) / nnz(A).
+        reused_ordering: the permutation came from ``ordering`` (not computed here).
+        reused_analysis: only the numeric factorisation ran, on ``ordering``'s analysis.
     """
 
     def __init__(self, A, ordering: Ordering | None = None, spd: bool = False):
@@ -211,18 +312,26 @@ class PardisoFactor:
         if lib is None:
             raise PardisoError(_LOAD_ERROR)
         self.MTYPE = 2 if spd else 11
-        nnz_full = A.nnz
+        self._nnz_full = A.nnz
         A = (sp.triu(A, format="csr") if spd else A.tocsr()).copy()
         A.sort_indices()
         n = A.shape[0]
         self.n = n
-        self._lib = lib
-        self._pt = np.zeros(64, np.int64)  # the opaque handle: 64 pointers
         self._a = np.ascontiguousarray(A.data, np.float64)
-        self._ia = np.ascontiguousarray(A.indptr, np.int32)
-        self._ja = np.ascontiguousarray(A.indices, np.int32)
-        self._lock = threading.Lock()  # one handle: its solves must not interleave
-        self._alive = False
+        ia = np.ascontiguousarray(A.indptr, np.int32)
+        ja = np.ascontiguousarray(A.indices, np.int32)
+        self._handle, self._mnum = None, 0
+        self.reused_analysis = False
+        shared = None if ordering is None else ordering.handle
+        if shared is not None and shared.mtype == self.MTYPE and shared.n == n:
+            same = np.array_equal(shared.ia, ia) and np.array_equal(shared.ja, ja)
+            try:
+                if same and self._numeric_on(shared) and self.perturbed == 0:
+                    self.reused_analysis = self.reused_ordering = True
+                    return
+            except PardisoError:
+                pass  # the first values' scaling and matching failed these: analyse afresh
+            self.close()  # a pattern of its own, a full handle, or perturbed pivots: afresh
         ip = np.zeros(64, np.int32)
         ip[0] = 1  # no solver defaults: all below are set
         ip[1] = 2  # METIS nested dissection
@@ -232,7 +341,6 @@ class PardisoFactor:
         ip[12] = 0 if spd else 1  # weighted matching (nonsymmetric default)
         ip[17] = -1  # report nnz(L + U) in iparm(18)
         ip[34] = 1  # zero-based indices
-        self._iparm = ip
         self._perm = np.zeros(n, np.int32)
         reuse = ordering is not None and ordering.perm is not None
         if reuse:
@@ -240,45 +348,42 @@ class PardisoFactor:
             ip[4] = 1  # the user's permutation
         elif ordering is not None:
             ip[4] = 2  # return the permutation computed
-        self._alive = True
-        self._call(11)
+        handle = _Handle(lib, self.MTYPE, n, ia, ja, ip)
+        self._handle, self._mnum, self._iparm = handle, handle.take(), ip
+        self._check(handle.call(11, self._mnum, self._a, self._perm, ip), 11)
         if ordering is not None and not reuse:
             ordering.perm = self._perm.copy()
         ip[4] = 0
-        self._call(22)
+        handle.iparm = ip.copy()
+        self._check(handle.call(22, self._mnum, self._a, self._perm, ip), 22)
+        self._factored(ip)
+        self.reused_ordering = reuse
+        if ordering is not None and self.perturbed == 0:
+            ordering.offer(handle)  # later factors of the pattern share this analysis
+
+    def _numeric_on(self, handle: _Handle) -> bool:
+        """Phase 22 of these values in a free slot of ``handle``; False if none is free."""
+        mnum = handle.take()
+        if mnum is None:
+            return False
+        self._handle, self._mnum = handle, mnum
+        self._iparm, self._perm = handle.iparm.copy(), None
+        with handle.lock:
+            err = handle.call(22, mnum, self._a, None, self._iparm)
+        self._check(err, 22)
+        self._factored(self._iparm)
+        return True
+
+    def _factored(self, ip):
         self.perturbed = int(ip[13])
         self.nbytes = 1024 * (int(max(ip[15], 0)) + int(max(ip[16], 0)))
-        self.fill = float(ip[17]) / max(nnz_full, 1)
-        self.reused_ordering = reuse
+        self.fill = float(ip[17]) / max(self._nnz_full, 1)
 
-    def _call(self, phase, b=None, x=None, nrhs=1):
-        i32 = ctypes.c_int32
-        err = i32(0)
-        null = ctypes.c_void_p()
-        self._lib.pardiso(
-            self._pt.ctypes.data_as(ctypes.c_void_p),
-            ctypes.byref(i32(1)),
-            ctypes.byref(i32(1)),
-            ctypes.byref(i32(self.MTYPE)),
-            ctypes.byref(i32(phase)),
-            ctypes.byref(i32(self.n)),
-            self._a.ctypes.data_as(ctypes.c_void_p),
-            self._ia.ctypes.data_as(ctypes.c_void_p),
-            self._ja.ctypes.data_as(ctypes.c_void_p),
-            self._perm.ctypes.data_as(ctypes.c_void_p),
-            ctypes.byref(i32(nrhs)),
-            self._iparm.ctypes.data_as(ctypes.c_void_p),
-            ctypes.byref(i32(0)),
-            null if b is None else b.ctypes.data_as(ctypes.c_void_p),
-            null if x is None else x.ctypes.data_as(ctypes.c_void_p),
-            ctypes.byref(err),
-        )
-        if err.value != 0:
-            if phase in (11, 22, 12):
-                self.close()
+    def _check(self, err: int, phase: int) -> None:
+        if err != 0:
+            self.close()
             raise PardisoError(
-                f"PARDISO phase {phase} failed: error {err.value} "
-                f"({_ERRORS.get(err.value, 'unknown')})"
+                f"PARDISO phase {phase} failed: error {err} ({_ERRORS.get(err, 'unknown')})"
             )
 
     def solve(self, b, transpose: bool = False) -> np.ndarray:
@@ -289,39 +394,25 @@ class PardisoFactor:
         # PARDISO takes several right-hand sides column after column (Fortran order).
         bf = np.asfortranarray(cols)
         xf = np.zeros_like(bf, order="F")
-        with self._lock:
-            if not self._alive:
+        h = self._handle
+        if h is None:
+            raise PardisoError("PARDISO factor used after close()")
+        with h.lock:
+            if self._handle is None:
                 raise PardisoError("PARDISO factor used after close()")
             self._iparm[11] = 2 if transpose else 0
-            self._call(33, bf, xf, nrhs)
+            err = h.call(33, self._mnum, self._a, self._perm, self._iparm, bf, xf, nrhs)
             self._iparm[11] = 0
+        if err != 0:
+            raise PardisoError(f"PARDISO phase 33 failed: error {err} ({_ERRORS.get(err, '')})")
         return np.ascontiguousarray(xf).reshape(b.shape)
 
     def close(self) -> None:
-        """Free PARDISO's memory for this factor now (phase -1); idempotent."""
-        if self._alive:
-            self._alive = False
-            i32 = ctypes.c_int32
-            err = i32(0)
-            null = ctypes.c_void_p()
-            self._lib.pardiso(
-                self._pt.ctypes.data_as(ctypes.c_void_p),
-                ctypes.byref(i32(1)),
-                ctypes.byref(i32(1)),
-                ctypes.byref(i32(self.MTYPE)),
-                ctypes.byref(i32(-1)),
-                ctypes.byref(i32(self.n)),
-                null,
-                null,
-                null,
-                null,
-                ctypes.byref(i32(1)),
-                self._iparm.ctypes.data_as(ctypes.c_void_p),
-                ctypes.byref(i32(0)),
-                null,
-                null,
-                ctypes.byref(err),
-            )
+        """Free this factor's memory in PARDISO now (its slot; the handle with its last
+        factor); idempotent."""
+        h, self._handle = getattr(self, "_handle", None), None
+        if h is not None:
+            h.release(self._mnum)
 
     def __del__(self):
         try:
