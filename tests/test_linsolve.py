@@ -337,7 +337,7 @@ def test_pardiso_solves_a_nonsymmetric_system_and_its_transpose():
 
 
 @needs_pardiso
-def test_pardiso_factors_of_one_pattern_share_its_analysis():
+def test_pardiso_factors_of_one_pattern_share_its_analysis(monkeypatch):
     # New values of a kept pattern run only the numeric factorisation, in a slot of the first
     # factor's handle; every factor stays right while the others are made, used and closed.
     import concurrent.futures
@@ -361,8 +361,33 @@ def test_pardiso_factors_of_one_pattern_share_its_analysis():
     for i, x in enumerate(xs, 1):
         M = mats[i].T if i % 2 else mats[i]
         np.testing.assert_allclose(M @ x, b, atol=1e-11)
-    for f in facs:
+    # Lifetime: a closed factor frees its own slot (phase 0); a handle goes (phase -1) with
+    # its last factor once no ordering offers it (RSS does not show it: MKL keeps freed memory
+    # for reuse). facs[1 : MAXFCT] are left on the first handle, which the ordering withdrew
+    # when facs[MAXFCT] needed a new one.
+    calls = []
+    real = _pardiso._Handle.call
+
+    def spy(h, phase, mnum, *a, **k):
+        calls.append((h, phase, mnum))
+        return real(h, phase, mnum, *a, **k)
+
+    monkeypatch.setattr(_pardiso._Handle, "call", spy)
+    first, second = facs[1]._handle, order.handle
+    assert first is not second and not first.offered and second.offered
+    for f in facs[1 : _pardiso.MAXFCT - 1]:
         f.close()
+    assert [(h, p) for h, p, _ in calls] == [(first, 0)] * (_pardiso.MAXFCT - 2) and first.alive
+    calls.clear()
+    facs[_pardiso.MAXFCT - 1].close()  # its last factor: the slot, then the handle
+    assert [(h, p) for h, p, _ in calls] == [(first, 0), (first, -1)] and not first.alive
+    calls.clear()
+    for f in facs[_pardiso.MAXFCT :]:
+        f.close()
+    assert [(h, p) for h, p, _ in calls] == [(second, 0)] * 2 and second.alive  # kept, offered
+    order.drop_analysis()
+    assert calls[-1][:2] == (second, -1) and not second.alive and order.handle is None
+    monkeypatch.undo()
     # Values whose pivots the first values' matching cannot take: analysed afresh, right.
     n = 200
     perm = np.random.default_rng(4).permutation(n)
@@ -541,10 +566,14 @@ def _rss_bytes():
 
 
 @pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="needs Linux /proc")
-def test_superlu_factors_are_freed_across_threads():
+@pytest.mark.parametrize("solver", ["superlu", "pardiso"])
+def test_factors_are_freed_across_threads(solver):
     # scipy's SuperLU leaks a factor freed on another thread than the one that made it (scipy
     # issue 15921), and under jit the solves run on XLA's threads. Six factorisations asked
     # for from six fresh threads, only the newest kept, must not hold six factors' memory.
+    # PARDISO's factors of one pattern share a handle: an evicted one frees its slot alone.
+    if solver == "pardiso" and not _host.available("pardiso"):
+        pytest.skip("PARDISO is not available here")
     disc = mf.discretize(mf.scenes.kirsch(n=4000).problem, k=21, weights="kernel")
     from mfpm_jax._assembly import matrix_values
 
@@ -552,7 +581,7 @@ def test_superlu_factors_are_freed_across_threads():
     st = disc.structure
     data = np.asarray(matrix_values(st.pattern, st.plan, disc.d2, disc.d1, lam, mu, 2))
     cache = FactorCache(max_bytes=0)  # keep only the newest factor
-    host = HostSolver(st.pattern, "superlu", 2, cache=cache)
+    host = HostSolver(st.pattern, solver, 2, cache=cache)
     b = np.ones(host.pattern.shape[0])
 
     def call(s):

@@ -13,8 +13,8 @@ Solvers (``solver=`` of ``discretize``; factor classes, one module each, with
 - ``"pardiso"``: MKL PARDISO through a ctypes binding (``_pardiso.py``), the default direct
   solver where ``libmkl_rt`` loads (the ``mkl`` wheel, x86-64 Linux). Its ordering and
   symbolic analysis are computed once per pattern (new values refactorise numerically only,
-  up to ``_pardiso.MAXFCT`` factors at once); a factor with perturbed pivots or a backward error above 1e-10 is redone
-  by SuperLU.
+  up to ``_pardiso.MAXFCT`` factors at once); a factor with perturbed pivots or a backward
+  error above 1e-10 is redone by SuperLU.
 - ``"superlu"``: ``scipy.sparse.linalg.splu`` (``_superlu.py``), everywhere.
 - ``"ilu_gmres"``: GMRES with SuperLU's incomplete LU (``_ilu.py``).
 - ``"block_jacobi"``: GMRES with exact factors (PARDISO, else SuperLU) of the diagonal blocks

@@ -190,8 +190,11 @@ class HostSolver:
         The discretisation keeps its solver, and jitted kernels keep the discretisation, so
         a script that moves on to another large problem calls this to release the old factors
         before the next one is built (the byte bound only evicts when a new factor is made).
+        PARDISO's shared analyses of the pattern go with them; the orderings stay.
         """
         self.cache.clear(self)
+        for o in [self._ordering, *(self._block_orderings or ())]:
+            o.drop_analysis()
 
     def solve(self, data, b, trans: bool = False) -> np.ndarray:
         """Solve ``K x = b`` (or ``K^T x = b``) on the host; ``b``: ``[ndof]`` or ``[ndof, r]``."""

@@ -284,6 +284,13 @@ class Ordering:
         if old is not None:
             old.withdraw()
 
+    def drop_analysis(self) -> None:
+        """Let the shared analysis go (with its last factor); the permutation stays."""
+        with self.lock:
+            h, self.handle = self.handle, None
+        if h is not None:
+            h.withdraw()
+
     def __del__(self):
         h = getattr(self, "handle", None)
         if h is not None:
