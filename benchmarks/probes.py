@@ -13,6 +13,7 @@ python benchmarks/probes.py solver_3d [3310 10094]  # Lame k=60: direct / ILU / 
 python benchmarks/probes.py boundary_gmres [--float32]  # K_BB dense / host / gmres agreement
 python benchmarks/probes.py annulus_spectra  # annulus growth and critical step, orders 2 / 4
 python benchmarks/probes.py warm_resolve [8000]  # Kirsch: solve_static with a new E, 4 times
+python benchmarks/probes.py neighbours_cost  # the neighbour stage of four scenes' discretize
 """
 
 import sys
@@ -488,6 +489,33 @@ def warm_resolve():
     print(f"Kirsch N = {disc.n}: warm re-solves {', '.join(f'{t:.3f}' for t in ts)} s")
 
 
+def neighbours_cost():
+    """``discretize``'s neighbour stage (KD-tree query and tie completion) at each scene's
+    defaults, median of 3 calls, seconds."""
+    jax.config.update("jax_enable_x64", True)
+    scenes = {
+        "kirsch 16k": mf.scenes.kirsch(n=16000),
+        "lame_sphere 5k": mf.scenes.lame_sphere(n=5000),
+        "impulse_bar 2k": mf.scenes.impulse_bar(n=2000),
+        "annulus 2k": mf.scenes.annulus(n=2000),
+    }
+    for name, sc in scenes.items():
+        ts = [sc.discretize().timings["neighbours"] for _ in range(3)]
+        print(f"{name}: neighbours {np.median(ts):.3f} s")
+    from scipy.spatial import cKDTree
+
+    for n in (16000, 100000):  # the bare query at order 4's k = 37: 2k wide or k + k/4
+        p = np.asarray(mf.scenes.kirsch(n=n).problem.cloud.points)
+        tree = cKDTree(p)
+        for kq, workers in ((74, 1), (46, 1), (46, -1)):
+            ts = []
+            for _ in range(5):
+                t0 = time.perf_counter()
+                tree.query(p, k=kq, workers=workers)
+                ts.append(time.perf_counter() - t0)
+            print(f"Kirsch {n}: cKDTree.query k = {kq}, workers {workers}: {np.median(ts):.3f} s")
+
+
 if __name__ == "__main__":
     probes = {
         "annulus_order": annulus_order,
@@ -503,5 +531,6 @@ if __name__ == "__main__":
         "boundary_gmres": boundary_gmres,
         "annulus_spectra": annulus_spectra,
         "warm_resolve": warm_resolve,
+        "neighbours_cost": neighbours_cost,
     }
     probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()

@@ -9,6 +9,8 @@ point within ``(1 + tie_rtol) * r_k``, padded to a static width with a mask.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -117,14 +119,21 @@ def _tie_complete(tree, p, k_rows, tie_rtol, rows=None):
     return _cut(dist, idx, k_rows, tie_rtol, rows)
 
 
+# KD-tree queries run on the cores this process may use (not os.cpu_count(), which counts
+# cores a container or an affinity mask withholds).
+_WORKERS = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else -1
+
+
 def _query(tree, q, k_rows, tie_rtol):
     """Sorted distances and indices, wide enough to hold every row's tied shell."""
     n, m = tree.n, len(q)
     k_max = int(np.max(k_rows))
-    extra = max(4, k_max)  # room for a tied shell beyond the k-th; grown below if needed
+    # Room for a tied shell beyond the k-th (a grid's shells hold 4-24 points), doubled below
+    # while some row's shell fills it: the query's cost grows with its width.
+    extra = max(8, k_max // 4)
     while True:
         kq = min(n, k_max + extra)
-        dist, idx = tree.query(q, k=kq)
+        dist, idx = tree.query(q, k=kq, workers=_WORKERS)
         dist = dist.reshape(m, kq)
         idx = np.asarray(idx, dtype=np.int64).reshape(m, kq)
         counts = _keep(dist, k_rows, tie_rtol).sum(axis=1)

@@ -225,6 +225,21 @@ def test_tie_complete_neighbourhoods_on_grid():
     assert np.all(idx[~mask] == np.broadcast_to(np.arange(len(p))[:, None], idx.shape)[~mask])
 
 
+def test_tied_shells_wider_than_the_first_query_are_complete():
+    # 3D grid, k = 8: self + 6 faces + 1 of the 12 edge neighbours at sqrt(2) h, so the tie
+    # completes to 19, wider than the first query holds: the query must grow, and every row
+    # must keep exactly the points within its k-th distance (brute force).
+    p, _ = grid(7, 3)
+    idx, mask = mf.neighbours(p, 8)
+    centre = (3 * 7 + 3) * 7 + 3
+    assert mask[centre].sum() == 19
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    ds = np.sort(d, axis=1)
+    cut = ds[:, 7] * (1 + 1e-6) + 1e-12 * ds[:, 1]  # neighbours' default tie_rtol
+    for i in range(len(p)):
+        assert set(idx[i][mask[i]]) == set(np.flatnonzero(d[i] <= cut[i])), i
+
+
 def test_morton_order_is_a_permutation_that_localises():
     rng = np.random.default_rng(0)
     p = rng.uniform(size=(4000, 2))
