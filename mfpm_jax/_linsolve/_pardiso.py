@@ -205,7 +205,9 @@ class _Handle:
         self.ia, self.ja = ia, ja
         self.iparm = iparm.copy()  # the analysis' settings, for the factors that join it
         self.pt = np.zeros(64, np.int64)  # the opaque handle: 64 pointers
-        self.lock = threading.Lock()
+        # Reentrant: a factor of this handle garbage-collected on a thread that holds the lock
+        # releases its slot between that thread's calls instead of deadlocking.
+        self.lock = threading.RLock()
         self.free = list(range(MAXFCT, 0, -1))  # pop() gives slot 1 first
         self.live = 0  # slots holding a factor
         self.offered = False  # an Ordering hands it to new factors of the pattern
