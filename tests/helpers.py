@@ -124,3 +124,16 @@ def reference_trajectory(disc, dt, n_steps, beta=0.0):
         u[I], u[B] = s_cur, sB_of(s_cur, (n + 1) * dt)
         frames.append(u.reshape(disc.n, dim))
     return np.array(frames)
+
+
+def stop_after(n_chunks, exc=KeyboardInterrupt):
+    """A ``progress`` callback that raises ``exc`` at its ``n_chunks``-th call (an interrupt
+    after that many chunks)."""
+    calls = []
+
+    def progress(step, n_steps):
+        calls.append(step)
+        if len(calls) == n_chunks:
+            raise exc
+
+    return progress

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import fitted_order, reference_trajectory
+from helpers import fitted_order, reference_trajectory, stop_after
 
 import mfpm_jax as mf
 from mfpm_jax._condense import blocks
@@ -313,17 +313,6 @@ def test_second_call_with_new_material_values_does_not_recompile(bar150):
     assert not np.array_equal(np.asarray(run(100.0).displacement), np.asarray(b.displacement))
 
 
-def _stop_after(n_chunks, exc):
-    calls = []
-
-    def progress(step, n_steps):
-        calls.append(step)
-        if len(calls) == n_chunks:
-            raise exc
-
-    return progress
-
-
 @pytest.mark.parametrize("stabilization", ["caughey", None])
 def test_interrupted_and_resumed_run_is_bit_identical(bar150, tmp_path, stabilization):
     # traction bar: the host LU path; 103 steps, 2 per frame, 5 frames per chunk: 10 chunks
@@ -335,7 +324,7 @@ def test_interrupted_and_resumed_run_is_bit_identical(bar150, tmp_path, stabiliz
     d = tmp_path / "ck"
     with pytest.raises(KeyboardInterrupt, match="resume=True") as info:
         mf.simulate(
-            bar150, t_end, checkpoint_dir=d, progress=_stop_after(3, KeyboardInterrupt), **kw
+            bar150, t_end, checkpoint_dir=d, progress=stop_after(3, KeyboardInterrupt), **kw
         )
     assert str(d / "manifest.json") in str(info.value)
     assert len(info.value.trajectory.times) == 16  # frames so far: 1 + 3 chunks of 5
@@ -354,7 +343,7 @@ def test_resume_after_a_crash_continues_from_the_last_checkpoint(bar150, tmp_pat
     d = tmp_path / "ck"
     with pytest.raises(RuntimeError, match="crash"):  # after chunk 3; checkpoint at chunk 2
         mf.simulate(
-            bar150, 60 * dt, checkpoint_dir=d, progress=_stop_after(3, RuntimeError("crash")), **kw
+            bar150, 60 * dt, checkpoint_dir=d, progress=stop_after(3, RuntimeError("crash")), **kw
         )
     got = mf.simulate(bar150, 60 * dt, checkpoint_dir=d, resume=True, **kw)
     leaves = jax.tree_util.tree_leaves

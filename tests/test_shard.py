@@ -25,6 +25,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
 import mfpm_jax as mf
+import sys
+sys.path.insert(0, "tests")
+from helpers import stop_after
 
 def mesh(n):
     return Mesh(np.array(jax.devices()[:n]), ("p",))
@@ -383,17 +386,9 @@ def test_checkpoint_on_one_device_count_resumes_on_another(tmp_path):
         ref = mf.simulate(disc, t_end, mesh=mesh(3), **kw)
         one = mf.simulate(disc, t_end, **kw)
 
-        def stop(after):
-            calls = []
-            def progress(step, n):
-                calls.append(step)
-                if len(calls) == after:
-                    raise KeyboardInterrupt
-            return progress
-
         def interrupted(d, **extra):
             try:
-                mf.simulate(disc, t_end, checkpoint_dir=d, progress=stop(3), **kw, **extra)
+                mf.simulate(disc, t_end, checkpoint_dir=d, progress=stop_after(3), **kw, **extra)
             except KeyboardInterrupt as err:
                 return len(err.trajectory.times), str(err)
             raise AssertionError("not interrupted")
