@@ -119,9 +119,10 @@ def _tie_complete(tree, p, k_rows, tie_rtol, rows=None):
     return _cut(dist, idx, k_rows, tie_rtol, rows)
 
 
-# KD-tree queries run on the cores this process may use (not os.cpu_count(), which counts
-# cores a container or an affinity mask withholds).
-_WORKERS = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else -1
+def _workers() -> int:
+    """The cores this process may use now, for the KD-tree query (not os.cpu_count(), which
+    counts cores a container or an affinity mask withholds; -1: all, where unknown)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else -1
 
 
 def _query(tree, q, k_rows, tie_rtol):
@@ -133,7 +134,7 @@ def _query(tree, q, k_rows, tie_rtol):
     extra = max(8, k_max // 4)
     while True:
         kq = min(n, k_max + extra)
-        dist, idx = tree.query(q, k=kq, workers=_WORKERS)
+        dist, idx = tree.query(q, k=kq, workers=_workers())
         dist = dist.reshape(m, kq)
         idx = np.asarray(idx, dtype=np.int64).reshape(m, kq)
         counts = _keep(dist, k_rows, tie_rtol).sum(axis=1)
