@@ -181,15 +181,12 @@ def program(sh, res, dt, save_every, bcs, body_force, method="dense"):
             if method != "gmres":
                 r_all = jax.lax.all_gather(r, axis, tiled=True)  # [P nB dim]: boundary-sized
                 return (V["kbb"] @ r_all).reshape(nB, dim)
-            if guess is None:
-                x = gmres_bb(V["bbv"], cBB, V["bbj"], glob(jax.lax.all_gather(r, axis, tiled=True)))
-            else:
-                # the previous step's boundary values start GMRES, as on one device; they
-                # travel in the residual's all-gather (one collective, twice its size)
-                both = jax.lax.all_gather(
-                    jnp.stack([r, guess.reshape(-1)]), axis, axis=1, tiled=True
-                )
-                x = gmres_bb(V["bbv"], cBB, V["bbj"], glob(both[0]), glob(both[1]))
+            # the previous step's boundary values (where the scheme keeps them) start GMRES,
+            # as on one device; they travel in the residual's all-gather (one collective)
+            rows = [r] if guess is None else [r, guess.reshape(-1)]
+            both = jax.lax.all_gather(jnp.stack(rows), axis, axis=1, tiled=True)
+            start = None if guess is None else glob(both[1])
+            x = gmres_bb(V["bbv"], cBB, V["bbj"], glob(both[0]), start)
             return jnp.concatenate([x, jnp.zeros((1,), x.dtype)])[V["bb_own"]].reshape(nB, dim)
 
         def force(xI_, hI, xB, hB):

@@ -294,12 +294,10 @@ class Ordering:
             h.withdraw()
 
     def __del__(self):
-        h = getattr(self, "handle", None)
-        if h is not None:
-            try:
-                h.withdraw()
-            except Exception:  # noqa: BLE001 -- interpreter shutdown
-                pass
+        try:
+            self.drop_analysis()
+        except Exception:  # noqa: BLE001 -- interpreter shutdown
+            pass
 
 
 class PardisoFactor:
