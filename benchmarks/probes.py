@@ -14,6 +14,8 @@ python benchmarks/probes.py boundary_gmres [--float32]  # K_BB dense / host / gm
 python benchmarks/probes.py annulus_spectra  # annulus growth and critical step, orders 2 / 4
 python benchmarks/probes.py warm_resolve [8000]  # Kirsch: solve_static with a new E, 4 times
 python benchmarks/probes.py neighbours_cost  # the neighbour stage of four scenes' discretize
+python benchmarks/probes.py pardiso_orderings kirsch-16000  # PARDISO ordering/matching variants
+python benchmarks/probes.py pardiso_memory kirsch-16000  # RSS as shared-analysis factors go
 """
 
 import sys
@@ -516,6 +518,80 @@ def neighbours_cost():
             print(f"Kirsch {n}: cKDTree.query k = {kq}, workers {workers}: {np.median(ts):.3f} s")
 
 
+def _dumped(name):
+    """A matrix saved by ``benchmarks/solvers.py dump`` (``MFPM_SOLVER_MATS``, default /tmp)."""
+    import os
+
+    import scipy.sparse as sp
+
+    mats = os.environ.get("MFPM_SOLVER_MATS", "/tmp/mfpm_solver_mats")
+    return sp.load_npz(os.path.join(mats, name + ".npz")).tocsr()
+
+
+def pardiso_orderings():
+    """Fill and phase 11 / 22 seconds of a fresh PARDISO factor for ordering and
+    scaling/matching settings (iparm overrides at phase 11), medians of 3."""
+    from mfpm_jax._linsolve import _pardiso
+
+    A = _dumped(sys.argv[2] if len(sys.argv) > 2 else "kirsch-16000")
+    b = np.random.default_rng(0).standard_normal(A.shape[0])
+    real = _pardiso._Handle.call
+    variants = {
+        "METIS (the library's)": {},
+        "minimum degree": {1: 0},
+        "parallel METIS": {1: 3},
+        "METIS, no scaling or matching": {10: 0, 12: 0},
+    }
+    for label, setting in variants.items():
+        times = {11: [], 22: []}
+
+        def call(h, phase, mnum, a, perm, ip, *r, _s=setting, _t=times, **k):
+            if phase == 11:
+                for i, v in _s.items():
+                    ip[i] = v
+            t0 = time.perf_counter()
+            err = real(h, phase, mnum, a, perm, ip, *r, **k)
+            if phase in _t:
+                _t[phase].append(time.perf_counter() - t0)
+            return err
+
+        _pardiso._Handle.call = call
+        for _ in range(3):
+            f = _pardiso.PardisoFactor(A)
+            res = np.linalg.norm(A @ f.solve(b) - b) / np.linalg.norm(b)
+            fill = f.fill
+            f.close()
+        _pardiso._Handle.call = real
+        print(
+            f"{label}: fill {fill:.2f}, phase 11 {np.median(times[11]):.3f} s, phase 22 "
+            f"{np.median(times[22]):.3f} s, residual {res:.1e}"
+        )
+
+
+def pardiso_memory():
+    """Resident memory as two factors of one pattern (the second on the first's analysis)
+    are made and closed, and the analysis is dropped."""
+    from mfpm_jax._linsolve import _pardiso
+
+    def rss():
+        with open("/proc/self/status") as fh:
+            return int(fh.read().split("VmRSS:")[1].split()[0]) / 1024
+
+    A = _dumped(sys.argv[2] if len(sys.argv) > 2 else "kirsch-16000")
+    o = _pardiso.Ordering()
+    print(f"start {rss():.0f} MB")
+    f = _pardiso.PardisoFactor(A, o)
+    print(f"first factor {rss():.0f} MB (PARDISO counts {f.nbytes / 2**20:.0f} MB)")
+    g = _pardiso.PardisoFactor(A * 1.01, o)
+    print(f"second factor, shared analysis {g.reused_analysis}: {rss():.0f} MB")
+    f.close()
+    print(f"first closed {rss():.0f} MB")
+    g.close()
+    print(f"second closed, analysis kept {rss():.0f} MB")
+    o.drop_analysis()
+    print(f"analysis dropped {rss():.0f} MB")
+
+
 if __name__ == "__main__":
     probes = {
         "annulus_order": annulus_order,
@@ -532,5 +608,7 @@ if __name__ == "__main__":
         "annulus_spectra": annulus_spectra,
         "warm_resolve": warm_resolve,
         "neighbours_cost": neighbours_cost,
+        "pardiso_orderings": pardiso_orderings,
+        "pardiso_memory": pardiso_memory,
     }
     probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()
