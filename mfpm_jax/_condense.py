@@ -208,6 +208,7 @@ def bb_host_solver(structure: Structure) -> HostSolver:
     # Its solves repeat every step from XLA's callback thread: one MKL thread is faster there
     # (benchmarks/README.md, "Boundary recovery").
     solver.solve_threads = 1
+    solver.mixed = False  # one factor, a solve per step: a float32 factor's refinement costs
     return solver
 
 

@@ -81,13 +81,19 @@ def test_every_solver_agrees_with_superlu_plain_and_transposed(system):
     x_ref, xt_ref = ref.solve(data, b), ref.solve(data, b, trans=True)
     A = ref.matrix(data)
     assert np.abs(A @ x_ref - b).max() < 1e-10 and np.abs(A.T @ xt_ref - b).max() < 1e-10
-    for name in SOLVERS:
+    variants = [(name, None) for name in SOLVERS]
+    if HAVE_PARDISO:  # both PARDISO precisions, whatever the size picks
+        variants += [("pardiso", True), ("pardiso", False)]
+    for name, mixed in variants:
         host = HostSolver(disc.structure.pattern, name, disc.dim, points=pts, cache=cache)
         assert host.method == name
+        host.mixed = mixed
         for trans, want in ((False, x_ref), (True, xt_ref)):
             x = host.solve(data, b, trans=trans)
             err = np.abs(x - want).max() / np.abs(want).max()
-            assert err <= 1e-10, (name, trans, err)
+            assert err <= 1e-10, (name, mixed, trans, err)
+        if mixed is not None:
+            assert host.factor(data).precision == ("mixed" if mixed else "double")
     cache.close()
 
 
@@ -439,6 +445,93 @@ def test_pardiso_falls_back_to_superlu_when_the_checks_fail(monkeypatch):
     monkeypatch.setattr(_pardiso, "PARDISO_CHECK_RTOL", 1e-10)
     with pytest.raises(np.linalg.LinAlgError):
         _pardiso.checked_factor(S)
+
+
+def _ill_conditioned(n=60, cond=1e12, seed=0):
+    """A dense nonsymmetric matrix of condition number ``cond`` that no scaling repairs."""
+    rng = np.random.default_rng(seed)
+    q1, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    q2, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    return sp.csr_matrix(q1 @ np.diag(np.logspace(0, -np.log10(cond), n)) @ q2.T)
+
+
+def _eta(A, x, b):
+    """Normwise backward error per column (the refinement's own measure)."""
+    scale = abs(A).sum(axis=1).max() * np.abs(x).max(axis=0) + np.abs(b).max(axis=0)
+    return np.abs(A @ x - b).max(axis=0) / scale
+
+
+@needs_pardiso
+def test_pardiso_mixed_precision_solves_refine_to_a_float64_backward_error(monkeypatch):
+    A = _nonsymmetric()
+    b = np.random.default_rng(3).standard_normal((A.shape[0], 3))
+    f, d = _pardiso.PardisoFactor(A, single=True), _pardiso.PardisoFactor(A)
+    assert (f.precision, d.precision) == ("mixed", "double")
+    for trans, M in ((False, A), (True, A.T)):
+        assert _eta(M, f._solve(b, trans), b).max() > 1e-10  # the float32 factor alone
+        x = f.solve(b, trans)
+        assert f.refinements >= 1 and f.precision == "mixed"
+        assert _eta(M, x, b).max() <= _pardiso.REFINE_ETA, _eta(M, x, b)
+        np.testing.assert_allclose(x, d.solve(b, trans), rtol=0, atol=1e-13 * np.abs(x).max())
+    np.testing.assert_allclose(f.solve(b[:, 1]), f.solve(b)[:, 1], atol=1e-14)
+    # A float64 factor of the pattern does not join the float32 analysis (nor the reverse).
+    order = _pardiso.Ordering()
+    g = _pardiso.PardisoFactor(A, order, single=True)
+    B = A.copy()
+    B.data *= np.linspace(0.5, 2.0, B.nnz)
+    calls, real = [], _pardiso._Handle.call
+    monkeypatch.setattr(
+        _pardiso._Handle,
+        "call",
+        lambda hd, ph, *a, **k: calls.append((hd, ph)) or real(hd, ph, *a, **k),
+    )
+    h = _pardiso.PardisoFactor(B, order)
+    assert (g._handle, 22) not in calls  # not even tried on the float32 analysis
+    assert h.reused_ordering and not h.reused_analysis and h.precision == "double"
+    np.testing.assert_allclose(B @ h.solve(b), b, atol=1e-11)
+    k = _pardiso.PardisoFactor(A, order, single=True)
+    assert not k.reused_analysis
+    np.testing.assert_allclose(A @ k.solve(b), b, atol=1e-11)
+    for fac in (f, d, g, h, k):
+        fac.close()
+
+
+@needs_pardiso
+def test_pardiso_mixed_precision_redoes_an_ill_conditioned_factor_in_float64():
+    # cond 1e12: a float32 LU's correction is no correction (cond * 2^-24 >> 1).
+    A = _ill_conditioned()
+    b = np.random.default_rng(4).standard_normal((A.shape[0], 2))
+    f = _pardiso.PardisoFactor(A, single=True)
+    assert f.precision == "mixed"
+    x = f.solve(b)
+    assert f.precision == "double" and f.refinements == 0
+    assert _eta(A, x, b).max() <= 1e-15
+    assert _eta(A.T, f.solve(b, True), b).max() <= 1e-15  # and it stays so
+    f.close()
+    g = _pardiso.checked_factor(A, single=True)  # the check's solve makes the switch
+    assert isinstance(g, _pardiso.PardisoFactor) and g.precision == "double"
+    well = _pardiso.checked_factor(_nonsymmetric(), single=True)
+    assert well.precision == "mixed"
+    g.close(), well.close()
+
+
+@needs_pardiso
+def test_host_solver_factors_in_mixed_precision_from_the_documented_size(monkeypatch):
+    from mfpm_jax import _condense
+
+    disc, data = _system("kirsch")
+    pattern = disc.structure.pattern
+    n = pattern.shape[0]
+    cache = FactorCache()
+    for limit, want in ((n, "mixed"), (n + 1, "double")):
+        monkeypatch.setattr(_host, "MIXED_MIN_DOFS", limit)
+        host = HostSolver(pattern, "pardiso", disc.dim, cache=cache)
+        assert host.factor(data).precision == want, limit
+    host.mixed = True  # asked for explicitly, whatever the size
+    assert host.factor(data * 1.5).precision == "mixed"
+    # The dynamics' K_BB solver solves once per step on one factor: float64.
+    assert _condense.bb_host_solver(mf.discretize(cantilever_problem()).structure).mixed is False
+    cache.close()
 
 
 # -- SuperLU ---------------------------------------------------------------------------------

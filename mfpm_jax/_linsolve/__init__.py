@@ -14,7 +14,9 @@ Solvers (``solver=`` of ``discretize``; factor classes, one module each, with
   solver where ``libmkl_rt`` loads (the ``mkl`` wheel, x86-64 Linux). Its ordering and
   symbolic analysis are computed once per pattern (new values refactorise numerically only,
   up to ``_pardiso.MAXFCT`` factors at once); a factor with perturbed pivots or a backward
-  error above 1e-10 is redone by SuperLU.
+  error above 1e-10 is redone by SuperLU. From ``MIXED_MIN_DOFS`` = 2000 unknowns its LU is
+  computed in float32 and every solve refined in float64 to a float64 solve's backward error
+  (``HostSolver.mixed``; a matrix too ill-conditioned for that gets a float64 factor).
 - ``"superlu"``: ``scipy.sparse.linalg.splu`` (``_superlu.py``), everywhere.
 - ``"ilu_gmres"``: GMRES with SuperLU's incomplete LU (``_ilu.py``).
 - ``"block_jacobi"``: GMRES with exact factors (PARDISO, else SuperLU) of the diagonal blocks
@@ -44,6 +46,7 @@ from ._host import (
     DIRECT_MAX_DOFS,
     DIRECT_MAX_DOFS_3D,
     ENV,
+    MIXED_MIN_DOFS,
     PARDISO_MAX_DOFS_3D,
     SOLVERS,
     HostSolver,
@@ -68,5 +71,6 @@ __all__ = [
     "DIRECT_MAX_DOFS",
     "DIRECT_MAX_DOFS_3D",
     "PARDISO_MAX_DOFS_3D",
+    "MIXED_MIN_DOFS",
     "BLOCK_PARTICLES",
 ]

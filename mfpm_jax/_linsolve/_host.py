@@ -32,6 +32,9 @@ ENV = "MFPM_JAX_SOLVER"  # "superlu" forces the fallback (PARDISO treated as abs
 DIRECT_MAX_DOFS = 600_000
 DIRECT_MAX_DOFS_3D = 6_000
 PARDISO_MAX_DOFS_3D = 10_000
+# PARDISO factors in mixed precision (a float32 LU, float64-refined solves; _pardiso.py) from
+# this many unknowns: below it the factor is cheap and the refinement's extra solves are not.
+MIXED_MIN_DOFS = 2_000
 BLOCK_PARTICLES = 1250  # particles per block-Jacobi group (fastest of 1.2k / 2.5k at Lame 30k)
 
 CACHE = FactorCache()  # the process's factor cache (all solvers)
@@ -125,6 +128,9 @@ class HostSolver:
         self.block_workers = None
         # PARDISO solves: MKL threads in the calling thread (None: MKL's count).
         self.solve_threads = None
+        # PARDISO: a mixed-precision factor (True), float64 (False), or by size (None:
+        # from MIXED_MIN_DOFS unknowns). Many solves per factor favour float64.
+        self.mixed = None
         self.groups = None
         if self.method == "block_jacobi":
             self.groups = groups_of(points, pattern.shape[0] // dim, dim, BLOCK_PARTICLES)
@@ -153,7 +159,8 @@ class HostSolver:
         if m == "superlu":
             return _singular_hint(SuperLUFactor, A)
         if m == "pardiso":
-            return _singular_hint(_pardiso.checked_factor, A, self._ordering)
+            mixed = A.shape[0] >= MIXED_MIN_DOFS if self.mixed is None else self.mixed
+            return _singular_hint(_pardiso.checked_factor, A, self._ordering, single=mixed)
         kw = {"rtol": self.rtol, "restart": self.restart, "maxiter": self.maxiter}
         if m == "ilu_gmres":
             return IluGmresFactor(A, **kw)
@@ -207,9 +214,9 @@ class HostSolver:
         return fac.solve(b, trans)
 
 
-def _singular_hint(make, *args):
+def _singular_hint(make, *args, **kwargs):
     try:
-        return make(*args)
+        return make(*args, **kwargs)
     except np.linalg.LinAlgError as err:
         raise np.linalg.LinAlgError(
             f"the collocation matrix is singular ({err}); check that every boundary set has "

@@ -18,6 +18,15 @@ with the last factor once the ordering has let it go. The scaling and matching o
 were computed from the first values: a later factor with perturbed pivots is redone with an
 analysis of its own values (on a handle of its own, with the kept permutation,
 ``iparm(5) = 1``), and :func:`checked_factor`'s checks apply to every factor either way.
+
+Mixed precision (``single=True``): the LU is computed and stored in float32 (``iparm(28) = 1``),
+which takes 0.55-0.6x the time and 0.65x the memory of the float64 factor on the project's 2D
+and 3D matrices, and every solve is refined in float64 (residual ``b - A x`` with the float64
+``A``, correction by the float32 factor) until the normwise backward error is at float64's
+level (``REFINE_ETA``). Each refinement step gains about ``cond(A) * 2^-24``; where a step gains
+less than ``REFINE_GAIN`` the matrix is too ill-conditioned for it, and the factor redoes itself
+in float64 (``precision`` then says so) and solves again, so a solve's answer is a float64
+solve's either way (benchmarks/README.md, "Mixed-precision factors").
 """
 
 from __future__ import annotations
@@ -46,6 +55,9 @@ __all__ = [
 _LIB = None
 _LOAD_ERROR: str | None = None
 PERTURBED_MAX = 0  # perturbed pivots tolerated before the caller falls back to SuperLU
+REFINE_ETA = 1e-15  # backward error a mixed-precision solve refines to (its floor: ~1e-16)
+REFINE_GAIN = 0.1  # least reduction of the backward error per refinement step
+REFINE_MAX = 8  # refinement steps before a mixed-precision factor redoes itself in float64
 
 
 def _candidates():
@@ -312,25 +324,40 @@ class PardisoFactor:
         fill: nnz(L + U) / nnz(A).
         reused_ordering: the permutation came from ``ordering`` (not computed here).
         reused_analysis: only the numeric factorisation ran, on ``ordering``'s analysis.
+        precision: ``"double"``, or ``"mixed"`` for a float32 factor whose solves are refined
+            in float64 (``single=True``; module docstring).
+        refinements: refinement steps the last solve took (0 for a float64 factor).
     """
 
-    def __init__(self, A, ordering: Ordering | None = None, spd: bool = False):
+    def __init__(
+        self, A, ordering: Ordering | None = None, spd: bool = False, single: bool = False
+    ):
         lib = _load()
         if lib is None:
             raise PardisoError(_LOAD_ERROR)
         self.MTYPE = 2 if spd else 11
         self._nnz_full = A.nnz
+        self.precision, self.refinements, self._spd = ("mixed" if single else "double"), 0, spd
+        self._swap = threading.RLock()  # a mixed factor's solves and its switch to float64
+        if single:  # the float64 matrix the solves are refined with, and its norm
+            self._A = A.tocsr().astype(np.float64, copy=True)
+            self._norm = float(abs(self._A).sum(axis=1).max())
         A = (sp.triu(A, format="csr") if spd else A.tocsr()).copy()
         A.sort_indices()
         n = A.shape[0]
         self.n = n
-        self._a = np.ascontiguousarray(A.data, np.float64)
+        self._a = np.ascontiguousarray(A.data, np.float32 if single else np.float64)
         ia = np.ascontiguousarray(A.indptr, np.int32)
         ja = np.ascontiguousarray(A.indices, np.int32)
         self._handle, self._mnum = None, 0
         self.reused_analysis = False
         shared = None if ordering is None else ordering.handle
-        if shared is not None and shared.mtype == self.MTYPE and shared.n == n:
+        if (
+            shared is not None
+            and shared.mtype == self.MTYPE
+            and shared.n == n
+            and shared.iparm[27] == int(single)
+        ):
             same = np.array_equal(shared.ia, ia) and np.array_equal(shared.ja, ja)
             try:
                 if same and self._numeric_on(shared) and self.perturbed == 0:
@@ -347,6 +374,7 @@ class PardisoFactor:
         ip[10] = 0 if spd else 1  # scaling (nonsymmetric default)
         ip[12] = 0 if spd else 1  # weighted matching (nonsymmetric default)
         ip[17] = -1  # report nnz(L + U) in iparm(18)
+        ip[27] = int(single)  # the factor in float32
         ip[34] = 1  # zero-based indices
         self._perm = np.zeros(n, np.int32)
         reuse = ordering is not None and ordering.perm is not None
@@ -384,6 +412,9 @@ class PardisoFactor:
     def _factored(self, ip):
         self.perturbed = int(ip[13])
         self.nbytes = 1024 * (int(max(ip[15], 0)) + int(max(ip[16], 0)))
+        if self.precision == "mixed":  # and the float64 matrix kept for the refinement
+            A = self._A
+            self.nbytes += A.data.nbytes + A.indices.nbytes + A.indptr.nbytes
         self.fill = float(ip[17]) / max(self._nnz_full, 1)
 
     def _check(self, err: int, phase: int) -> None:
@@ -396,10 +427,22 @@ class PardisoFactor:
     def solve(self, b, transpose: bool = False) -> np.ndarray:
         """``A x = b`` (or ``A^T x = b``); ``b``: ``[n]`` or ``[n, r]``."""
         b = np.asarray(b, np.float64)
+        if self.precision != "mixed":
+            return self._solve(b, transpose)
+        with self._swap:
+            if self.precision == "mixed":
+                x = self._refined(b, transpose)
+                if x is not None:
+                    return x
+                self._to_double()  # too ill-conditioned for a float32 factor
+        return self._solve(b, transpose)
+
+    def _solve(self, b, transpose):
+        """One PARDISO solve (phase 33) in the factor's precision."""
         cols = b.reshape(self.n, -1)
         nrhs = cols.shape[1]
         # PARDISO takes several right-hand sides column after column (Fortran order).
-        bf = np.asfortranarray(cols)
+        bf = np.asfortranarray(cols, self._a.dtype)
         xf = np.zeros_like(bf, order="F")
         h = self._handle
         if h is None:
@@ -412,7 +455,42 @@ class PardisoFactor:
             self._iparm[11] = 0
         if err != 0:
             raise PardisoError(f"PARDISO phase 33 failed: error {err} ({_ERRORS.get(err, '')})")
-        return np.ascontiguousarray(xf).reshape(b.shape)
+        return np.ascontiguousarray(xf, np.float64).reshape(b.shape)
+
+    def _refined(self, b, transpose):
+        """The float32 factor's solve refined in float64 to ``REFINE_ETA``, or None when a
+        step gains less than ``REFINE_GAIN`` (or ``REFINE_MAX`` steps do not get there)."""
+        A = self._A.T if transpose else self._A
+        scale = np.abs(b).max(axis=0)
+        scale = np.where(scale > 0, scale, 1.0)
+        x = self._solve(b / scale, transpose) * scale  # scaled: no float32 over/underflow
+        prev = np.inf
+        for step in range(REFINE_MAX + 1):
+            r = b - A @ x
+            eta = np.abs(r).max(axis=0) / (
+                self._norm * np.abs(x).max(axis=0) + np.abs(b).max(axis=0) + 1e-300
+            )
+            worst = float(np.max(eta))
+            if worst <= REFINE_ETA:
+                self.refinements = step
+                return x
+            if step == REFINE_MAX or not worst <= REFINE_GAIN * prev:  # NaN: not <=
+                return None
+            prev = worst
+            s = np.abs(r).max(axis=0)
+            s = np.where(s > 0, s, 1.0)
+            x = x + self._solve(r / s, transpose) * s
+
+    def _to_double(self):
+        """Replace the float32 factor by a float64 one (a pattern's analysis of its own)."""
+        A = self._A
+        self.close()
+        double = PardisoFactor(A, spd=self._spd)
+        self._a, self._perm, self._iparm = double._a, double._perm, double._iparm
+        self._handle, self._mnum = double._handle, double._mnum
+        double._handle = None  # the handle is now this factor's
+        self.perturbed, self.nbytes, self.fill = double.perturbed, double.nbytes, double.fill
+        self.precision, self.refinements, self._A = "double", 0, None
 
     def close(self) -> None:
         """Free this factor's memory in PARDISO now (its slot; the handle with its last
@@ -432,7 +510,11 @@ PARDISO_CHECK_RTOL = 1e-10  # largest backward error accepted from a PARDISO fac
 
 
 def checked_factor(
-    A, ordering: Ordering | None = None, rtol: float | None = None, fallback: bool = True
+    A,
+    ordering: Ordering | None = None,
+    rtol: float | None = None,
+    fallback: bool = True,
+    single: bool = False,
 ):
     """A PARDISO factor of ``A`` that passed its checks, else a SuperLU factor.
 
@@ -441,13 +523,15 @@ def checked_factor(
     backward error on a random right-hand side exceeds ``rtol`` (``PARDISO_CHECK_RTOL``), is
     discarded and the matrix is factorised by SuperLU, which pivots. With ``fallback=False``
     None is returned instead: a caller on another thread than the factor cache's leaves the
-    SuperLU factor to that thread (``_cache.py``).
+    SuperLU factor to that thread (``_cache.py``). ``single=True`` makes a mixed-precision
+    factor (:class:`PardisoFactor`); the check's solve is then a refined one, and it redoes
+    the factor in float64 if the refinement does not converge.
     """
     from ._superlu import SuperLUFactor, backward_error
 
     rtol = PARDISO_CHECK_RTOL if rtol is None else rtol
     try:
-        fac = PardisoFactor(A, ordering)
+        fac = PardisoFactor(A, ordering, single=single)
     except PardisoError as err:
         reason = str(err)
     else:
