@@ -16,6 +16,8 @@ python benchmarks/probes.py warm_resolve [8000]  # Kirsch: solve_static with a n
 python benchmarks/probes.py neighbours_cost  # the neighbour stage of four scenes' discretize
 python benchmarks/probes.py pardiso_orderings kirsch-16000  # PARDISO ordering/matching variants
 python benchmarks/probes.py pardiso_memory kirsch-16000  # RSS as shared-analysis factors go
+python benchmarks/probes.py mixed_precision 4000,16000 [4]  # Kirsch solve: float64 / mixed LU
+python benchmarks/probes.py fem_mixed 13000,53000  # P2 graded: float64 / mixed Cholesky
 """
 
 import sys
@@ -592,6 +594,73 @@ def pardiso_memory():
     print(f"analysis dropped {rss():.0f} MB")
 
 
+def mixed_precision():
+    """Kirsch ``run(order=p)``: the warm solve (a fresh factor each run) with PARDISO's float64
+    LU and with the mixed-precision one, alternated, medians of 3, and the errors of each."""
+    from mfpm_jax._linsolve import _host
+
+    jax.config.update("jax_enable_x64", True)
+    sizes = [int(float(v)) for v in (sys.argv[2] if len(sys.argv) > 2 else "4000,16000").split(",")]
+    order = int(sys.argv[3]) if len(sys.argv) > 3 else 4
+    for n in sizes:
+        sc, out = mf.scenes.kirsch(n=n), {}
+        for _ in range(3):
+            for mode, limit in (("float64", 10**12), ("mixed", 0)):
+                _host.MIXED_MIN_DOFS = limit
+                for _ in range(2):  # the second run: no compile, no cached factor
+                    r = sc.run(order=order)
+                    r["_disc"].structure.solver.clear()
+                e = r["errors"]
+                out.setdefault(mode, []).append(
+                    (r["timings"]["solve"], e["sif_error"], e["displacement_l2"])
+                )
+        t = {m: float(np.median([v[0] for v in rows])) for m, rows in out.items()}
+        for m, rows in out.items():
+            print(
+                f"N {r['n_particles']} order {order} {m:7s}: warm solve {t[m]:.3f} s "
+                f"(runs {[round(v[0], 3) for v in rows]}), sif_error {rows[0][1]:.10e}, "
+                f"displacement_l2 {rows[0][2]:.10e}"
+            )
+        print(f"  float64 / mixed = {t['float64'] / t['mixed']:.2f}")
+
+
+def fem_mixed():
+    """``fem_kirsch.py``'s P2 graded solve with PARDISO's float64 Cholesky and with the
+    float32 one refined in float64, alternated, medians of 3."""
+    import os
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import fem_kirsch
+
+    pardiso = fem_kirsch._pardiso_module()
+    single = [False]
+
+    def spd_solve(K, f, solver="auto"):
+        fac = pardiso.PardisoFactor(K, spd=True, single=single[0])
+        try:
+            return fac.solve(f), f"PARDISO Cholesky, {fac.precision}"
+        finally:
+            fac.close()
+
+    fem_kirsch.spd_solve = spd_solve
+    sizes = [
+        int(float(v)) for v in (sys.argv[2] if len(sys.argv) > 2 else "13000,53000").split(",")
+    ]
+    for n in sizes:
+        out = {}
+        for _ in range(3):
+            for s in (False, True):
+                single[0] = s
+                r = fem_kirsch.solve_kirsch_fem(n, order=2, graded=True)
+                out.setdefault(s, []).append((r["timings"]["solve"], r["timings"]["total"]))
+        for s, rows in out.items():
+            ts, tt = np.median(rows, axis=0)
+            print(
+                f"P2 graded {r['n_dofs']} dofs, {'mixed' if s else 'float64'}: solve {ts:.4f} s, "
+                f"total {tt:.4f} s, sif_error {r['sif_error']:.4e}"
+            )
+
+
 if __name__ == "__main__":
     probes = {
         "annulus_order": annulus_order,
@@ -610,5 +679,7 @@ if __name__ == "__main__":
         "neighbours_cost": neighbours_cost,
         "pardiso_orderings": pardiso_orderings,
         "pardiso_memory": pardiso_memory,
+        "mixed_precision": mixed_precision,
+        "fem_mixed": fem_mixed,
     }
     probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()

@@ -21,11 +21,14 @@ nnz(A), peak RSS, relative residuals and GMRES iterations.
         --threads=2 --timeout=1800                           # blocks side by side or not
     python benchmarks/solvers.py table lame-50000 --solvers=block_jacobi_g1250,block_jacobi_g600 \
         --threads=2 --solves=1                               # block size
+    python benchmarks/solvers.py table kirsch-16000 --solvers=pardiso,pardiso_mixed  # precision
 
 ``block_jacobi_1level`` is block Jacobi without its coarse correction (``HostSolver.coarse``),
 ``block_jacobi_serial`` factors and solves its blocks one after another, with MKL's threads
 inside each (``HostSolver.block_workers = 1``; the default runs one block per thread).
 ``block_jacobi_g<m>`` uses groups of m particles instead of ``_host.BLOCK_PARTICLES``.
+``pardiso`` is PARDISO's float64 LU, ``pardiso_mixed`` its float32 LU with float64-refined
+solves (``HostSolver.mixed``; the library picks it by size, ``_host.MIXED_MIN_DOFS``).
 ``--solves=`` sets how many solves (and transposed solves) each cell times (default 3).
 
 Threads: ``MKL_NUM_THREADS`` / ``OMP_NUM_THREADS`` set in the child process.
@@ -120,8 +123,10 @@ def cell(name, solver, threads, solves=3):
     class P:  # the pattern interface HostSolver needs
         shape, indptr, indices = A.shape, A.indptr, A.indices
 
-    variant = solver if solver.startswith("block_jacobi_") else None
-    host = _host.HostSolver(P, "block_jacobi" if variant else solver, dim, points=pts)
+    variant = solver if solver.startswith(("block_jacobi_", "pardiso_")) else None
+    base = "block_jacobi" if solver.startswith("block_jacobi_") else solver.split("_")[0]
+    host = _host.HostSolver(P, base if variant else solver, dim, points=pts)
+    host.mixed = variant == "pardiso_mixed"  # a fixed precision, whatever the size picks
     host.coarse = variant != "block_jacobi_1level"
     if variant == "block_jacobi_serial":
         host.block_workers = 1
@@ -146,6 +151,8 @@ def cell(name, solver, threads, solves=3):
     note = getattr(fac, "fallback_reason", "")
     if variant and variant.startswith("block_jacobi_g"):
         note = f"{len(host.groups)} groups, factor {fac.nbytes / 1e9:.2f} GB counted; " + note
+    if variant == "pardiso_mixed":  # refinements: of the last solve (a transposed one)
+        note = f"{fac.precision}, {fac.refinements} refinement steps; " + note
     out = {
         "matrix": name,
         "n_dofs": A.shape[0],

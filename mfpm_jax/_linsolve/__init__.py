@@ -26,12 +26,13 @@ Solvers (``solver=`` of ``discretize``; factor classes, one module each, with
 - ``"amg"``: GMRES with pyamg's nonsymmetric smoothed aggregation (``_amg.py``; needs pyamg).
 - Aliases: ``"direct"`` (PARDISO where it loads, else SuperLU), ``"iterative"`` (ILU-GMRES).
 - ``"auto"`` (:func:`choose`): 2D direct up to ``DIRECT_MAX_DOFS`` = 600k unknowns
-  (ILU-GMRES beyond); 3D direct up to ``PARDISO_MAX_DOFS_3D`` = 10k with PARDISO or
+  (ILU-GMRES beyond); 3D direct up to ``PARDISO_MAX_DOFS_3D`` = 20k with PARDISO or
   ``DIRECT_MAX_DOFS_3D`` = 6k with SuperLU, block-Jacobi GMRES beyond. Measured (1 thread,
   CPU time, factor + solve): PARDISO is 4.5x / 4.4x faster than SuperLU on Kirsch 16k / 64k,
   and its transposed solve costs 2 % of a factorisation; in 3D block Jacobi overtakes
-  PARDISO between 7.3k and 16.9k dofs (Lame k = 60). A gradient adds one transposed solve,
-  which is nearly free with a direct factor and a whole GMRES run with block Jacobi.
+  mixed-precision PARDISO between 16.9k and 30.3k dofs (Lame k = 60). A gradient adds one
+  transposed solve, which is nearly free with a direct factor and a whole GMRES run with
+  block Jacobi.
 
 ``MFPM_JAX_SOLVER=superlu`` in the environment hides PARDISO (CI runs the solver tests both
 ways). The crossovers and the solver table: ``benchmarks/solvers.py`` and the "Linear solvers"
