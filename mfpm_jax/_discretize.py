@@ -360,9 +360,9 @@ def discretize(
             "Interior-only boundary stencils").
         solver: ``"auto"``, ``"pardiso"``, ``"superlu"``, ``"ilu_gmres"``, ``"block_jacobi"``,
             ``"amg"``, or the aliases ``"direct"`` (PARDISO where MKL loads, else SuperLU) and
-            ``"iterative"`` (ILU-GMRES). ``"auto"``: 2D direct up to 600k unknowns, ILU-GMRES
-            beyond; 3D direct up to 20k (PARDISO) or 6k (SuperLU), block Jacobi beyond; see
-            ``mfpm_jax/_linsolve/__init__.py``.
+            ``"iterative"`` (ILU-GMRES). ``"auto"``: 2D direct up to 1.2M unknowns (PARDISO)
+            or 600k (SuperLU), ILU-GMRES beyond; 3D direct up to 20k (PARDISO) or 6k
+            (SuperLU), block Jacobi beyond; see ``mfpm_jax/_linsolve/__init__.py``.
 
     Returns:
         :class:`Discretization`. Singular stencils raise ``ValueError`` naming the particles.

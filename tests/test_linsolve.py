@@ -97,7 +97,10 @@ def test_every_solver_agrees_with_superlu_plain_and_transposed(system):
     cache.close()
 
 
-@pytest.mark.parametrize("solver", SOLVERS + ["block_jacobi, several groups"])
+@pytest.mark.parametrize(
+    "solver",
+    SOLVERS + ["block_jacobi, several groups"] + (["pardiso, mixed"] if HAVE_PARDISO else []),
+)
 def test_gradients_through_solve_static_match_central_differences(solver, monkeypatch):
     # The scene's k = 21: on k = 13 at N = 300, pyamg's nonsymmetric smoothed aggregation
     # stalls (GMRES at relative residual 2 after 154 iterations).
@@ -105,6 +108,9 @@ def test_gradients_through_solve_static_match_central_differences(solver, monkey
     if grouped:
         monkeypatch.setattr(_host, "BLOCK_PARTICLES", 150)
         solver = "block_jacobi"
+    if solver.endswith("mixed"):  # 1 800 unknowns: below the size that picks it
+        monkeypatch.setattr(_host, "MIXED_MIN_DOFS", 0)
+        solver = "pardiso"
     disc = mf.discretize(mf.scenes.kirsch(n=900).problem, k=21, weights="kernel", solver=solver)
     assert disc.structure.solver.method == solver
     if grouped:
@@ -126,8 +132,9 @@ def test_gradients_through_solve_static_match_central_differences(solver, monkey
 def test_auto_picks_the_documented_solver(monkeypatch):
     direct = "pardiso" if HAVE_PARDISO else "superlu"
     L = _host
-    assert L.choose("auto", 2, L.DIRECT_MAX_DOFS) == direct
-    assert L.choose("auto", 2, L.DIRECT_MAX_DOFS + 1) == "ilu_gmres"
+    limit = L.PARDISO_MAX_DOFS_2D if HAVE_PARDISO else L.DIRECT_MAX_DOFS
+    assert L.choose("auto", 2, limit) == direct
+    assert L.choose("auto", 2, limit + 1) == "ilu_gmres"
     limit = L.PARDISO_MAX_DOFS_3D if HAVE_PARDISO else L.DIRECT_MAX_DOFS_3D
     assert L.choose("auto", 3, limit) == direct
     assert L.choose("auto", 3, limit + 1) == "block_jacobi"
@@ -135,6 +142,7 @@ def test_auto_picks_the_documented_solver(monkeypatch):
     monkeypatch.setenv(L.ENV, "superlu")  # the forced fallback
     assert L.choose("auto", 2, 1000) == "superlu" and not L.available("pardiso")
     assert L.choose("auto", 3, L.DIRECT_MAX_DOFS_3D + 1) == "block_jacobi"
+    assert L.choose("auto", 2, L.DIRECT_MAX_DOFS + 1) == "ilu_gmres"
     with pytest.raises(ValueError, match="'pardiso' is not available"):
         L.choose("pardiso", 2, 1000)
     with pytest.raises(ValueError, match="'lu' is not a solver.*superlu"):

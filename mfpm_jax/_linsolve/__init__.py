@@ -25,14 +25,14 @@ Solvers (``solver=`` of ``discretize``; factor classes, one module each, with
   factored and applied side by side, one per thread of ``_pardiso.pool``.
 - ``"amg"``: GMRES with pyamg's nonsymmetric smoothed aggregation (``_amg.py``; needs pyamg).
 - Aliases: ``"direct"`` (PARDISO where it loads, else SuperLU), ``"iterative"`` (ILU-GMRES).
-- ``"auto"`` (:func:`choose`): 2D direct up to ``DIRECT_MAX_DOFS`` = 600k unknowns
-  (ILU-GMRES beyond); 3D direct up to ``PARDISO_MAX_DOFS_3D`` = 20k with PARDISO or
-  ``DIRECT_MAX_DOFS_3D`` = 6k with SuperLU, block-Jacobi GMRES beyond. Measured (1 thread,
-  CPU time, factor + solve): PARDISO is 4.5x / 4.4x faster than SuperLU on Kirsch 16k / 64k,
-  and its transposed solve costs 2 % of a factorisation; in 3D block Jacobi overtakes
-  mixed-precision PARDISO between 16.9k and 30.3k dofs (Lame k = 60). A gradient adds one
-  transposed solve, which is nearly free with a direct factor and a whole GMRES run with
-  block Jacobi.
+- ``"auto"`` (:func:`choose`): 2D direct up to ``PARDISO_MAX_DOFS_2D`` = 1.2M unknowns with
+  PARDISO or ``DIRECT_MAX_DOFS`` = 600k with SuperLU (ILU-GMRES beyond); 3D direct up to
+  ``PARDISO_MAX_DOFS_3D`` = 20k with PARDISO or ``DIRECT_MAX_DOFS_3D`` = 6k with SuperLU,
+  block-Jacobi GMRES beyond. Measured (1 thread, CPU time, factor + solve): PARDISO is
+  4.5x / 4.4x faster than SuperLU on Kirsch 16k / 64k, and its transposed solve costs 2 % of
+  a factorisation; in 3D block Jacobi overtakes mixed-precision PARDISO between 16.9k and
+  30.3k dofs (Lame k = 60). A gradient adds one transposed solve, which is nearly free with
+  a direct factor and a whole GMRES run with block Jacobi.
 
 ``MFPM_JAX_SOLVER=superlu`` in the environment hides PARDISO (CI runs the solver tests both
 ways). The crossovers and the solver table: ``benchmarks/solvers.py`` and the "Linear solvers"
@@ -48,6 +48,7 @@ from ._host import (
     DIRECT_MAX_DOFS_3D,
     ENV,
     MIXED_MIN_DOFS,
+    PARDISO_MAX_DOFS_2D,
     PARDISO_MAX_DOFS_3D,
     SOLVERS,
     HostSolver,
@@ -71,6 +72,7 @@ __all__ = [
     "ENV",
     "DIRECT_MAX_DOFS",
     "DIRECT_MAX_DOFS_3D",
+    "PARDISO_MAX_DOFS_2D",
     "PARDISO_MAX_DOFS_3D",
     "MIXED_MIN_DOFS",
     "BLOCK_PARTICLES",

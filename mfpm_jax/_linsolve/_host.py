@@ -24,14 +24,19 @@ SOLVERS = ("superlu", "pardiso", "ilu_gmres", "block_jacobi", "amg")
 ALIASES = {"direct": None, "iterative": "ilu_gmres"}
 ENV = "MFPM_JAX_SOLVER"  # "superlu" forces the fallback (PARDISO treated as absent)
 
-# The automatic choice (``choose``). 2D: direct up to DIRECT_MAX_DOFS unknowns, ILU-GMRES
-# beyond. 3D: direct up to DIRECT_MAX_DOFS_3D (SuperLU) or PARDISO_MAX_DOFS_3D (PARDISO),
-# block-Jacobi GMRES beyond. Lame k = 60, factor + one solve, wall s, 1 / 2 threads (PARDISO
-# mixed precision / block Jacobi with PARDISO blocks): 0.91 / 1.27 and 0.68 / 0.81 at 7.3k
-# dofs, 2.75 / 3.10 and 1.96 / 2.57 at 16.9k, 8.24 / 6.06 and 4.97 / 4.97 at 30.3k; the
+# The automatic choice (``choose``). 2D: direct up to DIRECT_MAX_DOFS (SuperLU) or
+# PARDISO_MAX_DOFS_2D (PARDISO) unknowns, ILU-GMRES beyond. At Kirsch order 4 with 1.0M
+# unknowns the mixed-precision PARDISO solve took 53 s and 12.5 GB peak on 2 threads, while
+# ILU-GMRES's incomplete factor alone ran past 16 min at 14 GB; at 2.0M the direct run passed
+# 19 GB (benchmarks/README.md, "Kirsch at 1M unknowns"). 3D: direct up to DIRECT_MAX_DOFS_3D
+# (SuperLU) or PARDISO_MAX_DOFS_3D (PARDISO), block-Jacobi GMRES beyond. Lame k = 60, factor +
+# one solve, wall s, 1 / 2 threads (PARDISO mixed precision / block Jacobi with PARDISO
+# blocks): 0.91 / 1.27 and 0.68 / 0.81 at 7.3k dofs, 2.75 / 3.10 and 1.96 / 2.57 at 16.9k,
+# 8.24 / 6.06 and 4.97 / 4.97 at 30.3k; the
 # log-interpolated crossover is ~20k dofs on 1 thread, ~30k on 2 (benchmarks/README.md,
 # "Mixed-precision factors"). A gradient's transposed solve moves it further up.
 DIRECT_MAX_DOFS = 600_000
+PARDISO_MAX_DOFS_2D = 1_200_000
 DIRECT_MAX_DOFS_3D = 6_000
 PARDISO_MAX_DOFS_3D = 20_000
 # PARDISO factors in mixed precision (a float32 LU, float64-refined solves; _pardiso.py) from
@@ -78,7 +83,8 @@ def choose(name: str, dim: int, ndof: int) -> str:
     if name == "auto":
         direct = default_direct()
         if dim < 3:
-            return direct if ndof <= DIRECT_MAX_DOFS else "ilu_gmres"
+            limit = PARDISO_MAX_DOFS_2D if direct == "pardiso" else DIRECT_MAX_DOFS
+            return direct if ndof <= limit else "ilu_gmres"
         limit = PARDISO_MAX_DOFS_3D if direct == "pardiso" else DIRECT_MAX_DOFS_3D
         return direct if ndof <= limit else "block_jacobi"
     if not available(name):
