@@ -138,15 +138,23 @@ NOT_TRACEABLE = (
 
 # Peak resident bytes per entry of the block pattern (N k dim^2 entries), and a fixed part for
 # the JAX runtime and compiled kernels: fitted so that the estimate bounds the peak resident
-# sets of the Kirsch (2D, k = 21, direct) and Lame (3D, k = 60) runs from above
-# (benchmarks/README.md, "CLI memory estimate").
+# sets of the Kirsch (2D, k = 21, SuperLU) and Lame (3D, k = 60) runs from above, and in 2D
+# with PARDISO (its mixed-precision LU) those of Kirsch at orders 2 and 4 (benchmarks/README.md,
+# "CLI memory estimate").
 BYTES_PER_ENTRY = 800
+BYTES_PER_ENTRY_2D_PARDISO = 300
 BASE_BYTES = 6e8
 
 
-def memory_estimate(n: int, k: int, dim: int) -> float:
-    """Upper estimate in bytes of a scene run's peak memory from N, k and the dimension."""
-    return BASE_BYTES + BYTES_PER_ENTRY * float(n) * float(k) * dim * dim
+def memory_estimate(n: int, k: int, dim: int, pardiso: bool | None = None) -> float:
+    """Upper estimate in bytes of a scene run's peak memory from N, k and the dimension;
+    ``pardiso``: whether the direct solver is PARDISO (None: whether it loads here)."""
+    if pardiso is None:
+        from ._linsolve import available
+
+        pardiso = available("pardiso")
+    per = BYTES_PER_ENTRY_2D_PARDISO if pardiso and dim < 3 else BYTES_PER_ENTRY
+    return BASE_BYTES + per * float(n) * float(k) * dim * dim
 
 
 def available_memory() -> float | None:

@@ -101,6 +101,24 @@ def test_bad_arguments_exit_2_with_one_line_before_any_work(
     _one_line_error(capsys, phrase)
 
 
+def test_memory_check_admits_what_the_direct_solver_fits(capsys, monkeypatch):
+    # Kirsch at 200k particles (order 4, k = 37) peaks at about 5 GB with PARDISO's
+    # mixed-precision LU (benchmarks/README.md, "CLI memory estimate"): 12 GB available must
+    # admit it; with SuperLU, whose fill needs far more, the same run is refused up front.
+    from mfpm_jax import _checks, _linsolve
+
+    monkeypatch.setattr(_checks, "available_memory", lambda: 12e9)
+    ran = []
+    monkeypatch.setattr(_cli, "_run", lambda args: ran.append(args.n) or 0)
+    had_pardiso = _linsolve.available("pardiso")
+    if had_pardiso:
+        assert main(["kirsch", "--n", "200000"]) == 0 and ran == [200000]
+    monkeypatch.setenv(_linsolve.ENV, "superlu")
+    assert main(["kirsch", "--n", "200000"]) == 2
+    assert "more than the memory available now" in capsys.readouterr().err
+    assert ran == ([200000] if had_pardiso else [])  # the refused run did not start
+
+
 @pytest.mark.parametrize("flag,module", [("--vtk", "meshio"), ("--plot", "matplotlib")])
 def test_missing_extra_is_refused_before_the_run(flag, module, tmp_path, capsys, monkeypatch):
     find_spec = _cli.importlib.util.find_spec
