@@ -482,6 +482,9 @@ def test_pardiso_mixed_precision_solves_refine_to_a_float64_backward_error(monke
         assert _eta(M, x, b).max() <= _pardiso.REFINE_ETA, _eta(M, x, b)
         np.testing.assert_allclose(x, d.solve(b, trans), rtol=0, atol=1e-13 * np.abs(x).max())
     np.testing.assert_allclose(f.solve(b[:, 1]), f.solve(b)[:, 1], atol=1e-14)
+    bad = b.copy()
+    bad[0, 0] = np.nan  # a NaN load gives NaNs, and keeps the float32 factor
+    assert np.isnan(f.solve(bad)).any() and f.precision == "mixed"
     # A float64 factor of the pattern does not join the float32 analysis (nor the reverse).
     order = _pardiso.Ordering()
     g = _pardiso.PardisoFactor(A, order, single=True)

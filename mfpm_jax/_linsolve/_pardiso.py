@@ -427,8 +427,8 @@ class PardisoFactor:
     def solve(self, b, transpose: bool = False) -> np.ndarray:
         """``A x = b`` (or ``A^T x = b``); ``b``: ``[n]`` or ``[n, r]``."""
         b = np.asarray(b, np.float64)
-        if self.precision != "mixed":
-            return self._solve(b, transpose)
+        if self.precision != "mixed" or not np.isfinite(b).all():
+            return self._solve(b, transpose)  # a non-finite b: its NaNs, not a float64 factor
         with self._swap:
             if self.precision == "mixed":
                 x = self._refined(b, transpose)
