@@ -18,6 +18,7 @@ python benchmarks/probes.py pardiso_orderings kirsch-16000  # PARDISO ordering/m
 python benchmarks/probes.py pardiso_memory kirsch-16000  # RSS as shared-analysis factors go
 python benchmarks/probes.py mixed_precision 4000,16000 [4]  # Kirsch solve: float64 / mixed LU
 python benchmarks/probes.py fem_mixed 13000,53000  # P2 graded: float64 / mixed Cholesky
+python benchmarks/probes.py incompressible [4000]  # plane strain nu -> 0.5: when float32 fails
 """
 
 import sys
@@ -661,6 +662,29 @@ def fem_mixed():
             )
 
 
+def incompressible():
+    """Kirsch (order 4) in plane strain with nu towards 0.5: which solves the mixed-precision
+    factor refines, and from which nu its refinement stalls and the pattern goes float64."""
+    jax.config.update("jax_enable_x64", True)
+    n = int(float(sys.argv[2])) if len(sys.argv) > 2 else 4000
+    p = mf.scenes.kirsch(n=n).problem
+    strain = mf.Material(E=1e5, nu=0.3, plane="strain")
+    disc = mf.discretize(mf.Problem(p.cloud, strain, p.bcs), weights="kernel", order=4)
+    host = disc.structure.solver
+    for nu in (0.3, 0.45, 0.49, 0.495, 0.499, 0.4999):
+        host.clear()
+        host.mixed = None  # by size, as a fresh discretisation has it
+        t0 = time.perf_counter()
+        u = np.asarray(
+            mf.solve_static(disc, material=mf.Material(E=1e5, nu=nu, plane="strain")).displacement
+        )
+        print(
+            f"N {disc.n} nu {nu}: solve {time.perf_counter() - t0:.3f} s, "
+            f"{'float64 after a stalled refinement' if host.mixed is False else 'mixed'}, "
+            f"finite {bool(np.isfinite(u).all())}"
+        )
+
+
 if __name__ == "__main__":
     probes = {
         "annulus_order": annulus_order,
@@ -681,5 +705,6 @@ if __name__ == "__main__":
         "pardiso_memory": pardiso_memory,
         "mixed_precision": mixed_precision,
         "fem_mixed": fem_mixed,
+        "incompressible": incompressible,
     }
     probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()

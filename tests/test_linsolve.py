@@ -527,6 +527,38 @@ def test_pardiso_mixed_precision_redoes_an_ill_conditioned_factor_in_float64():
 
 
 @needs_pardiso
+def test_host_solver_goes_float64_for_a_pattern_too_ill_conditioned_for_float32(monkeypatch):
+    A = _ill_conditioned()
+
+    class P:
+        shape, indptr, indices = A.shape, A.indptr, A.indices
+
+    cache = FactorCache()
+    host = HostSolver(P, "pardiso", 2, cache=cache)
+    host.mixed = True
+    f = host.factor(A.data)  # its check's solve stalls: float64, and so the pattern
+    assert f.refine_failed and f.precision == "double" and host.mixed is False
+    g = host.factor(A.data * 1.5)  # new values go straight to float64
+    assert g.precision == "double" and not g.refine_failed
+    b = np.random.default_rng(5).standard_normal(A.shape[0])
+    assert _eta(1.5 * A, host.solve(A.data * 1.5, b), b) <= 1e-15
+    # A stall in a later solve (not the check's) turns the pattern to float64 as well.
+    well = _nonsymmetric()
+
+    class Q:
+        shape, indptr, indices = well.shape, well.indptr, well.indices
+
+    other = HostSolver(Q, "pardiso", 2, cache=cache)
+    other.mixed = True
+    assert other.factor(well.data).precision == "mixed"
+    monkeypatch.setattr(_pardiso, "REFINE_GAIN", 0.0)  # every refinement step now "stalls"
+    x = other.solve(well.data, np.ones(well.shape[0]))
+    assert other.mixed is False and other.factor(well.data).precision == "double"
+    np.testing.assert_allclose(well @ x, np.ones(well.shape[0]), atol=1e-12)
+    cache.close()
+
+
+@needs_pardiso
 def test_host_solver_factors_in_mixed_precision_from_the_documented_size(monkeypatch):
     from mfpm_jax import _condense
 

@@ -168,7 +168,8 @@ class HostSolver:
             return _singular_hint(SuperLUFactor, A)
         if m == "pardiso":
             mixed = A.shape[0] >= MIXED_MIN_DOFS if self.mixed is None else self.mixed
-            return _singular_hint(_pardiso.checked_factor, A, self._ordering, single=mixed)
+            fac = _singular_hint(_pardiso.checked_factor, A, self._ordering, single=mixed)
+            return self._note_precision(fac)
         kw = {"rtol": self.rtol, "restart": self.restart, "maxiter": self.maxiter}
         if m == "ilu_gmres":
             return IluGmresFactor(A, **kw)
@@ -218,8 +219,19 @@ class HostSolver:
             fac.rtol, fac.restart, fac.maxiter = self.rtol, self.restart, self.maxiter
         if self.solve_threads is not None and self.method == "pardiso":
             with _pardiso.local_threads(self.solve_threads):
-                return fac.solve(b, trans)
-        return fac.solve(b, trans)
+                x = fac.solve(b, trans)
+        else:
+            x = fac.solve(b, trans)
+        self._note_precision(fac)
+        return x
+
+    def _note_precision(self, fac):
+        """A float32 factor that had to redo itself in float64 says this pattern's matrices are
+        too ill-conditioned for one (a nearly incompressible material, say): the later factors
+        go straight to float64 instead of failing their refinement one by one."""
+        if getattr(fac, "refine_failed", False):
+            self.mixed = False
+        return fac
 
 
 def _singular_hint(make, *args, **kwargs):

@@ -327,6 +327,7 @@ class PardisoFactor:
         precision: ``"double"``, or ``"mixed"`` for a float32 factor whose solves are refined
             in float64 (``single=True``; module docstring).
         refinements: refinement steps the last solve took (0 for a float64 factor).
+        refine_failed: a mixed-precision factor whose refinement stalled, now float64.
     """
 
     def __init__(
@@ -338,6 +339,7 @@ class PardisoFactor:
         self.MTYPE = 2 if spd else 11
         self._nnz_full = A.nnz
         self.precision, self.refinements, self._spd = ("mixed" if single else "double"), 0, spd
+        self.refine_failed = False
         self._swap = threading.RLock()  # a mixed factor's solves and its switch to float64
         if single:  # the float64 matrix the solves are refined with, and its norm
             self._A = A.tocsr().astype(np.float64, copy=True)
@@ -491,6 +493,7 @@ class PardisoFactor:
         double._handle = None  # the handle is now this factor's
         self.perturbed, self.nbytes, self.fill = double.perturbed, double.nbytes, double.fill
         self.precision, self.refinements, self._A = "double", 0, None
+        self.refine_failed = True
 
     def close(self) -> None:
         """Free this factor's memory in PARDISO now (its slot; the handle with its last
