@@ -633,7 +633,8 @@ def fem_mixed():
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     import fem_kirsch
 
-    pardiso = fem_kirsch._pardiso_module()
+    from mfpm_jax._linsolve import _pardiso as pardiso  # the package's: refinement needs it
+
     single = [False]
 
     def spd_solve(K, f, solver="auto"):

@@ -41,6 +41,7 @@ import threading
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 __all__ = [
     "available",
@@ -341,11 +342,12 @@ class PardisoFactor:
         self.precision, self.refinements, self._spd = ("mixed" if single else "double"), 0, spd
         self.refine_failed = False
         self._swap = threading.RLock()  # a mixed factor's solves and its switch to float64
-        if single:  # the float64 matrix the solves are refined with, and its norm
-            self._A = A.tocsr().astype(np.float64, copy=True)
-            self._norm = float(abs(self._A).sum(axis=1).max())
-        A = (sp.triu(A, format="csr") if spd else A.tocsr()).copy()
+        full = A.tocsr()
+        A = (sp.triu(full, format="csr") if spd else full).astype(np.float64, copy=True)
         A.sort_indices()
+        if single:  # the float64 matrix the solves are refined with (the whole of it)
+            self._A = full.astype(np.float64, copy=True) if spd else A
+            self._norms = (spla.norm(self._A, np.inf), spla.norm(self._A, 1))  # |A|, |A^T|
         n = A.shape[0]
         self.n = n
         self._a = np.ascontiguousarray(A.data, np.float32 if single else np.float64)
@@ -462,17 +464,16 @@ class PardisoFactor:
     def _refined(self, b, transpose):
         """The float32 factor's solve refined in float64 to ``REFINE_ETA``, or None when a
         step gains less than ``REFINE_GAIN`` (or ``REFINE_MAX`` steps do not get there)."""
-        A = self._A.T if transpose else self._A
+        from ._superlu import backward_error  # lazily: fem_kirsch.py loads this file alone
+
+        A, norm = (self._A.T, self._norms[1]) if transpose else (self._A, self._norms[0])
         scale = np.abs(b).max(axis=0)
         scale = np.where(scale > 0, scale, 1.0)
         x = self._solve(b / scale, transpose) * scale  # scaled: no float32 over/underflow
         prev = np.inf
         for step in range(REFINE_MAX + 1):
             r = b - A @ x
-            eta = np.abs(r).max(axis=0) / (
-                self._norm * np.abs(x).max(axis=0) + np.abs(b).max(axis=0) + 1e-300
-            )
-            worst = float(np.max(eta))
+            worst = backward_error(A, x, b, r, norm)
             if worst <= REFINE_ETA:
                 self.refinements = step
                 return x

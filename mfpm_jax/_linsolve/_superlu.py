@@ -16,10 +16,14 @@ SPLU_CHECK_RTOL = 1e-10  # largest backward error of the fast ordering (splu)
 ROW_SPREAD_MAX = 10.0  # largest row-maximum ratio for that ordering; else COLAMD (splu)
 
 
-def backward_error(A, x, b) -> float:
-    """Normwise backward error ``|Ax - b| / (|A| |x| + |b|)`` (infinity norms)."""
-    norm_A = spla.norm(A, np.inf)
-    return float(np.abs(A @ x - b).max() / (norm_A * np.abs(x).max() + np.abs(b).max()))
+def backward_error(A, x, b, r=None, norm_A=None) -> float:
+    """Normwise backward error ``|Ax - b| / (|A| |x| + |b|)`` (infinity norms), the worst
+    column's for ``[n, r]`` right-hand sides; ``r``: the residual ``b - Ax`` and ``norm_A``:
+    ``|A|``, where the caller has them. A zero ``b`` solved by a zero ``x`` has error 0."""
+    norm_A = spla.norm(A, np.inf) if norm_A is None else norm_A
+    r = b - A @ x if r is None else r
+    scale = norm_A * np.abs(x).max(axis=0) + np.abs(b).max(axis=0)
+    return float(np.max(np.abs(r).max(axis=0) / np.maximum(scale, np.finfo(float).tiny)))
 
 
 def splu(A: sp.csr_matrix):
