@@ -19,6 +19,8 @@ python benchmarks/probes.py pardiso_memory kirsch-16000  # RSS as shared-analysi
 python benchmarks/probes.py mixed_precision 4000,16000 [4]  # Kirsch solve: float64 / mixed LU
 python benchmarks/probes.py fem_mixed 13000,53000  # P2 graded: float64 / mixed Cholesky
 python benchmarks/probes.py incompressible [4000]  # plane strain nu -> 0.5: when float32 fails
+python benchmarks/probes.py pattern 4000,16000  # build_pattern: direct vs sorted COO
+python benchmarks/probes.py sif_rate 4000,16000,64000  # Kirsch o4: solution vs stencil error
 """
 
 import sys
@@ -686,6 +688,96 @@ def incompressible():
         )
 
 
+def pattern():
+    """``build_pattern``'s direct CSR placement against the general sorted-COO path
+    (``_general_pattern``, the method before it), on Kirsch order 4 and the Lame sphere:
+    alone on a warm heap, and as the ``assemble`` stage of ``scene.run()`` (timing=False),
+    where the solves between runs leave the arrays to fresh memory. Medians of 5,
+    alternated; wall and system seconds of the call."""
+    import resource
+
+    from mfpm_jax import _assembly, _discretize
+
+    jax.config.update("jax_enable_x64", True)
+    sizes = [int(float(v)) for v in (sys.argv[2] if len(sys.argv) > 2 else "16000").split(",")]
+    direct = _assembly.build_pattern
+
+    def general(nbr, mask, plan, dim):
+        return _assembly._general_pattern(
+            nbr, mask, plan, dim, direct(nbr, mask, plan, dim).indptr.dtype
+        )
+
+    def timed(f, *a):
+        r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+        f(*a)
+        r1 = resource.getrusage(resource.RUSAGE_SELF)
+        return time.perf_counter() - t0, r1.ru_stime - r0.ru_stime
+
+    for make in (mf.scenes.kirsch, mf.scenes.lame_sphere):
+        for n in sizes if make is mf.scenes.kirsch else [s // 4 for s in sizes]:
+            scene = make(n)
+            st = scene.discretize().structure
+            a = (st.neighbours.astype(np.int64), st.mask, st.plan, st.dim)
+            alone, in_run = {}, {}
+            for _ in range(5):
+                for name, f in (("direct", direct), ("general", general)):
+                    alone.setdefault(name, []).append(timed(f, *a))
+                    seen = []
+                    _discretize.build_pattern = lambda *b, f=f: seen.append(timed(f, *b)) or f(*b)
+                    try:
+                        scene.run(timing=False)
+                    finally:
+                        _discretize.build_pattern = direct
+                    in_run.setdefault(name, []).append(seen[0])
+            for name in ("direct", "general"):
+                (wa, sa), (wr, sr) = np.median(alone[name], 0), np.median(in_run[name], 0)
+                print(
+                    f"{scene.name} N {st.n} nnz {st.pattern.nnz} {name:8s}: alone {wa:.4f} s "
+                    f"(sys {sa:.4f}), in run() {wr:.4f} s (sys {sr:.4f})"
+                )
+
+
+def sif_rate():
+    """Kirsch order 4: the solution's hole-edge errors against those of the stress stencils
+    alone (``mf.stress`` of the exact displacement sampled at the particles), with the
+    float64 and the mixed-precision factor, and the local orders between sizes (h ~ N^-1/2)."""
+    from mfpm_jax.scenes import _exact
+    from mfpm_jax.scenes.exact import KIRSCH
+
+    jax.config.update("jax_enable_x64", True)
+    sizes = [int(float(v)) for v in (sys.argv[2] if len(sys.argv) > 2 else "4000,16000").split(",")]
+    keys = ("sif_error", "hole_stress_max", "displacement_l2")
+    rows = []
+    for n in sizes:
+        scene = mf.scenes.kirsch(n)
+        out = {}
+        for mixed in (True, False):
+            disc = scene.discretize()
+            disc.structure.solver.mixed = mixed
+            out[mixed] = scene.errors(disc, mf.solve_static(disc)).errors
+        ue = _exact.kirsch_displacement(
+            disc.points, KIRSCH["E"], KIRSCH["nu"], KIRSCH["sigma0"], KIRSCH["a"], "stress"
+        )
+        stencil = scene.errors(disc, mf.StaticSolution(ue, mf.stress(disc, ue))).errors
+        rows.append((disc.n, out[True], stencil))
+        print(
+            f"N {disc.n}: solution "
+            + ", ".join(f"{k} {out[True][k]:.3e}" for k in keys)
+            + " | float64 factor "
+            + ", ".join(f"{out[False][k]:.3e}" for k in keys)
+            + " | stencils alone "
+            + ", ".join(f"{k} {stencil[k]:.3e}" for k in keys[:2])
+        )
+    for (n0, a0, s0), (n1, a1, s1) in zip(rows, rows[1:]):
+        order = lambda e0, e1: 2 * np.log(e0 / e1) / np.log(n1 / n0)
+        print(
+            f"{n0} -> {n1}: solution "
+            + ", ".join(f"{k} {order(a0[k], a1[k]):.2f}" for k in keys)
+            + " | stencils alone "
+            + ", ".join(f"{k} {order(s0[k], s1[k]):.2f}" for k in keys[:2])
+        )
+
+
 if __name__ == "__main__":
     probes = {
         "annulus_order": annulus_order,
@@ -707,5 +799,7 @@ if __name__ == "__main__":
         "mixed_precision": mixed_precision,
         "fem_mixed": fem_mixed,
         "incompressible": incompressible,
+        "pattern": pattern,
+        "sif_rate": sif_rate,
     }
     probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()

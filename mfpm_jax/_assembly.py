@@ -85,7 +85,109 @@ class Pattern:
 
 
 def build_pattern(nbr: np.ndarray, mask: np.ndarray, plan: RowPlan, dim: int) -> Pattern:
-    """Fix the sparsity pattern of K from the neighbour table (numpy)."""
+    """Fix the sparsity pattern of K from the neighbour table (numpy).
+
+    Every equation has one row source (a Navier, traction or value row) and no stencil lists a
+    neighbour twice, so a row's CSR entries are its particle's neighbours in index order,
+    each with its ``dim`` components: the CSR position of every value-block entry follows from
+    one sort of each (short) neighbour row, with no global sort of the COO entries and few
+    nnz-long temporaries (on a host where fresh memory is slow to map, these dominate).
+    Anything else (a repeated neighbour, two rows on one equation) goes through the general
+    COO -> CSR path, which sums repeated pairs.
+    """
+    n, K = nbr.shape
+    ndof = n * dim
+    I, tp, vp = plan.interior, plan.t_particle, plan.v_particle
+    shape_n = (len(I), dim, K, dim)
+    cnt = mask.sum(axis=1)
+    n_coo = int(cnt[I].sum()) * dim * dim + int(cnt[tp].sum()) * dim + len(vp) * dim
+    # int32 wherever every index fits (the flat value blocks included): half the memory of the
+    # nnz-long arrays, and scipy keeps int32 CSR indices as they are (no conversion copy).
+    biggest = max(n_coo, ndof, int(np.prod(shape_n)), len(tp) * K * dim)
+    idx = np.int32 if biggest < INDEX_INT32_LIMIT else np.int64
+    c = np.arange(dim, dtype=idx)
+    nav_rows = (I[:, None] * dim + c).astype(idx)  # [nI, dim]
+    t_rows = (tp * dim + plan.t_slot).astype(idx)
+    v_rows = (vp * dim + plan.v_slot).astype(idx)
+    sources = np.bincount(np.concatenate([nav_rows.ravel(), t_rows, v_rows]), minlength=ndof)
+    if np.any(sources == 0):
+        missing = np.flatnonzero(sources == 0)[:5]
+        raise RuntimeError(f"internal: equations {missing} have no entries")
+    keyed = np.where(mask, nbr, n)  # padding sorts last
+    order = np.argsort(keyed, axis=1)
+    ranked = np.take_along_axis(keyed, order, axis=1)
+    repeats = np.any((ranked[:, 1:] == ranked[:, :-1]) & (ranked[:, 1:] < n))
+    if repeats or sources.max() > 1:
+        return _general_pattern(nbr, mask, plan, dim, idx)
+    rank = np.empty((n, K), idx)  # rank[p, k]: place of neighbour k in p's sorted stencil
+    np.put_along_axis(rank, order, np.arange(K, dtype=idx)[None, :], axis=1)
+    lengths = np.empty(ndof, idx)
+    lengths[nav_rows] = (cnt[I] * dim)[:, None]
+    lengths[t_rows] = cnt[tp] * dim
+    lengths[v_rows] = dim
+    if np.any(lengths == 0):
+        raise RuntimeError(
+            f"internal: equations {np.flatnonzero(lengths == 0)[:5]} have no entries"
+        )
+    indptr = np.zeros(ndof + 1, np.int64)
+    np.cumsum(lengths, out=indptr[1:])
+    nnz = int(indptr[-1])
+    start = indptr[:-1].astype(idx)
+    nbr_ = nbr.astype(idx)
+    # The nnz-long outputs are written in place (np.take's `out`), one block after another,
+    # and the Navier block's positions and columns share one buffer: each fresh array is
+    # memory the host must map. `row_ids` holds each block's columns until it is filled.
+    to_csr = np.empty(n_coo, idx)
+    indices = np.empty(nnz, idx)
+    row_ids = np.empty(nnz, idx)
+
+    def place(keep, pos, cols, at):
+        """Write a block's kept CSR positions into ``to_csr[at:]``, its columns into
+        ``indices``; ``pos`` and ``cols`` may be one buffer, refilled by ``cols()``."""
+        dest = to_csr[at : at + len(keep)]
+        np.take(pos.reshape(-1), keep, out=dest)
+        cols = cols()
+        scratch = row_ids[: len(keep)]
+        np.take(cols.reshape(-1), keep, out=scratch)
+        indices[dest] = scratch
+        return at + len(keep)
+
+    # Navier block [nI, dim(c), K, dim(e)]: positions, then columns, in one buffer
+    n_keep = np.flatnonzero(np.broadcast_to(mask[I][:, None, :, None], shape_n)).astype(idx)
+    buf = np.empty(shape_n, idx)
+    np.add(start[nav_rows][:, :, None, None], (rank[I] * dim)[:, None, :, None], out=buf)
+    buf += c
+
+    def navier_cols():
+        np.copyto(buf, ((nbr_[I] * dim)[:, :, None] + c)[:, None])
+        return buf
+
+    at = place(n_keep, buf, navier_cols, 0)
+    # Traction block [nT, K, dim(e)]
+    t_keep = np.flatnonzero(np.broadcast_to(mask[tp][:, :, None], (len(tp), K, dim))).astype(idx)
+    pos_t = start[t_rows][:, None, None] + (rank[tp] * dim)[:, :, None] + c
+    at = place(t_keep, pos_t, lambda: (nbr_[tp] * dim)[:, :, None] + c, at)
+    # Value block [nV, dim(e)]: the particle's own components, in order
+    every = np.arange(len(vp) * dim, dtype=idx)
+    place(every, start[v_rows][:, None] + c, lambda: (vp * dim).astype(idx)[:, None] + c, at)
+    # row_ids: 1 at each row's first entry (rows are never empty), summed along
+    row_ids[:] = 0
+    row_ids[indptr[1:-1]] = 1
+    np.cumsum(row_ids, out=row_ids)
+    return Pattern(
+        (ndof, ndof),
+        indptr.astype(idx),
+        indices,
+        row_ids,
+        n_keep,
+        t_keep,
+        to_csr,
+        np.searchsorted(plan.traction_particles, tp).astype(idx),
+    )
+
+
+def _general_pattern(nbr, mask, plan: RowPlan, dim: int, idx) -> Pattern:
+    """:func:`build_pattern` for any row plan: COO entries sorted into CSR, repeats summed."""
     n, K = nbr.shape
     ndof = n * dim
     c = np.arange(dim)
@@ -110,15 +212,8 @@ def build_pattern(nbr: np.ndarray, mask: np.ndarray, plan: RowPlan, dim: int) ->
     cols = np.concatenate([cols_n.ravel()[n_keep], cols_t.ravel()[t_keep], cols_v.ravel()])
     r_u, c_u, to_csr = _coo_to_csr(rows.astype(np.int64), cols.astype(np.int64), ndof)
     counts = np.bincount(r_u, minlength=ndof)
-    if np.any(counts == 0):
-        missing = np.flatnonzero(counts == 0)[:5]
-        raise RuntimeError(f"internal: equations {missing} have no entries")
     indptr = np.concatenate([[0], np.cumsum(counts)])
     t_unique = np.searchsorted(plan.traction_particles, tp)
-    # int32 wherever every index fits (the flat value blocks included): half the memory of the
-    # nnz-long arrays, and scipy keeps int32 CSR indices as they are (no conversion copy).
-    biggest = max(len(rows), ndof, int(np.prod(shape_n)), rows_t.size)
-    idx = np.int32 if biggest < INDEX_INT32_LIMIT else np.int64
     return Pattern(
         (ndof, ndof),
         indptr.astype(idx),

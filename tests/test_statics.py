@@ -276,6 +276,41 @@ def test_csr_pattern_maps_every_coo_entry(repeats):
     assert (len(key) < len(pairs)) == repeats
 
 
+@pytest.mark.parametrize(
+    "scene",
+    [
+        lambda: mf.scenes.rod_1d(n=60).discretize(),
+        lambda: mf.scenes.kirsch(n=300).discretize(),  # traction and value rows on one particle
+        lambda: mf.scenes.kirsch(n=300).discretize(order=2, k=13),
+        lambda: mf.scenes.lame_sphere(n=400).discretize(),
+    ],
+    ids=["rod", "kirsch-o4", "kirsch-o2", "lame"],
+)
+def test_direct_pattern_is_the_sorted_coo_pattern(scene):
+    """build_pattern places each entry from its stencil's sorted order; the general path sorts
+    the COO entries. Both give the same arrays, and a stencil that lists a neighbour twice
+    takes the general path, which sums the repeated pair."""
+    from mfpm_jax import _assembly
+
+    st = scene().structure
+    names = ("indptr", "indices", "row_ids", "n_keep", "t_keep", "to_csr", "t_unique")
+    nbr = st.neighbours.astype(np.int64)
+    idx = st.pattern.indices.dtype
+    general = _assembly._general_pattern(nbr, st.mask, st.plan, st.dim, idx)
+    for a in names:
+        x, y = getattr(st.pattern, a), getattr(general, a)
+        assert x.dtype == y.dtype == idx, a
+        np.testing.assert_array_equal(x, y, err_msg=a)
+
+    i = int(st.plan.interior[0])
+    last = int(np.flatnonzero(st.mask[i])[-1])
+    nbr[i, last] = nbr[i, 1]  # one interior stencil lists its neighbour 1 twice
+    repeated = _assembly.build_pattern(nbr, st.mask, st.plan, st.dim)
+    rows = slice(*repeated.indptr[i * st.dim : i * st.dim + 2])
+    assert repeated.nnz == st.pattern.nnz - st.dim * st.dim  # the pair is summed, once per row
+    assert len(np.unique(repeated.indices[rows])) == rows.stop - rows.start
+
+
 def test_static_solve_lowers_one_program_per_stage(caplog):
     # The host path of a solve (load check, rigid-motion check, Lame parameters, right-hand
     # side, system, stress) runs as six jitted programs; op by op it lowered over a hundred,
