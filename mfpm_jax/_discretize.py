@@ -12,7 +12,7 @@ import numpy as np
 
 from ._assembly import Pattern, build_pattern, first_names, second_names
 from ._checks import eager, is_traced
-from ._linsolve import HostSolver
+from ._linsolve import HostSolver, choose, factor_mixed
 from ._operators import (
     Operators,
     build_weights_on_table,
@@ -327,6 +327,7 @@ def discretize(
     k_boundary: int | None = None,
     boundary_stencils: str = "all",
     solver: str = "auto",
+    factor_precision: str = "auto",
 ) -> Discretization:
     """Discretise a problem: tie-complete neighbour tables, volumes, rows and weights.
 
@@ -363,6 +364,12 @@ def discretize(
             ``"iterative"`` (ILU-GMRES). ``"auto"``: 2D direct up to 1.2M unknowns (PARDISO)
             or 600k (SuperLU), ILU-GMRES beyond; 3D direct up to 20k (PARDISO) or 6k
             (SuperLU), block Jacobi beyond; see ``mfpm_jax/_linsolve/__init__.py``.
+        factor_precision: PARDISO's LU, ``"auto"``: in float32 from 2 000 unknowns, every solve
+            refined in float64 to a backward error of 1e-15 (the float64 factor's own), and
+            redone in float64 where the refinement stalls (an ill-conditioned matrix, a nearly
+            incompressible material); ``"float64"``: always float64, for many solves per
+            factor (a float32 factor's solve costs a few refinement steps); ``"mixed"``:
+            float32 at every size (PARDISO only). The other solvers factor in float64 either way.
 
     Returns:
         :class:`Discretization`. Singular stencils raise ``ValueError`` naming the particles.
@@ -383,6 +390,8 @@ def discretize(
         )
     order = check_order(2 if order is None else order, "discretize")
     dim = cloud.dim
+    # checked before the build (a float32 factor exists only for PARDISO), not after it
+    factor_mixed(factor_precision, choose(solver, dim, cloud.points.shape[0] * dim), "discretize")
     k_in, k_b = default_k(dim, order)
     if k is not None:
         k_in, k_b = k, k
@@ -440,7 +449,7 @@ def discretize(
     pivot = np.asarray(weights_[2])[rows]
     _check(cloud.points, st.neighbours, st.mask, rows, pivot, variant, order)
     pattern = build_pattern(st.neighbours.astype(np.int64), st.mask, plan, dim)
-    host = HostSolver(pattern, solver, dim, points=cloud.points)
+    host = HostSolver(pattern, solver, dim, points=cloud.points, factor_precision=factor_precision)
     structure = dataclasses.replace(
         structure, pattern=pattern, solver=host, boundary_stencils=boundary_stencils
     )

@@ -70,6 +70,15 @@ CASES = {
         lambda: mf.discretize(_square(n=3), k=6, boundary_stencils="interior"),
         "use boundary_stencils='all' or a finer cloud",
     ),
+    "factor_precision": (
+        lambda: mf.discretize(_rod(), factor_precision="half"),
+        "`factor_precision` = 'half'; use one of ('auto', 'mixed', 'float64')",
+    ),
+    "factor_precision mixed without PARDISO": (
+        lambda: mf.discretize(_rod(), solver="superlu", factor_precision="mixed"),
+        "factor_precision='mixed' needs the PARDISO direct solver, and the solver resolves to "
+        "'superlu' here",
+    ),
     "knn k": (lambda: mf.knn(_grid_points(), 0), "`k` = 0; it counts the particle itself"),
     # solve_static overrides and values
     "material type": (

@@ -577,6 +577,33 @@ def test_host_solver_factors_in_mixed_precision_from_the_documented_size(monkeyp
     cache.close()
 
 
+@needs_pardiso
+def test_discretize_factor_precision_picks_the_factor(monkeypatch):
+    """``discretize(factor_precision=)``: float64 above the mixed size, float32 below it, and
+    the same solution to 1e-10 either way."""
+    made = []
+    checked = _pardiso.checked_factor
+    monkeypatch.setattr(
+        _pardiso, "checked_factor", lambda *a, **k: made.append(checked(*a, **k)) or made[-1]
+    )
+    p = mf.scenes.kirsch(n=2000).problem  # 4 144 unknowns: "auto" factors in float32
+    want = {"auto": "mixed", "float64": "double", "mixed": "mixed"}
+    u = {}
+    for precision in want:
+        made.clear()
+        disc = mf.discretize(p, order=4, factor_precision=precision)
+        u[precision] = np.asarray(mf.solve_static(disc).displacement)
+        assert [f.precision for f in made] == [want[precision]], precision
+    for precision in ("float64", "mixed"):
+        scale = abs(u["auto"]).max()
+        np.testing.assert_allclose(u[precision], u["auto"], rtol=0, atol=1e-10 * scale)
+    made.clear()
+    small = mf.scenes.kirsch(n=300).discretize(factor_precision="mixed")  # scenes pass it on
+    assert small.structure.pattern.shape[0] < 2000  # below the size "auto" would pick it
+    mf.solve_static(small)
+    assert [f.precision for f in made] == ["mixed"]
+
+
 # -- SuperLU ---------------------------------------------------------------------------------
 
 

@@ -47,6 +47,7 @@ from ._host import (
     DIRECT_MAX_DOFS,
     DIRECT_MAX_DOFS_3D,
     ENV,
+    FACTOR_PRECISIONS,
     MIXED_MIN_DOFS,
     PARDISO_MAX_DOFS_2D,
     PARDISO_MAX_DOFS_3D,
@@ -54,6 +55,7 @@ from ._host import (
     HostSolver,
     available,
     choose,
+    factor_mixed,
 )
 from ._jax import linear_solve
 from ._krylov import ConvergenceError
@@ -75,5 +77,7 @@ __all__ = [
     "PARDISO_MAX_DOFS_2D",
     "PARDISO_MAX_DOFS_3D",
     "MIXED_MIN_DOFS",
+    "FACTOR_PRECISIONS",
+    "factor_mixed",
     "BLOCK_PARTICLES",
 ]

@@ -16,7 +16,17 @@ from ._cache import FactorCache
 from ._ilu import IluGmresFactor
 from ._superlu import SuperLUFactor
 
-__all__ = ["HostSolver", "SOLVERS", "ALIASES", "choose", "available", "CACHE", "ENV"]
+__all__ = [
+    "HostSolver",
+    "SOLVERS",
+    "ALIASES",
+    "FACTOR_PRECISIONS",
+    "factor_mixed",
+    "choose",
+    "available",
+    "CACHE",
+    "ENV",
+]
 
 SOLVERS = ("superlu", "pardiso", "ilu_gmres", "block_jacobi", "amg")
 # Older names: "direct" is the default direct solver (PARDISO where it loads, else SuperLU),
@@ -42,6 +52,8 @@ PARDISO_MAX_DOFS_3D = 20_000
 # PARDISO factors in mixed precision (a float32 LU, float64-refined solves; _pardiso.py) from
 # this many unknowns: below it the factor is cheap and the refinement's extra solves are not.
 MIXED_MIN_DOFS = 2_000
+# What ``discretize(factor_precision=)`` asks of a direct factor, as ``HostSolver.mixed``.
+FACTOR_PRECISIONS = {"auto": None, "mixed": True, "float64": False}
 BLOCK_PARTICLES = 1250  # particles per block-Jacobi group (fastest of 1.2k / 2.5k at Lame 30k)
 
 CACHE = FactorCache()  # the process's factor cache (all solvers)
@@ -97,6 +109,23 @@ def choose(name: str, dim: int, ndof: int) -> str:
     return name
 
 
+def factor_mixed(factor_precision: str, method: str, who: str):
+    """``HostSolver.mixed`` for ``factor_precision`` with the resolved ``method``; a
+    ``ValueError`` names the choices, or the solver a float32 factor needs."""
+    if factor_precision not in FACTOR_PRECISIONS:
+        raise ValueError(
+            f"{who}: `factor_precision` = {factor_precision!r}; use one of "
+            f"{tuple(FACTOR_PRECISIONS)}."
+        )
+    if factor_precision == "mixed" and method != "pardiso":
+        raise ValueError(
+            f"{who}: factor_precision='mixed' needs the PARDISO direct solver, and the solver "
+            f"resolves to {method!r} here; pass solver='pardiso' (pip install mkl), or "
+            f"factor_precision='auto'."
+        )
+    return FACTOR_PRECISIONS[factor_precision]
+
+
 class HostSolver:
     """Factorises CSR matrices of one pattern, through a :class:`FactorCache`.
 
@@ -111,6 +140,9 @@ class HostSolver:
         points: ``[N, dim]`` positions, for the block-Jacobi groups (None: consecutive
             particles).
         cache: the :class:`FactorCache` (default: the process's ``CACHE``).
+        factor_precision: a key of ``FACTOR_PRECISIONS``: PARDISO's factor in mixed precision
+            from ``MIXED_MIN_DOFS`` unknowns (``"auto"``), always (``"mixed"``: only with
+            PARDISO) or never (``"float64"``). Sets :attr:`mixed`.
 
     Attributes:
         method: the resolved solver name (``method`` as asked, with aliases and ``"auto"``
@@ -126,9 +158,11 @@ class HostSolver:
         cache_size: int = 4,
         points=None,
         cache: FactorCache | None = None,
+        factor_precision: str = "auto",
     ):
         self.pattern, self.dim, self.rtol = pattern, dim, rtol
         self.method = choose(method, dim, pattern.shape[0])
+        mixed = factor_mixed(factor_precision, self.method, "HostSolver")
         self.restart, self.maxiter = 200, 50  # GMRES: Krylov size, restarts
         self.coarse = True  # block Jacobi: the two-level preconditioner (_block_jacobi.py)
         # PARDISO blocks: threads that factor and solve blocks side by side, one MKL thread
@@ -138,7 +172,7 @@ class HostSolver:
         self.solve_threads = None
         # PARDISO: a mixed-precision factor (True), float64 (False), or by size (None:
         # from MIXED_MIN_DOFS unknowns). Many solves per factor favour float64.
-        self.mixed = None
+        self.mixed = mixed
         self.groups = None
         if self.method == "block_jacobi":
             self.groups = groups_of(points, pattern.shape[0] // dim, dim, BLOCK_PARTICLES)

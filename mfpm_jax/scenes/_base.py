@@ -70,8 +70,9 @@ class Scene:
     def run(self, **options) -> Report:
         """Solve (or simulate) with the scene's defaults and return a :class:`Report` (API.md).
 
-        Options: ``k``, ``weights``, ``variant``, ``solver``, ``order`` and
-        ``boundary_stencils`` (passed to ``discretize``, the last two only when given);
+        Options: ``k``, ``weights``, ``variant``, ``solver``, ``order``,
+        ``boundary_stencils`` and ``factor_precision`` (passed to ``discretize``, the last
+        three only when given);
         ``timing=False`` skips the second, warm solve of a static scene (``timings["solve"]``
         is then the first solve, compile included, and ``timings["compile"]`` is None);
         dynamic scenes also take ``t_end``, ``dt``, ``save_every``, ``stabilization``,
@@ -93,7 +94,7 @@ def discretize_kwargs(opts: dict) -> dict:
         "variant": opts.get("variant", "mfpm"),
         "solver": opts.get("solver", "auto"),
     }
-    for name in ("order", "boundary_stencils"):
+    for name in ("order", "boundary_stencils", "factor_precision"):
         if opts.get(name) is not None:
             kw[name] = opts[name]
     return kw
