@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 import mfpm_jax as mf
 from mfpm_jax import _linsolve
@@ -504,6 +505,29 @@ def test_pardiso_mixed_precision_solves_refine_to_a_float64_backward_error(monke
     assert not k.reused_analysis
     np.testing.assert_allclose(A @ k.solve(b), b, atol=1e-11)
     for fac in (f, d, g, h, k):
+        fac.close()
+
+
+@needs_pardiso
+def test_pardiso_cholesky_solves_spd_systems_in_both_precisions():
+    """``spd=True`` (the FEM baseline's Cholesky): the float64 and the mixed-precision factor
+    of a symmetric positive definite matrix solve it to a float64 backward error."""
+    n = 40  # 5-point Laplacian with varying coefficients, plus a small shift: SPD, cond ~1e4
+    c = 1.0 + np.random.default_rng(4).random(n * n)
+    L1 = sp.diags([-np.ones(n - 1), 2 * np.ones(n), -np.ones(n - 1)], [-1, 0, 1])
+    lap = sp.kronsum(L1, L1)
+    A = (sp.diags(np.sqrt(c)) @ lap @ sp.diags(np.sqrt(c)) + 1e-3 * sp.eye(n * n)).tocsr()
+    b = np.random.default_rng(5).standard_normal((n * n, 2))
+    d = _pardiso.PardisoFactor(A, spd=True)
+    f = _pardiso.PardisoFactor(A, spd=True, single=True)
+    assert (d.precision, f.precision) == ("double", "mixed")
+    assert _eta(A, f._solve(b, False), b).max() > 1e-10  # the float32 Cholesky alone
+    for fac in (d, f):
+        x = fac.solve(b)
+        assert _eta(A, x, b).max() <= _pardiso.REFINE_ETA, (fac.precision, _eta(A, x, b))
+        np.testing.assert_allclose(x, spla.spsolve(A.tocsc(), b), rtol=0, atol=1e-11 * abs(x).max())
+    assert f.refinements >= 1 and f.precision == "mixed"
+    for fac in (d, f):
         fac.close()
 
 
