@@ -21,7 +21,6 @@ python benchmarks/probes.py fem_mixed 13000,53000  # P2 graded: float64 / mixed 
 python benchmarks/probes.py incompressible [4000]  # plane strain nu -> 0.5: when float32 fails
 python benchmarks/probes.py pattern 4000,16000  # build_pattern: direct vs sorted COO
 python benchmarks/probes.py sif_rate 4000,16000,64000  # Kirsch o4: solution vs stencil error
-python benchmarks/probes.py omega_max_cost 20000,100000  # ARPACK settings for omega_max: cost
 """
 
 import sys
@@ -779,60 +778,6 @@ def sif_rate():
         )
 
 
-def omega_max_cost():
-    """What ``omega_max``'s ARPACK call costs, and what other settings would give: a 30 x 30
-    user square (dense reference) and the 2D traction bar (k = 9) of ``dynamics.py`` at the
-    given sizes; max |lambda|, its error against the dense one where there is one, matvecs,
-    seconds in all and in the matvecs (the rest is ARPACK's own work, mostly orthogonalising
-    each new vector against the n x ncv basis)."""
-    import scipy.sparse.linalg as spla
-
-    from mfpm_jax import _spectral
-
-    sys.path.insert(0, "tests")
-    from dynamics import bar_problem
-    from test_default_stability import box_problem
-
-    jax.config.update("jax_enable_x64", True)
-    sizes = [int(float(v)) for v in (sys.argv[2] if len(sys.argv) > 2 else "20000").split(",")]
-    settings = [(k, ncv, _spectral.MAGNITUDE_TOL) for k, ncv in _spectral.MAGNITUDE_ATTEMPTS[:1]]
-    settings += [(2, 40, _spectral.MAGNITUDE_TOL), (6, 40, 1e-3)]
-    cases = [("square 30 x 30", mf.discretize(box_problem(30, 2, "DTDT")))]
-    for n in sizes:
-        prob = bar_problem(mf.scenes.impulse_bar, n, "traction")
-        cases.append((f"traction bar N {n}", mf.discretize(prob, k=9)))
-    for name, disc in cases:
-        op = _spectral._host(_spectral.condensed_matvec(disc, disc.problem.material))
-        nI = len(_spectral.blocks(disc.structure).I)
-        ref = None
-        if nI <= 3000:
-            ref = np.abs(np.linalg.eigvals(_spectral.dense_condensed(disc))).max()
-        v0 = np.random.default_rng(0).standard_normal(nI)  # omega_max's start vector
-        op(v0)
-        for k, ncv, tol in settings:
-            count, spent = [0], [0.0]
-
-            def mv(v):
-                t = time.perf_counter()
-                out = op(v)
-                count[0] += 1
-                spent[0] += time.perf_counter() - t
-                return out
-
-            t = time.perf_counter()
-            try:
-                lam = _spectral._arpack(mv, nI, k, "LM", v0, tol=tol, ncv=ncv, maxiter=300)
-                top = float(np.abs(lam).max())
-            except spla.ArpackNoConvergence:
-                top = float("nan")
-            total = time.perf_counter() - t
-            err = "" if ref is None else f" (rel. error {(top - ref) / ref:.1e})"
-            print(
-                f"{name}, {nI} dofs, k {k} ncv {ncv} tol {tol:g}: max |lambda| {top:.10e}{err}, "
-                f"{count[0]} matvecs, {total:.2f} s ({spent[0]:.2f} s in them)"
-            )
-
-
 if __name__ == "__main__":
     probes = {
         "annulus_order": annulus_order,
@@ -856,6 +801,5 @@ if __name__ == "__main__":
         "incompressible": incompressible,
         "pattern": pattern,
         "sif_rate": sif_rate,
-        "omega_max_cost": omega_max_cost,
     }
     probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()
