@@ -365,7 +365,7 @@ def discretize(
             or 600k (SuperLU), ILU-GMRES beyond; 3D direct up to 20k (PARDISO) or 6k
             (SuperLU), block Jacobi beyond; see ``mfpm_jax/_linsolve/__init__.py``.
         factor_precision: PARDISO's LU, ``"auto"``: in float32 from 2 000 unknowns, every solve
-            refined in float64 to a backward error of 1e-15 (the float64 factor's own), and
+            refined in float64 to a backward error of 1e-15 (a float64 factor's is ~1e-16), and
             redone in float64 where the refinement stalls (an ill-conditioned matrix, a nearly
             incompressible material); ``"float64"``: always float64, for many solves per
             factor (a float32 factor's solve costs a few refinement steps); ``"mixed"``:

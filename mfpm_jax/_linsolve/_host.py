@@ -147,6 +147,8 @@ class HostSolver:
     Attributes:
         method: the resolved solver name (``method`` as asked, with aliases and ``"auto"``
             resolved).
+        mixed: PARDISO's factor precision, True (float32 LU, refined solves), False
+            (float64) or None (by size); a refinement that stalls sets it to False.
     """
 
     def __init__(
