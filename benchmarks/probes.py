@@ -702,28 +702,32 @@ def pattern():
     sizes = [int(float(v)) for v in (sys.argv[2] if len(sys.argv) > 2 else "16000").split(",")]
     direct = _assembly.build_pattern
 
-    def general(nbr, mask, plan, dim):
-        return _assembly._general_pattern(
-            nbr, mask, plan, dim, direct(nbr, mask, plan, dim).indptr.dtype
-        )
-
     def timed(f, *a):
+        """``(result, (wall s, system s))`` of one call."""
         r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
-        f(*a)
+        out = f(*a)
         r1 = resource.getrusage(resource.RUSAGE_SELF)
-        return time.perf_counter() - t0, r1.ru_stime - r0.ru_stime
+        return out, (time.perf_counter() - t0, r1.ru_stime - r0.ru_stime)
 
     for make in (mf.scenes.kirsch, mf.scenes.lame_sphere):
         for n in sizes if make is mf.scenes.kirsch else [s // 4 for s in sizes]:
             scene = make(n)
             st = scene.discretize().structure
             a = (st.neighbours.astype(np.int64), st.mask, st.plan, st.dim)
+            idx = st.pattern.indices.dtype  # the general path's index type, as build_pattern's
+            general = lambda *b: _assembly._general_pattern(*b, idx)
             alone, in_run = {}, {}
             for _ in range(5):
                 for name, f in (("direct", direct), ("general", general)):
-                    alone.setdefault(name, []).append(timed(f, *a))
+                    alone.setdefault(name, []).append(timed(f, *a)[1])
                     seen = []
-                    _discretize.build_pattern = lambda *b, f=f: seen.append(timed(f, *b)) or f(*b)
+
+                    def spy(*b, f=f, seen=seen):
+                        out, t = timed(f, *b)
+                        seen.append(t)
+                        return out
+
+                    _discretize.build_pattern = spy
                     try:
                         scene.run(timing=False)
                     finally:

@@ -110,9 +110,11 @@ def build_pattern(nbr: np.ndarray, mask: np.ndarray, plan: RowPlan, dim: int) ->
     t_rows = (tp * dim + plan.t_slot).astype(idx)
     v_rows = (vp * dim + plan.v_slot).astype(idx)
     sources = np.bincount(np.concatenate([nav_rows.ravel(), t_rows, v_rows]), minlength=ndof)
-    if np.any(sources == 0):
-        missing = np.flatnonzero(sources == 0)[:5]
-        raise RuntimeError(f"internal: equations {missing} have no entries")
+    empty = sources == 0  # no row, or a row on a stencil with no entry (self is always one)
+    empty[nav_rows[cnt[I] == 0].ravel()] = True
+    empty[t_rows[cnt[tp] == 0]] = True
+    if np.any(empty):
+        raise RuntimeError(f"internal: equations {np.flatnonzero(empty)[:5]} have no entries")
     keyed = np.where(mask, nbr, n)  # padding sorts last
     order = np.argsort(keyed, axis=1)
     ranked = np.take_along_axis(keyed, order, axis=1)
@@ -125,51 +127,46 @@ def build_pattern(nbr: np.ndarray, mask: np.ndarray, plan: RowPlan, dim: int) ->
     lengths[nav_rows] = (cnt[I] * dim)[:, None]
     lengths[t_rows] = cnt[tp] * dim
     lengths[v_rows] = dim
-    if np.any(lengths == 0):
-        raise RuntimeError(
-            f"internal: equations {np.flatnonzero(lengths == 0)[:5]} have no entries"
-        )
     indptr = np.zeros(ndof + 1, np.int64)
     np.cumsum(lengths, out=indptr[1:])
-    nnz = int(indptr[-1])
     start = indptr[:-1].astype(idx)
     nbr_ = nbr.astype(idx)
-    # The nnz-long outputs are written in place (np.take's `out`), one block after another,
-    # and the Navier block's positions and columns share one buffer: each fresh array is
-    # memory the host must map. `row_ids` holds each block's columns until it is filled.
+    # The nnz-long outputs are written in place (np.take's `out`), one block after another;
+    # `row_ids` holds each block's gathered columns until it is filled, and the Navier block's
+    # positions and columns share one buffer: each fresh array is memory the host must map.
     to_csr = np.empty(n_coo, idx)
-    indices = np.empty(nnz, idx)
-    row_ids = np.empty(nnz, idx)
+    indices = np.empty(int(indptr[-1]), idx)
+    row_ids = np.empty_like(indices)
 
-    def place(keep, pos, cols, at):
-        """Write a block's kept CSR positions into ``to_csr[at:]``, its columns into
-        ``indices``; ``pos`` and ``cols`` may be one buffer, refilled by ``cols()``."""
+    def place(keep, pos, at):
+        """The block's kept CSR positions, written into ``to_csr[at:]``."""
         dest = to_csr[at : at + len(keep)]
         np.take(pos.reshape(-1), keep, out=dest)
-        cols = cols()
+        return dest
+
+    def put_columns(dest, keep, cols):
         scratch = row_ids[: len(keep)]
         np.take(cols.reshape(-1), keep, out=scratch)
         indices[dest] = scratch
-        return at + len(keep)
 
-    # Navier block [nI, dim(c), K, dim(e)]: positions, then columns, in one buffer
+    # Navier block [nI, dim(c), K, dim(e)]
     n_keep = np.flatnonzero(np.broadcast_to(mask[I][:, None, :, None], shape_n)).astype(idx)
     buf = np.empty(shape_n, idx)
     np.add(start[nav_rows][:, :, None, None], (rank[I] * dim)[:, None, :, None], out=buf)
     buf += c
-
-    def navier_cols():
-        np.copyto(buf, ((nbr_[I] * dim)[:, :, None] + c)[:, None])
-        return buf
-
-    at = place(n_keep, buf, navier_cols, 0)
+    dest = place(n_keep, buf, 0)
+    np.copyto(buf, ((nbr_[I] * dim)[:, :, None] + c)[:, None])  # now the columns
+    put_columns(dest, n_keep, buf)
+    at = len(n_keep)
     # Traction block [nT, K, dim(e)]
     t_keep = np.flatnonzero(np.broadcast_to(mask[tp][:, :, None], (len(tp), K, dim))).astype(idx)
-    pos_t = start[t_rows][:, None, None] + (rank[tp] * dim)[:, :, None] + c
-    at = place(t_keep, pos_t, lambda: (nbr_[tp] * dim)[:, :, None] + c, at)
+    dest = place(t_keep, start[t_rows][:, None, None] + (rank[tp] * dim)[:, :, None] + c, at)
+    put_columns(dest, t_keep, (nbr_[tp] * dim)[:, :, None] + c)
+    at += len(t_keep)
     # Value block [nV, dim(e)]: the particle's own components, in order
     every = np.arange(len(vp) * dim, dtype=idx)
-    place(every, start[v_rows][:, None] + c, lambda: (vp * dim).astype(idx)[:, None] + c, at)
+    dest = place(every, start[v_rows][:, None] + c, at)
+    put_columns(dest, every, (vp * dim).astype(idx)[:, None] + c)
     # row_ids: 1 at each row's first entry (rows are never empty), summed along
     row_ids[:] = 0
     row_ids[indptr[1:-1]] = 1
