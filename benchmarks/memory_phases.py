@@ -5,6 +5,7 @@ Each phase runs with the process's peak-RSS mark reset (``/proc/self/clear_refs`
 
     python benchmarks/memory_phases.py 100000          # N = 1e5 (about 3 minutes, 9 GB)
     python benchmarks/memory_phases.py 30000 --trim    # glibc malloc_trim(0) before the solve
+    python benchmarks/memory_phases.py 100000 --factor-precision=float64  # float64 blocks
 
 The phases are those of ``mf.solve_static`` on a concrete discretisation: ``discretize``,
 the rigid-motion check, the right-hand side, the jitted system (CSR values and load), and the
@@ -48,9 +49,9 @@ def phase(name, fn):
     return result
 
 
-def main(n, trim=False):
+def main(n, trim=False, factor_precision="auto"):
     scene = phase("scene", lambda: mf.scenes.lame_sphere(n=n))
-    disc = phase("discretize", scene.discretize)
+    disc = phase("discretize", lambda: scene.discretize(factor_precision=factor_precision))
     st = disc.structure
     sizes = {k: getattr(st.pattern, k).nbytes / 1e9 for k in _solve._PATTERN_ARRAYS}
     print(f"pattern: {st.pattern.nnz} nonzeros, index arrays {sum(sizes.values()):.2f} GB")
@@ -72,4 +73,9 @@ def main(n, trim=False):
 
 if __name__ == "__main__":
     args = [a for a in sys.argv[1:] if not a.startswith("--")]
-    main(int(float(args[0])) if args else 30000, trim="--trim" in sys.argv)
+    precision = [a.split("=", 1)[1] for a in sys.argv if a.startswith("--factor-precision=")]
+    main(
+        int(float(args[0])) if args else 30000,
+        trim="--trim" in sys.argv,
+        factor_precision=(precision or ["auto"])[-1],
+    )

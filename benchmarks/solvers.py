@@ -22,13 +22,17 @@ nnz(A), peak RSS, relative residuals and GMRES iterations.
     python benchmarks/solvers.py table lame-50000 --solvers=block_jacobi_g1250,block_jacobi_g600 \
         --threads=2 --solves=1                               # block size
     python benchmarks/solvers.py table kirsch-16000 --solvers=pardiso,pardiso_mixed  # precision
+    python benchmarks/solvers.py table lame-50000 --solvers=block_jacobi_float64,block_jacobi \
+        --threads=1,2                                        # float32 or float64 blocks
 
 ``block_jacobi_1level`` is block Jacobi without its coarse correction (``HostSolver.coarse``),
 ``block_jacobi_serial`` factors and solves its blocks one after another, with MKL's threads
 inside each (``HostSolver.block_workers = 1``; the default runs one block per thread).
 ``block_jacobi_g<m>`` uses groups of m particles instead of ``_host.BLOCK_PARTICLES``.
-``pardiso`` is PARDISO's float64 LU, ``pardiso_mixed`` its float32 LU with float64-refined
-solves (``HostSolver.mixed``; the library picks it by size, ``_host.MIXED_MIN_DOFS``).
+``block_jacobi_float64`` factors its PARDISO blocks in float64 (plain GMRES), where the
+default factors them in float32 (flexible GMRES). ``pardiso`` is PARDISO's float64 LU,
+``pardiso_mixed`` its float32 LU with float64-refined solves (``HostSolver.mixed``; the
+library picks it by size, ``_host.MIXED_MIN_DOFS``).
 ``--solves=`` sets how many solves (and transposed solves) each cell times (default 3).
 
 Threads: ``MKL_NUM_THREADS`` / ``OMP_NUM_THREADS`` set in the child process.
@@ -126,7 +130,10 @@ def cell(name, solver, threads, solves=3):
     variant = solver if solver.startswith(("block_jacobi_", "pardiso_")) else None
     base = "block_jacobi" if solver.startswith("block_jacobi_") else solver.split("_")[0]
     host = _host.HostSolver(P, base if variant else solver, dim, points=pts)
-    host.mixed = variant == "pardiso_mixed"  # a fixed precision, whatever the size picks
+    if base == "pardiso":  # a fixed precision, whatever the size picks
+        host.mixed = variant == "pardiso_mixed"
+    if variant == "block_jacobi_float64":  # float64 blocks (default: float32 under FGMRES)
+        host.mixed = False
     host.coarse = variant != "block_jacobi_1level"
     if variant == "block_jacobi_serial":
         host.block_workers = 1

@@ -369,7 +369,9 @@ def discretize(
             redone in float64 where the refinement stalls (an ill-conditioned matrix, a nearly
             incompressible material); ``"float64"``: always float64, for many solves per
             factor (a float32 factor's solve costs a few refinement steps); ``"mixed"``:
-            float32 at every size (PARDISO only). The other solvers factor in float64 either way.
+            float32 at every size (PARDISO only). Block Jacobi's PARDISO blocks are float32
+            (unrefined: GMRES, in float64, converges to the same tolerance) unless
+            ``"float64"``. The other solvers factor in float64 either way.
 
     Returns:
         :class:`Discretization`. Singular stencils raise ``ValueError`` naming the particles.

@@ -201,6 +201,7 @@ def test_block_jacobi_coarse_correction_balances_every_group_and_component(monke
         3,
         points=np.asarray(disc.points),
         cache=FactorCache(),
+        factor_precision="float64",  # exact blocks, to check the formula to round-off
     )
     fac = host.factor(data)
     A, ndof = fac.A, fac.A.shape[0]
@@ -310,6 +311,39 @@ def test_block_jacobi_pardiso_blocks_side_by_side_match_one_after_another(monkey
         host.cache.close()
     for a, b in zip(out[1], out[2]):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+
+
+@needs_pardiso
+@pytest.mark.skipif(not _linsolve.available("amg"), reason="pyamg (flexible GMRES) missing")
+def test_block_jacobi_float32_blocks_solve_in_as_many_flexible_gmres_iterations(monkeypatch):
+    """Float32 PARDISO blocks by default, float64 with ``factor_precision="float64"``: the
+    same solutions to 1e-10, and flexible GMRES takes no more iterations with the float32
+    blocks than GMRES with the float64 ones (plain GMRES with float32 blocks restarts: 3x)."""
+    monkeypatch.setattr(_host, "BLOCK_PARTICLES", 150)
+    disc, data = _system("lame")
+    pts = np.asarray(disc.points)
+    v = np.random.default_rng(6).standard_normal(disc.structure.pattern.shape[0])
+    ref = _superlu.SuperLUFactor(sp.csr_matrix(HostSolver(disc.structure.pattern).matrix(data)))
+    iterations = {}
+    for precision, blocks in (("auto", "single"), ("float64", "double")):
+        host = HostSolver(
+            disc.structure.pattern,
+            "block_jacobi",
+            3,
+            points=pts,
+            cache=FactorCache(),
+            factor_precision=precision,
+        )
+        fac = host.factor(data)
+        assert {f.precision for _, f in fac.blocks} == {blocks} and len(fac.blocks) >= 4
+        assert fac.flexible == (blocks == "single")
+        for tr in (False, True):
+            x = host.solve(data, v, tr)
+            np.testing.assert_allclose(x, ref.solve(v, tr), rtol=0, atol=1e-10 * abs(x).max())
+            iterations[precision, tr] = fac.iterations
+        host.cache.close()
+    for tr in (False, True):
+        assert iterations["auto", tr] <= iterations["float64", tr], iterations
 
 
 # -- PARDISO ---------------------------------------------------------------------------------

@@ -117,10 +117,14 @@ def factor_mixed(factor_precision: str, method: str, who: str):
             f"{who}: `factor_precision` = {factor_precision!r}; use one of "
             f"{tuple(FACTOR_PRECISIONS)}."
         )
-    if factor_precision == "mixed" and method != "pardiso":
+    float32 = method == "pardiso" or (
+        method == "block_jacobi" and available("pardiso") and _amg.available()
+    )
+    if factor_precision == "mixed" and not float32:
         raise ValueError(
-            f"{who}: factor_precision='mixed' needs the PARDISO direct solver, and the solver "
-            f"resolves to {method!r} here; pass solver='pardiso' (pip install mkl), or "
+            f"{who}: factor_precision='mixed' needs PARDISO's factors (the direct solver, or "
+            f"block Jacobi's blocks with pyamg's flexible GMRES), and the solver resolves to "
+            f"{method!r} here; pass solver='pardiso' (pip install mkl pyamg), or "
             f"factor_precision='auto'."
         )
     return FACTOR_PRECISIONS[factor_precision]
@@ -142,13 +146,16 @@ class HostSolver:
         cache: the :class:`FactorCache` (default: the process's ``CACHE``).
         factor_precision: a key of ``FACTOR_PRECISIONS``: PARDISO's factor in mixed precision
             from ``MIXED_MIN_DOFS`` unknowns (``"auto"``), always (``"mixed"``: only with
-            PARDISO) or never (``"float64"``). Sets :attr:`mixed`.
+            PARDISO) or never (``"float64"``). Sets :attr:`mixed`. Block Jacobi's PARDISO
+            blocks are float32 (unrefined, under flexible GMRES) unless it is ``"float64"``
+            or pyamg is missing.
 
     Attributes:
         method: the resolved solver name (``method`` as asked, with aliases and ``"auto"``
             resolved).
         mixed: PARDISO's factor precision, True (float32 LU, refined solves), False
-            (float64) or None (by size); a refinement that stalls sets it to False.
+            (float64) or None (by size); a refinement that stalls sets it to False. Block
+            Jacobi: float32 blocks unless False.
     """
 
     def __init__(
@@ -216,8 +223,13 @@ class HostSolver:
                 self._block_orderings = [_pardiso.Ordering() for _ in self.groups]
             orderings = self._block_orderings
 
+            # float32 blocks where flexible GMRES (pyamg) is there to solve with them
+            single = self.mixed is not False and _amg.available()
+
             def try_factor(i, Ab):  # on a pool thread: no SuperLU there (_cache.py)
-                return _pardiso.checked_factor(Ab, orderings[i], fallback=False)
+                return _pardiso.checked_factor(
+                    Ab, orderings[i], fallback=False, single=single, refine=False
+                )
 
             workers = _pardiso.max_threads() if self.block_workers is None else self.block_workers
             return BlockJacobiFactor(

@@ -1,4 +1,12 @@
-"""Restarted GMRES around a preconditioner, shared by the iterative factor classes."""
+"""Restarted GMRES around a preconditioner, shared by the iterative factor classes.
+
+A preconditioner applied in float32 (block Jacobi's float32 block factors) is not a fixed
+linear map: its rounding differs from one vector to the next. GMRES assumes a fixed one, and
+with it its residual estimate runs ahead of the true residual, so it restarts: 2-3x the
+iterations on the Lame matrices. Flexible GMRES (pyamg's ``fgmres``, which keeps every
+preconditioned vector) takes the same iterations as with float64 blocks
+(benchmarks/README.md, "Float32 block factors").
+"""
 
 from __future__ import annotations
 
@@ -18,9 +26,12 @@ class KrylovFactor:
     Attributes:
         rtol, restart, maxiter: GMRES relative tolerance, Krylov size and restarts.
         iterations: inner iterations of the latest solve (all columns together).
+        flexible: solve with flexible GMRES (module docstring), for a preconditioner that is
+            not exactly linear; it keeps a second Krylov basis (``restart`` vectors).
     """
 
     name = "krylov"
+    flexible = False
 
     def __init__(self, A, rtol=1e-12, restart=200, maxiter=50):
         self.A = A.tocsr()
@@ -48,17 +59,26 @@ class KrylovFactor:
             def step(_, count=count):
                 count[0] += 1
 
-            x, info = spla.gmres(
-                op,
-                cols[:, j],
-                M=M,
-                rtol=self.rtol,
-                atol=0.0,
-                restart=self.restart,
-                maxiter=self.maxiter,
-                callback=step,
-                callback_type="pr_norm",
-            )
+            if self.flexible:
+                from pyamg.krylov import fgmres
+
+                res = []  # ||r|| before and after each inner iteration
+                restart = min(self.restart, op.shape[0])  # pyamg warns for more than n
+                kw = {"tol": self.rtol, "restart": restart, "maxiter": self.maxiter}
+                x, info = fgmres(op, cols[:, j], M=M, residuals=res, **kw)
+                count[0] = len(res) - 1
+            else:
+                x, info = spla.gmres(
+                    op,
+                    cols[:, j],
+                    M=M,
+                    rtol=self.rtol,
+                    atol=0.0,
+                    restart=self.restart,
+                    maxiter=self.maxiter,
+                    callback=step,
+                    callback_type="pr_norm",
+                )
             self.iterations += count[0]
             if info != 0:
                 res = np.linalg.norm(op @ x - cols[:, j]) / max(np.linalg.norm(cols[:, j]), 1e-300)

@@ -325,27 +325,35 @@ class PardisoFactor:
         fill: nnz(L + U) / nnz(A).
         reused_ordering: the permutation came from ``ordering`` (not computed here).
         reused_analysis: only the numeric factorisation ran, on ``ordering``'s analysis.
-        precision: ``"double"``, or ``"mixed"`` for a float32 factor whose solves are refined
-            in float64 (``single=True``; module docstring).
+        precision: ``"double"``, ``"mixed"`` for a float32 factor whose solves are refined
+            in float64 (``single=True``; module docstring), or ``"single"`` for a float32
+            factor whose solves are not (``single=True, refine=False``: a preconditioner's
+            blocks, where GMRES does the refining).
         refinements: refinement steps the last solve took (0 for a float64 factor).
         refine_failed: a mixed-precision factor whose refinement stalled, now float64.
     """
 
     def __init__(
-        self, A, ordering: Ordering | None = None, spd: bool = False, single: bool = False
+        self,
+        A,
+        ordering: Ordering | None = None,
+        spd: bool = False,
+        single: bool = False,
+        refine: bool = True,
     ):
         lib = _load()
         if lib is None:
             raise PardisoError(_LOAD_ERROR)
         self.MTYPE = 2 if spd else 11
         self._nnz_full = A.nnz
-        self.precision, self.refinements, self._spd = ("mixed" if single else "double"), 0, spd
+        precision = ("mixed" if refine else "single") if single else "double"
+        self.precision, self.refinements, self._spd = precision, 0, spd
         self.refine_failed = False
         self._swap = threading.RLock()  # a mixed factor's solves and its switch to float64
         full = A.tocsr()
         A = (sp.triu(full, format="csr") if spd else full).astype(np.float64, copy=True)
         A.sort_indices()
-        if single:  # the float64 matrix the solves are refined with (the whole of it)
+        if precision == "mixed":  # the float64 matrix the solves are refined with (all of it)
             self._A = full.astype(np.float64, copy=True) if spd else A
             self._norms = (spla.norm(self._A, np.inf), spla.norm(self._A, 1))  # |A|, |A^T|
         n = A.shape[0]
@@ -431,6 +439,8 @@ class PardisoFactor:
     def solve(self, b, transpose: bool = False) -> np.ndarray:
         """``A x = b`` (or ``A^T x = b``); ``b``: ``[n]`` or ``[n, r]``."""
         b = np.asarray(b, np.float64)
+        if self.precision == "single":
+            return self._scaled(b, transpose)
         if self.precision != "mixed" or not np.isfinite(b).all():
             return self._solve(b, transpose)  # a non-finite b: its NaNs, not a float64 factor
         with self._swap:
@@ -467,9 +477,7 @@ class PardisoFactor:
         from ._superlu import backward_error  # lazily: fem_kirsch.py loads this file alone
 
         A, norm = (self._A.T, self._norms[1]) if transpose else (self._A, self._norms[0])
-        scale = np.abs(b).max(axis=0)
-        scale = np.where(scale > 0, scale, 1.0)
-        x = self._solve(b / scale, transpose) * scale  # scaled: no float32 over/underflow
+        x = self._scaled(b, transpose)
         prev = np.inf
         for step in range(REFINE_MAX + 1):
             r = b - A @ x
@@ -480,9 +488,14 @@ class PardisoFactor:
             if step == REFINE_MAX or not worst <= REFINE_GAIN * prev:  # NaN: not <=
                 return None
             prev = worst
-            s = np.abs(r).max(axis=0)
-            s = np.where(s > 0, s, 1.0)
-            x = x + self._solve(r / s, transpose) * s
+            x = x + self._scaled(r, transpose)
+
+    def _scaled(self, b, transpose):
+        """A float32 factor's solve of ``b`` scaled column by column to at most 1 in
+        magnitude, so that float32 neither overflows nor underflows."""
+        s = np.abs(b).max(axis=0)
+        s = np.where((s > 0) & np.isfinite(s), s, 1.0)
+        return self._solve(b / s, transpose) * s
 
     def _to_double(self):
         """Replace the float32 factor by a float64 one (a pattern's analysis of its own)."""
@@ -511,6 +524,9 @@ class PardisoFactor:
 
 
 PARDISO_CHECK_RTOL = 1e-10  # largest backward error accepted from a PARDISO factor
+# ... from a float32 factor's unrefined solves (precision "single"): float32's rounding
+# (6e-8) times a margin; the Lame blocks measure 4e-8 to 8e-8.
+PARDISO_CHECK_RTOL_SINGLE = 1e-5
 
 
 def checked_factor(
@@ -519,6 +535,7 @@ def checked_factor(
     rtol: float | None = None,
     fallback: bool = True,
     single: bool = False,
+    refine: bool = True,
 ):
     """A PARDISO factor of ``A`` that passed its checks, else a SuperLU factor.
 
@@ -529,13 +546,16 @@ def checked_factor(
     None is returned instead: a caller on another thread than the factor cache's leaves the
     SuperLU factor to that thread (``_cache.py``). ``single=True`` makes a mixed-precision
     factor (:class:`PardisoFactor`); the check's solve is then a refined one, and it redoes
-    the factor in float64 if the refinement does not converge.
+    the factor in float64 if the refinement does not converge. With ``refine=False`` as well
+    the factor's solves stay float32 (a preconditioner's), checked against
+    ``PARDISO_CHECK_RTOL_SINGLE``.
     """
     from ._superlu import SuperLUFactor, backward_error
 
-    rtol = PARDISO_CHECK_RTOL if rtol is None else rtol
+    if rtol is None:
+        rtol = PARDISO_CHECK_RTOL if refine or not single else PARDISO_CHECK_RTOL_SINGLE
     try:
-        fac = PardisoFactor(A, ordering, single=single)
+        fac = PardisoFactor(A, ordering, single=single, refine=refine)
     except PardisoError as err:
         reason = str(err)
     else:
