@@ -2,23 +2,37 @@
 
 A chunk scans ``m`` saved groups of ``save_every`` steps (``_step.step``) and returns the state
 and the ``m`` recorded frames. Between chunks the host reads the state's status once (the
-blow-up check is reduced once per chunk), reports progress and writes checkpoints. Under a
-trace (grad / jit / vmap around simulate) there is no host between chunks: one chunk holds
-every saved frame.
+blow-up check is reduced once per chunk), reports progress and writes checkpoints
+(:func:`run_chunks`, which the single-device and the sharded runs share). Under a trace
+(grad / jit / vmap around simulate) there is no host between chunks: one chunk holds every
+saved frame.
 """
 
 from __future__ import annotations
 
 import functools
 import math
+import sys
+import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from . import _step
-from ._prepare import jitted, join_static
+from . import _checkpoint, _step
+from ._prepare import GROWTH_BOUND, jitted, join_static
 
-__all__ = ["Kernels", "kernels", "chunk", "start", "tail"]
+__all__ = [
+    "Kernels",
+    "kernels",
+    "chunk",
+    "start",
+    "tail",
+    "run_chunks",
+    "saved_times",
+    "kept_frames",
+    "blow_up_error",
+]
 
 
 def _loads(load_static, arrays):
@@ -106,3 +120,114 @@ def _bind(fn):
 
 def kernels(load_static, observe, static, jit: bool) -> Kernels:
     return Kernels((load_static, observe), static, jit)
+
+
+def _bar(frac, elapsed):
+    w = 30
+    k = int(round(w * frac))
+    eta = elapsed / frac - elapsed if frac > 0 else 0.0
+    sys.stderr.write(f"\r[{'#' * k}{'.' * (w - k)}] {100 * frac:5.1f}%  eta {eta:6.1f} s")
+    sys.stderr.flush()
+
+
+def run_chunks(
+    advance,
+    finish,
+    failed,
+    state,
+    frames,
+    done,
+    n_saves,
+    rest,
+    chunk,
+    save_every,
+    n_steps,
+    *,
+    save=None,
+    checkpoint_every=1,
+    progress=False,
+    partial=None,
+):
+    """The host loop of a run: chunks of saved groups until the last, a failure or Ctrl-C.
+
+    Args:
+        advance: ``advance(state, m) -> (state, frames)``, ``m`` saved groups.
+        finish: ``finish(state, rest) -> (state, frame)``, the steps after the last group.
+        failed: ``failed(state) -> bool``, the chunk's one host read of the blow-up check.
+        state, frames, done: where the run stands: its state, the list of frame blocks so
+            far (extended in place) and the saved groups done.
+        n_saves, rest, chunk, save_every, n_steps: the run's plan.
+        save: ``save(state, n_done, n_frames) -> path`` writes a checkpoint (None: none),
+            every ``checkpoint_every`` chunks and after the last full one.
+        progress: ``True`` for a bar on stderr, or ``f(step, n_steps)`` after each chunk.
+        partial: ``partial(state, frames, n_done) -> Trajectory``, the frames so far, which
+            a ``KeyboardInterrupt`` carries (``.trajectory``); with ``save``, it is re-raised
+            naming the checkpoint of the last chunk done.
+
+    Returns:
+        ``(state, done, fail, tail)``: ``fail`` where the check failed (no chunk runs after
+        it; the last steps' too), ``tail`` where ``finish`` ran.
+    """
+    t0, fail = time.perf_counter(), failed(state)
+    committed, since = (state, done, len(frames)), 0
+    try:
+        while done < n_saves and not fail:
+            m = min(chunk, n_saves - done)
+            state, out = advance(state, m)
+            frames.append(out)
+            done += m
+            fail = failed(state)
+            committed = (state, done, len(frames))
+            since += 1
+            if save is not None and not fail and (since >= checkpoint_every or done == n_saves):
+                save(*committed)
+                since = 0
+            if callable(progress):
+                progress(done * save_every, n_steps)
+            elif progress:
+                _bar(done / max(n_saves, 1), time.perf_counter() - t0)
+    except KeyboardInterrupt as err:
+        st, n_done, n_frames = committed
+        traj = partial(st, frames[:n_frames], n_done)
+        if save is None:
+            err.trajectory = traj
+            raise
+        path = save(st, n_done, n_frames)
+        raise _checkpoint.interrupted(path, n_done * save_every, n_steps, traj) from err
+    tail = bool(rest) and not fail
+    if tail:
+        state, frame = finish(state, rest)
+        frames.append(frame)
+        fail = failed(state)
+    if progress is True:
+        sys.stderr.write("\n")
+    return state, done, fail, tail
+
+
+def saved_times(n_done, save_every, dt, n_steps, tail):
+    """The times of frame 0, of ``n_done`` saved groups and (``tail``) of the last step."""
+    return np.concatenate(
+        [np.zeros(1), (1 + np.arange(n_done)) * save_every * dt]
+        + ([np.array([n_steps * dt])] if tail else [])
+    )
+
+
+def kept_frames(times, failed_step, dt) -> int:
+    """How many frames were saved before the failing step (all finite; at least frame 0)."""
+    return max(int(np.searchsorted(times, (failed_step - 0.5) * dt)), 1)
+
+
+def blow_up_error(who, code, failed_step, dt, dt_crit, scale, trajectory) -> RuntimeError:
+    """The error a failed run raises: what failed and when, carrying its frames."""
+    what = (
+        "a non-finite state"
+        if code == 1
+        else f"the displacement grew past {GROWTH_BOUND:.0e} x its scale {scale:.3g}"
+    )
+    err = RuntimeError(
+        f"{who}: {what} at step {failed_step} (t = {failed_step * dt:.4g}) with dt = "
+        f"{dt:.4g}; the critical step is {dt_crit:.4g}. The semi-discrete operator may have "
+        f"growing modes (mf.stability.spectrum); frames so far are in err.trajectory."
+    )
+    err.trajectory = trajectory
+    return err

@@ -13,8 +13,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
-import sys
-import time
 import warnings
 
 import jax
@@ -25,7 +23,7 @@ from . import _checkpoint
 from ._checks import is_traced
 from ._condense import check_boundary_solver
 from ._discretize import Discretization
-from ._driver import kernels
+from ._driver import blow_up_error, kept_frames, kernels, run_chunks, saved_times
 from ._prepare import (
     GROWTH_BOUND,
     MAX_STEPS,
@@ -122,14 +120,6 @@ class Trajectory:
             # weights at the returned values instead of touching the traced discretisation
             disc = Discretization(disc.problem, disc.structure, self.points, None, None)
         return stress(disc, self.displacement[i], self.material)
-
-
-def _bar(frac, elapsed):
-    w = 30
-    k = int(round(w * frac))
-    eta = elapsed / frac - elapsed if frac > 0 else 0.0
-    sys.stderr.write(f"\r[{'#' * k}{'.' * (w - k)}] {100 * frac:5.1f}%  eta {eta:6.1f} s")
-    sys.stderr.flush()
 
 
 def simulate(
@@ -347,12 +337,9 @@ def simulate(
 
     def traj_of(st, fr, n_done, fail, with_tail=False):
         stacked = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *fr)
-        times = np.concatenate(
-            [np.zeros(1), (1 + np.arange(n_done)) * save_every * dt]
-            + ([np.array([plan.n_steps * dt])] if with_tail else [])
-        )
-        if fail:  # keep the frames saved before the failing step (all finite)
-            keep = max(int(np.searchsorted(times, (int(st.failed) - 0.5) * dt)), 1)
+        times = saved_times(n_done, save_every, dt, plan.n_steps, with_tail)
+        if fail:
+            keep = kept_frames(times, int(st.failed), dt)
             times = times[:keep]
             stacked = jax.tree_util.tree_map(lambda v: v[:keep], stacked)
         return Trajectory(
@@ -368,60 +355,44 @@ def simulate(
             plan.n_steps,
         )
 
-    t0, fail = time.perf_counter(), (not traced and int(state.status) != 0)
-    committed = (state, done, len(frames))
-    try:
-        since = 0
-        while done < n_saves and not fail:
+    if traced:  # no host between chunks to read the status, report or checkpoint
+        while done < n_saves:
             m = min(chunk, n_saves - done)
             state, out = K.chunk(prep, state, arrays, m)
             frames.append(out)
             done += m
-            if traced:
-                continue
-            fail = int(state.status) != 0  # the one host read of the chunk
-            committed = (state, done, len(frames))
-            since += 1
-            if (
-                checkpoint_dir is not None
-                and not fail
-                and (since >= checkpoint_every or done == n_saves)
-            ):
-                save(*committed)
-                since = 0
-            if callable(progress):
-                progress(int(state.step), plan.n_steps)
-            elif progress:
-                _bar(done / max(n_saves, 1), time.perf_counter() - t0)
-    except KeyboardInterrupt as err:
-        st, n_done, n_frames = committed
-        partial = traj_of(st, frames[:n_frames], n_done, int(st.status) != 0)
-        if checkpoint_dir is None:
-            err.trajectory = partial
-            raise
-        path = save(st, n_done, n_frames)
-        raise _checkpoint.interrupted(path, int(st.step), plan.n_steps, partial) from err
-    if rest and not fail:
-        state, frame = K.tail(prep, state, arrays, rest)
-        frames.append(frame)
-    if progress is True and not traced:
-        sys.stderr.write("\n")
-    traj = traj_of(state, frames, done, fail, with_tail=bool(rest) and not fail)
+        if rest:
+            state, frame = K.tail(prep, state, arrays, rest)
+            frames.append(frame)
+        return traj_of(state, frames, n_saves, False, with_tail=bool(rest))
+    state, done, fail, tail = run_chunks(
+        lambda st, m: K.chunk(prep, st, arrays, m),
+        lambda st, n: K.tail(prep, st, arrays, n),
+        lambda st: int(st.status) != 0,  # the one host read of the chunk
+        state,
+        frames,
+        done,
+        n_saves,
+        rest,
+        chunk,
+        save_every,
+        plan.n_steps,
+        save=None if checkpoint_dir is None else save,
+        checkpoint_every=checkpoint_every,
+        progress=progress,
+        partial=lambda st, fr, n_done: traj_of(st, fr, n_done, int(st.status) != 0),
+    )
+    traj = traj_of(state, frames, done, fail, with_tail=tail)
     if fail and throw:
-        code = int(state.status)
-        what = (
-            "a non-finite state"
-            if code == 1
-            else (f"the displacement grew past {GROWTH_BOUND:.0e} x its scale {scale:.3g}")
+        raise blow_up_error(
+            "simulate",
+            int(state.status),
+            int(state.failed),
+            dt,
+            plan.dt_crit,
+            scale,
+            traj,
         )
-        err = RuntimeError(
-            f"simulate: {what} at step {int(state.failed)} (t = {int(state.failed) * dt:.4g}) "
-            f"with dt = {dt:.4g}; the critical step is {plan.dt_crit:.4g}. The semi-discrete "
-            f"operator may have growing modes (mf.stability.spectrum); frames so far are in "
-            f"err.trajectory."
-        )
-        err.trajectory = traj
-        raise err
     return traj
 
 

@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import math
 import os
-import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -26,6 +24,7 @@ from jax.sharding import PartitionSpec as P
 from . import _checkpoint
 from ._checks import is_traced
 from ._condense import blocks, boundary_method, check_boundary_solver
+from ._driver import blow_up_error, kept_frames, run_chunks, saved_times
 from ._problem import evaluate
 from ._shard import Sharded, shard
 from ._shard_step import State, operator_values, program
@@ -186,7 +185,7 @@ def simulate_sharded(
         :class:`mfpm_jax.Trajectory`. ``mf.solve_static`` has no mesh form: statics run on
         one host (module docstring).
     """
-    from ._dynamics import GROWTH_BOUND, SAFETY, Trajectory, _bar, critical_dt
+    from ._dynamics import GROWTH_BOUND, SAFETY, Trajectory, critical_dt
 
     if isinstance(disc_or_sharded, Sharded):
         sh = disc_or_sharded
@@ -355,88 +354,49 @@ def simulate_sharded(
             checkpoint_dir, fp, progress_, *_fields(disc, saved), segments
         )
 
-    def times_of(n_done, tail):
-        return np.concatenate(
-            [np.zeros(1), (1 + np.arange(n_done)) * save_every * dt]
-            + ([np.array([n_steps * dt])] if tail else [])
-        )
-
-    t0, committed, since, tail = time.perf_counter(), (c, done, len(frames)), 0, False
-    try:
-        while done < n_saves and status == 0:
-            m = min(chunk, n_saves - done)
-            c, fI, fB, st, fl = chunk_j(V, dev["d"], dev["T"], params, c, m, 0)
-            frames.append(host((fI, fB)))
-            done += m
-            status, failed = int(np.asarray(st)[0]), int(np.asarray(fl)[0])
-            committed = (c, done, len(frames))
-            since += 1
-            if (
-                checkpoint_dir is not None
-                and status == 0
-                and (since >= checkpoint_every or done == n_saves)
-            ):
-                save(*committed)
-                since = 0
-            if callable(progress):
-                progress(done * save_every, n_steps)
-            elif progress:
-                _bar(done / max(n_saves, 1), time.perf_counter() - t0)
-    except KeyboardInterrupt as err:
-        c_, n_done, n_frames = committed
-        partial = _trajectory(
+    def traj_of(st, fr, n_done, tail=False):
+        frames, times = np.concatenate(fr), saved_times(n_done, save_every, dt, n_steps, tail)
+        status, failed = st[1:]
+        if status != 0:
+            keep = kept_frames(times, failed, dt)
+            frames, times = frames[:keep], times[:keep]
+        return _trajectory(
             Trajectory,
             disc,
             material,
             dt,
             n_steps,
-            times_of(n_done, False),
-            jnp.asarray(np.concatenate(frames[:n_frames])),
+            times,
+            jnp.asarray(frames),
             observe,
             jnp.int32(status),
             jnp.int32(failed),
         )
-        if checkpoint_dir is None:
-            err.trajectory = partial
-            raise
-        path = save(c_, n_done, n_frames)
-        raise _checkpoint.interrupted(path, n_done * save_every, n_steps, partial) from err
-    if rest and status == 0:
-        c, fI, fB, st, fl = chunk_j(V, dev["d"], dev["T"], params, c, 0, rest)
-        frames.append(host((fI, fB)))
-        status, failed = int(np.asarray(st)[0]), int(np.asarray(fl)[0])
-        tail = True
-    if progress is True:
-        sys.stderr.write("\n")
-    frames, times = np.concatenate(frames), times_of(done, tail)
-    if status != 0:  # keep the frames saved before the failing step (all finite)
-        keep = max(int(np.searchsorted(times, (failed - 0.5) * dt)), 1)
-        frames, times = frames[:keep], times[:keep]
-    traj = _trajectory(
-        Trajectory,
-        disc,
-        material,
-        dt,
+
+    def advance(st, m, n_last=0):  # the run's state here: (c, status, failed) on the host
+        c, fI, fB, status, failed = chunk_j(V, dev["d"], dev["T"], params, st[0], m, n_last)
+        return (c, int(np.asarray(status)[0]), int(np.asarray(failed)[0])), host((fI, fB))
+
+    (c, status, failed), done, fail, tail = run_chunks(
+        advance,
+        lambda st, n: advance(st, 0, n),
+        lambda st: st[1] != 0,
+        (c, status, failed),
+        frames,
+        done,
+        n_saves,
+        rest,
+        chunk,
+        save_every,
         n_steps,
-        times,
-        jnp.asarray(frames),
-        observe,
-        jnp.int32(status),
-        jnp.int32(failed),
+        save=None if checkpoint_dir is None else lambda st, *a: save(st[0], *a),
+        checkpoint_every=checkpoint_every,
+        progress=progress,
+        partial=lambda st, fr, n_done: traj_of(st, fr, n_done),
     )
-    if status != 0 and throw:
-        what = (
-            "a non-finite state"
-            if status == 1
-            else (f"the displacement grew past {GROWTH_BOUND:.0e} x its scale {scale:.3g}")
-        )
-        err = RuntimeError(
-            f"simulate_sharded: {what} at step {failed} (t = {failed * dt:.4g}) with dt = "
-            f"{dt:.4g}; the critical step is {dt_crit:.4g}. The semi-discrete operator may "
-            f"have growing modes (mf.stability.spectrum); frames so far are in err.trajectory."
-        )
-        err.trajectory = traj
-        raise err
+    traj = traj_of((c, status, failed), frames, done, tail)
+    if fail and throw:
+        raise blow_up_error("simulate_sharded", status, failed, dt, dt_crit, scale, traj)
     return traj
 
 

@@ -127,6 +127,18 @@ def test_blow_up_is_reported_with_frames_so_far():
     assert int(quiet.result) in (1, 2)
 
 
+def test_blow_up_in_the_last_steps_after_the_saved_groups_is_reported():
+    """A blow-up in the steps after the last full saved group (here every step: one group
+    would be longer than the run) raises as one inside a group does, keeping frame 0."""
+    disc = mf.discretize(mf.scenes.impulse_bar(n=300).problem, k=13, weights="voronoi")
+    with pytest.raises(RuntimeError, match="critical step") as info:
+        mf.simulate(disc, 30.0, save_every=10**6, check_stability="off")
+    traj = info.value.trajectory
+    assert int(traj.result) in (1, 2) and int(traj.failed_step) > 0
+    assert len(traj.times) == len(traj.displacement) == 1 and float(traj.times[0]) == 0.0
+    assert np.all(np.isfinite(np.asarray(traj.displacement)))
+
+
 def test_grad_through_simulate_wrt_E_and_load_amplitude():
     sc = mf.scenes.impulse_bar(n=150)
     disc = mf.discretize(sc.problem, k=9)
