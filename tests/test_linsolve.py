@@ -767,6 +767,24 @@ def test_cache_fast_path_on_equal_values_and_not_on_a_change():
         cache.get(o, data * 2, Fake)
 
 
+def test_cache_keeps_no_copy_of_values_above_the_fast_path_size(monkeypatch):
+    """Values larger than ``FAST_PATH_MAX_BYTES`` are found again by their hash alone: no
+    copy of them is kept, and equal values still reuse the factor."""
+    from mfpm_jax._linsolve import _cache
+
+    cache, o = FactorCache(), Owner()
+    cache.register(o)
+    data = np.linspace(0.0, 1.0, 1000)
+    monkeypatch.setattr(_cache, "FAST_PATH_MAX_BYTES", data.nbytes - 1)
+    f = cache.get(o, data, Fake)
+    assert not cache.has_fast_path(o)
+    assert cache.get(o, data.copy(), Fake) is f and cache.hashed(o) == 2 and cache.made(o) == 1
+    monkeypatch.setattr(_cache, "FAST_PATH_MAX_BYTES", data.nbytes)  # at the size: kept
+    cache.get(o, data * 2, Fake)
+    assert cache.has_fast_path(o)
+    cache.close()
+
+
 def test_cache_frees_an_owners_factors_when_the_owner_goes():
     import gc
 

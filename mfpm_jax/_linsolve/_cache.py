@@ -3,6 +3,9 @@
 A factorisation is found again by the exact matrix values it was made from (a blake2b
 digest, and before it an exact comparison with the owner's latest values: the dynamics pass
 the same K_BB every step, and the comparison runs at memory speed where the hash does not).
+The latest values are copied for that comparison only up to ``FAST_PATH_MAX_BYTES``: a large
+static matrix is factorised for seconds per lookup, against which hashing its values costs
+little (about 1 GB/s), and a copy of them would add to the solve's peak memory.
 Factors are counted against one byte bound over all owners, least recently used first: a
 sweep over sizes keeps each discretisation's solver alive through jitted closures, so a bound
 per solver would let a sweep's factors add up without limit.
@@ -28,6 +31,8 @@ __all__ = ["FactorCache", "CACHE_BYTES"]
 
 # Factors kept beyond the newest, by their memory, over all owners together.
 CACHE_BYTES = 2 * 1024**3
+# Largest values copied for the exact-comparison fast path (Lame 1e5: 428 MB of values).
+FAST_PATH_MAX_BYTES = 64 * 2**20
 
 
 class _Owner:
@@ -109,7 +114,7 @@ class FactorCache:
             fac = o.entries.get(key)
             if fac is not None:
                 self._use[(oid, key)] = next(self._tick)
-                o.last = (data.copy(), key)
+                o.last = _latest(data, key)
                 return fac
         if self._closed:
             raise RuntimeError("FactorCache.get after close()")
@@ -127,7 +132,7 @@ class FactorCache:
             o.made += 1
             o.entries[key] = fac
             self._use[(oid, key)] = next(self._tick)
-            o.last = (data.copy(), key)
+            o.last = _latest(data, key)
         self.evict(self.max_bytes + fac.nbytes, keep=(oid, key))
         return fac
 
@@ -216,3 +221,8 @@ class FactorCache:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _latest(data, key):
+    """``(values, key)`` for the fast path, or None for values too large to keep a copy of."""
+    return (data.copy(), key) if data.nbytes <= FAST_PATH_MAX_BYTES else None
