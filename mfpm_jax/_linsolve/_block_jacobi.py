@@ -19,8 +19,9 @@ Lamé matrices (benchmarks/README.md, "Two-level block Jacobi").
 
 The blocks need not be exact in float64: a preconditioner only steers GMRES, which itself works
 in float64 and converges to the same tolerance. Float32 block factors (PARDISO's, unrefined)
-take about 0.6x the time and 0.7x the memory of float64 ones, and the solve then runs flexible
-GMRES (``_krylov.py``), which is as many iterations.
+are faster to make and smaller than float64 ones, and the solve then runs flexible GMRES
+(``_krylov.py``), which takes as many iterations (benchmarks/README.md, "Float32 block
+factors").
 """
 
 from __future__ import annotations

@@ -31,7 +31,7 @@ __all__ = ["FactorCache", "CACHE_BYTES"]
 
 # Factors kept beyond the newest, by their memory, over all owners together.
 CACHE_BYTES = 2 * 1024**3
-# Largest values copied for the exact-comparison fast path (Lame 1e5: 428 MB of values).
+# Largest values copied for the exact-comparison fast path (module docstring).
 FAST_PATH_MAX_BYTES = 64 * 2**20
 
 

@@ -2,8 +2,8 @@
 
 A preconditioner applied in float32 (block Jacobi's float32 block factors) is not a fixed
 linear map: its rounding differs from one vector to the next. GMRES assumes a fixed one, and
-with it its residual estimate runs ahead of the true residual, so it restarts: 2-3x the
-iterations on the Lame matrices. Flexible GMRES (pyamg's ``fgmres``, which keeps every
+with it its residual estimate runs ahead of the true residual, so it restarts and takes
+several times the iterations. Flexible GMRES (pyamg's ``fgmres``, which keeps every
 preconditioned vector) takes the same iterations as with float64 blocks
 (benchmarks/README.md, "Float32 block factors").
 """

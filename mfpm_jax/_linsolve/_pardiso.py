@@ -525,7 +525,7 @@ class PardisoFactor:
 
 PARDISO_CHECK_RTOL = 1e-10  # largest backward error accepted from a PARDISO factor
 # ... from a float32 factor's unrefined solves (precision "single"): float32's rounding
-# (6e-8) times a margin; the Lame blocks measure 4e-8 to 8e-8.
+# (6e-8) times a margin (benchmarks/README.md, "Float32 block factors").
 PARDISO_CHECK_RTOL_SINGLE = 1e-5
 
 
