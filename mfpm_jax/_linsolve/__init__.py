@@ -19,10 +19,12 @@ Solvers (``solver=`` of ``discretize``; factor classes, one module each, with
   (``HostSolver.mixed``; a matrix too ill-conditioned for that gets a float64 factor).
 - ``"superlu"``: ``scipy.sparse.linalg.splu`` (``_superlu.py``), everywhere.
 - ``"ilu_gmres"``: GMRES with SuperLU's incomplete LU (``_ilu.py``).
-- ``"block_jacobi"``: GMRES with exact factors (PARDISO, else SuperLU) of the diagonal blocks
-  of ~1250-particle groups cut by recursive coordinate bisection, and a coarse correction by
+- ``"block_jacobi"``: GMRES with factors (PARDISO, else SuperLU) of the diagonal blocks of
+  ~1250-particle groups cut by recursive coordinate bisection, and a coarse correction by
   each group's translations: two-level Schwarz (``_block_jacobi.py``). PARDISO blocks are
-  factored and applied side by side, one per thread of ``_pardiso.pool``.
+  factored and applied side by side, one per thread of ``_pardiso.pool``, in float32 under
+  flexible GMRES where pyamg loads (``_krylov.py``; ``factor_precision="float64"``: float64
+  blocks under GMRES).
 - ``"amg"``: GMRES with pyamg's nonsymmetric smoothed aggregation (``_amg.py``; needs pyamg).
 - Aliases: ``"direct"`` (PARDISO where it loads, else SuperLU), ``"iterative"`` (ILU-GMRES).
 - ``"auto"`` (:func:`choose`): 2D direct up to ``PARDISO_MAX_DOFS_2D`` = 1.2M unknowns with

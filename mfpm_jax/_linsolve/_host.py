@@ -44,7 +44,9 @@ ENV = "MFPM_JAX_SOLVER"  # "superlu" forces the fallback (PARDISO treated as abs
 # blocks): 0.91 / 1.27 and 0.68 / 0.81 at 7.3k dofs, 2.75 / 3.10 and 1.96 / 2.57 at 16.9k,
 # 8.24 / 6.06 and 4.97 / 4.97 at 30.3k; the log-interpolated crossover is ~20k dofs on 1
 # thread, ~30k on 2 (benchmarks/README.md, "Mixed-precision factors"). A gradient's transposed
-# solve moves it further up.
+# solve moves it further up. Float32 blocks moved the one-solve crossover down to ~7k, but
+# with a gradient's transposed solve PARDISO still leads to ~22k on 1 thread and past 30k on
+# 2 (benchmarks/README.md, "Float32 block factors"), so the threshold stays at 20k.
 DIRECT_MAX_DOFS = 600_000
 PARDISO_MAX_DOFS_2D = 1_200_000
 DIRECT_MAX_DOFS_3D = 6_000
