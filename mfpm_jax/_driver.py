@@ -162,7 +162,8 @@ def run_chunks(
         progress: ``True`` for a bar on stderr, or ``f(step, n_steps)`` after each chunk.
         partial: ``partial(state, frames, n_done) -> Trajectory``, the frames so far, which
             a ``KeyboardInterrupt`` carries (``.trajectory``); with ``save``, it is re-raised
-            naming the checkpoint of the last chunk done.
+            naming the checkpoint of the last chunk done. None (a traced run, whose frames
+            are tracers): it is re-raised as it is.
 
     Returns:
         ``(state, done, fail, tail)``: ``fail`` where the check failed (no chunk runs after
@@ -187,6 +188,8 @@ def run_chunks(
             elif progress:
                 _bar(done / max(n_saves, 1), time.perf_counter() - t0)
     except KeyboardInterrupt as err:
+        if partial is None:
+            raise
         st, n_done, n_frames = committed
         traj = partial(st, frames[:n_frames], n_done)
         if save is None:

@@ -355,20 +355,11 @@ def simulate(
             plan.n_steps,
         )
 
-    if traced:  # no host between chunks to read the status, report or checkpoint
-        while done < n_saves:
-            m = min(chunk, n_saves - done)
-            state, out = K.chunk(prep, state, arrays, m)
-            frames.append(out)
-            done += m
-        if rest:
-            state, frame = K.tail(prep, state, arrays, rest)
-            frames.append(frame)
-        return traj_of(state, frames, n_saves, False, with_tail=bool(rest))
     state, done, fail, tail = run_chunks(
         lambda st, m: K.chunk(prep, st, arrays, m),
         lambda st, n: K.tail(prep, st, arrays, n),
-        lambda st: int(st.status) != 0,  # the one host read of the chunk
+        # the one host read of the chunk (traced: none, and no progress or checkpoints)
+        (lambda st: False) if traced else (lambda st: int(st.status) != 0),
         state,
         frames,
         done,
@@ -379,8 +370,10 @@ def simulate(
         plan.n_steps,
         save=None if checkpoint_dir is None else save,
         checkpoint_every=checkpoint_every,
-        progress=progress,
-        partial=lambda st, fr, n_done: traj_of(st, fr, n_done, int(st.status) != 0),
+        progress=False if traced else progress,
+        partial=None
+        if traced
+        else lambda st, fr, n_done: traj_of(st, fr, n_done, int(st.status) != 0),
     )
     traj = traj_of(state, frames, done, fail, with_tail=tail)
     if fail and throw:
