@@ -21,6 +21,7 @@ python benchmarks/probes.py fem_mixed 13000,53000  # P2 graded: float64 / mixed 
 python benchmarks/probes.py incompressible [4000]  # plane strain nu -> 0.5: when float32 fails
 python benchmarks/probes.py pattern 4000,16000  # build_pattern: direct vs sorted COO
 python benchmarks/probes.py sif_rate 4000,16000,64000  # Kirsch o4: solution vs stencil error
+python benchmarks/probes.py reruns kirsch:7000 impulse_bar:600  # run() 3 times: s, compiles
 """
 
 import sys
@@ -782,6 +783,35 @@ def sif_rate():
         )
 
 
+def reruns():
+    """A scene's ``run(timing=False)`` three times in one process, each with a discretisation
+    of its own (as a notebook re-running a cell does): seconds and XLA compiles per run."""
+    import logging
+
+    jax.config.update("jax_enable_x64", True)
+    compiles = []
+
+    class Count(logging.Handler):
+        def emit(self, record):
+            if record.getMessage().startswith("Finished XLA compilation"):
+                compiles.append(1)
+
+    logging.getLogger("jax._src.dispatch").addHandler(Count())
+    logging.getLogger("jax._src.dispatch").setLevel(logging.DEBUG)
+    logging.getLogger("jax._src.dispatch").propagate = False
+    jax.config.update("jax_log_compiles", True)
+    for spec in sys.argv[2:] or ["kirsch:7000", "impulse_bar:600"]:
+        name, n = spec.split(":")
+        scene = getattr(mf.scenes, name)(n=int(n))
+        row = []
+        for _ in range(3):
+            del compiles[:]
+            t = time.perf_counter()
+            scene.run(timing=False)
+            row.append(f"{time.perf_counter() - t:.2f} s ({len(compiles)} compiles)")
+        print(f"{spec}: " + " / ".join(row), flush=True)
+
+
 if __name__ == "__main__":
     probes = {
         "annulus_order": annulus_order,
@@ -805,5 +835,6 @@ if __name__ == "__main__":
         "incompressible": incompressible,
         "pattern": pattern,
         "sif_rate": sif_rate,
+        "reruns": reruns,
     }
     probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import time
 
 import jax
@@ -35,7 +36,14 @@ WEIGHTS = ("voronoi", "unit", "kernel")
 @dataclasses.dataclass(frozen=True, eq=False)
 class Structure:
     """The host-side, value-independent part shared by a discretisation and its
-    ``with_points`` copies (so that jitted kernels keyed on it are reused)."""
+    ``with_points`` copies (so that jitted kernels keyed on it are reused).
+
+    Structures compare and hash by content, everything but the solver (:attr:`fingerprint`):
+    discretising the same cloud with the same options again gives an equal structure, so the
+    kernels cached per structure (the static system, stresses, the condensed dynamics) are
+    reused instead of compiled again. Whatever depends on the solver object itself keys on it
+    separately.
+    """
 
     n: int
     dim: int
@@ -53,6 +61,35 @@ class Structure:
     k_rows: np.ndarray | None = None
     grown: np.ndarray | None = None
     boundary_stencils: str = "all"
+
+    @functools.cached_property
+    def fingerprint(self) -> bytes:
+        """A digest of the tables, volumes, row plan and options (not the solver).
+
+        The pattern follows from these, so only its size enters; hashing the neighbour table
+        and the row plan costs far less than the compile it saves.
+        """
+        pattern = None if self.pattern is None else (self.pattern.shape, self.pattern.nnz)
+        h = hashlib.sha256()
+        meta = (self.n, self.dim, self.k, self.weights, self.variant, self.tags, self.order)
+        h.update(repr((meta, self.boundary_stencils, pattern)).encode())
+        plan = [getattr(self.plan, f.name) for f in dataclasses.fields(self.plan)]
+        for a in (self.neighbours, self.mask, self.volumes, self.k_rows, self.grown, *plan):
+            if a is None:
+                h.update(b"none")
+                continue
+            a = np.ascontiguousarray(a)
+            h.update(repr((a.dtype.str, a.shape)).encode())
+            h.update(a.view(np.uint8).reshape(-1) if a.size else b"")
+        return h.digest()
+
+    def __hash__(self):
+        return hash(self.fingerprint)
+
+    def __eq__(self, other):
+        if not isinstance(other, Structure):
+            return NotImplemented
+        return self is other or self.fingerprint == other.fingerprint
 
     @functools.cached_property
     def proj_weights(self):

@@ -194,13 +194,16 @@ def _equilibrated(structure: Structure, arrays, d2, d1, lam, mu, f):
 
 
 @functools.lru_cache(maxsize=8)
-def _static_kernel(structure: Structure):
-    """``u [N, dim]``: the differentiable solve, with the host solve as a callback."""
+def _static_kernel(structure: Structure, solver):
+    """``u [N, dim]``: the differentiable solve, with the host solve as a callback.
+
+    Keyed on the solver as well: structures compare by content, and each discretisation's
+    callback must factor with its own solver (its options, its cache)."""
 
     @jax.jit
     def run(d2, d1, lam, mu, f, arrays):
         data, b, pattern = _equilibrated(structure, arrays, d2, d1, lam, mu, f)
-        s = linear_solve(structure.solver, data, b, pattern)
+        s = linear_solve(solver, data, b, pattern)
         return s.reshape(structure.n, structure.dim)
 
     return functools.partial(run, arrays=_pattern_arrays(structure))
@@ -385,7 +388,7 @@ def solve_static(problem_or_disc, material=None, bcs=None, body_force=None) -> S
     lam, mu = _lame(material, disc.dim, disc.points.dtype)
     f = assemble_rhs(disc, bcs, body_force, 0.0)
     if under_trace():  # jit, grad, vmap: the differentiable kernel
-        u = _static_kernel(disc.structure)(disc.d2, disc.d1, lam, mu, f)
+        u = _static_kernel(disc.structure, disc.structure.solver)(disc.d2, disc.d1, lam, mu, f)
     else:
         u = _solve_concrete(disc.structure, disc.d2, disc.d1, lam, mu, f)
     sigma = _stress_kernel(disc.structure)(disc.first_derivatives, u, lam, mu)

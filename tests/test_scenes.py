@@ -79,3 +79,26 @@ def test_rod_frequencies_are_those_of_the_scenes_own_particles():
     assert rep.errors["frequency_error"] == pytest.approx(ferr, rel=1e-12)
     # the uniform rod's differ, so the check above sees which particles were used
     assert np.abs(mf.scenes.rod_frequencies(40)[0] - omega).max() > 1e-5
+
+
+@pytest.mark.parametrize("name", ["impulse_bar", "annulus"])
+def test_running_a_dynamic_scene_again_compiles_nothing(name):
+    # Each run() discretises afresh; the condensed operators, the leapfrog loop and the bar's
+    # observer are kept per structure content, so the second run reuses their programs.
+    import jax
+
+    scene = getattr(mf.scenes, name)(n=150)
+    compiles = []
+
+    def listen(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    first = scene.run(t_end=0.5, timing=False)
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        second = scene.run(t_end=0.5, timing=False)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert compiles == []
+    assert second.errors == first.errors

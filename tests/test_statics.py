@@ -325,6 +325,64 @@ def test_static_solve_lowers_one_program_per_stage(caplog):
     assert 1 <= len(lowered) <= 6, lowered
 
 
+def _backend_compiles(fn):
+    """``(result, number of XLA compiles while fn() ran)``."""
+    compiles = []
+
+    def listen(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        out = fn()
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    return out, len(compiles)
+
+
+def test_rediscretising_the_same_cloud_compiles_nothing_again():
+    # A notebook that runs a cell again builds a new discretisation of the same cloud: its
+    # structure equals the first one's, so the static programs are reused, not compiled again.
+    scene = mf.scenes.kirsch(n=260)
+
+    def run():
+        disc = scene.discretize(order=2, k=13)
+        return disc, mf.solve_static(disc)
+
+    (d1, s1), first = _backend_compiles(run)
+    (d2, s2), second = _backend_compiles(run)
+    assert first > 0 and second == 0, (first, second)
+    assert d2.structure is not d1.structure and d2.structure == d1.structure
+    assert hash(d2.structure) == hash(d1.structure)
+    np.testing.assert_array_equal(np.asarray(s2.displacement), np.asarray(s1.displacement))
+    # anything that changes the tables or the rows changes the structure
+    assert scene.discretize(order=2, k=15).structure != d1.structure
+    fixed = {**scene.problem.bcs, 1: mf.Displacement(0.0)}
+    other = mf.Problem(scene.problem.cloud, scene.problem.material, fixed)
+    assert mf.discretize(other, order=2, k=13, weights="kernel").structure != d1.structure
+
+
+def test_equal_structures_solve_with_their_own_solvers():
+    # Structures compare by content, not by solver: a discretisation's differentiable solve
+    # must still factor with its own solver (its method, its factor cache).
+    prob = _rod_problem()
+    discs = [mf.discretize(prob, solver=s) for s in ("superlu", "ilu_gmres")]
+    assert discs[0].structure == discs[1].structure
+
+    def loss(disc, E):
+        return jnp.sum(mf.solve_static(disc, material=mf.Material(E=E, nu=0.0)).displacement ** 2)
+
+    grads = []
+    for disc in discs:
+        before = [d.structure.solver.n_factorisations for d in discs]
+        grads.append(float(jax.grad(lambda E, d=disc: loss(d, E))(2.0)))
+        after = [d.structure.solver.n_factorisations for d in discs]
+        made = [a - b for a, b in zip(after, before)]
+        assert made == [int(d is disc) for d in discs], made
+    assert grads[1] == pytest.approx(grads[0], rel=1e-8)
+
+
 def test_numpy_boundary_function_solves_as_its_jax_twin():
     # a function that needs concrete values (np.asarray(x)) cannot be jitted: it is evaluated
     # eagerly, and the solve agrees with the traceable version of the same traction

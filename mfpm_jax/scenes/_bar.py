@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import collections
+import hashlib
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -123,14 +126,28 @@ def _sigma_xx_observer(disc, material, rows):
     return observe
 
 
+_OBSERVERS: collections.OrderedDict = collections.OrderedDict()
+_OBSERVERS_KEPT = 8
+
+
 def _bar_simulate_kwargs(disc, keep_frames):
-    """sigma_xx on the axis row as the observer (with the frame too when ``keep_frames``),
-    one per discretisation, so that repeated runs reuse the compiled loop."""
-    cache = disc._cache.setdefault("bar_observer", {})
-    if keep_frames not in cache:
-        sigma = _sigma_xx_observer(disc, disc.problem.material, _axis(disc))
-        cache[keep_frames] = (lambda t, u: (sigma(t, u), u)) if keep_frames else sigma
-    return {"observe": cache[keep_frames]}
+    """sigma_xx on the axis row as the observer (with the frame too when ``keep_frames``).
+
+    One observer per structure, positions and material (least recently used dropped beyond
+    ``_OBSERVERS_KEPT``): the compiled loop is keyed on the observer object, so a scene's
+    repeated runs, each with a discretisation of its own, reuse it instead of compiling again.
+    """
+    m = disc.problem.material
+    points = np.ascontiguousarray(np.asarray(disc.points))
+    digest = hashlib.blake2b(points.view(np.uint8).reshape(-1), digest_size=20).digest()
+    key = (disc.structure, digest, float(m.E), float(m.nu), float(m.rho), m.plane, keep_frames)
+    if key not in _OBSERVERS:
+        sigma = _sigma_xx_observer(disc, m, _axis(disc))
+        _OBSERVERS[key] = (lambda t, u: (sigma(t, u), u)) if keep_frames else sigma
+        while len(_OBSERVERS) > _OBSERVERS_KEPT:
+            _OBSERVERS.popitem(last=False)
+    _OBSERVERS.move_to_end(key)
+    return {"observe": _OBSERVERS[key]}
 
 
 def _bar_errors(disc, traj) -> Scores:

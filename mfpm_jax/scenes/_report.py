@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from typing import NamedTuple
 
@@ -23,11 +24,16 @@ class Scores(NamedTuple):
 def exact_fields(exact_u, exact_s, x) -> tuple[np.ndarray, np.ndarray]:
     """The exact displacement ``[n, dim]`` and stress ``[n, dim, dim]`` at ``x`` (t = 0).
 
-    One jitted program for both (evaluated op by op, each operation compiles by itself).
+    One jitted program for both (evaluated op by op, each operation compiles by itself),
+    kept per pair of functions so that a scene's repeated runs do not compile it again.
     """
-    fields = jax.jit(lambda y: (exact_u(y), exact_s(y)))
-    u, sigma = fields(np.asarray(x))
+    u, sigma = _fields_program(exact_u, exact_s)(np.asarray(x))
     return np.asarray(u), np.asarray(sigma)
+
+
+@functools.lru_cache(maxsize=32)
+def _fields_program(exact_u, exact_s):
+    return jax.jit(lambda y: (exact_u(y), exact_s(y)))
 
 
 def rel_l2(num, exact) -> float:
