@@ -22,6 +22,7 @@ python benchmarks/probes.py incompressible [4000]  # plane strain nu -> 0.5: whe
 python benchmarks/probes.py pattern 4000,16000  # build_pattern: direct vs sorted COO
 python benchmarks/probes.py sif_rate 4000,16000,64000  # Kirsch o4: solution vs stencil error
 python benchmarks/probes.py reruns kirsch:7000 impulse_bar:600  # run() 3 times: s, compiles
+python benchmarks/probes.py radial_orders  # Kirsch radial exponent 1 / 1.25 at orders 4 and 2
 """
 
 import sys
@@ -812,6 +813,33 @@ def reruns():
         print(f"{spec}: " + " / ".join(row), flush=True)
 
 
+def radial_orders():
+    """Kirsch errors and fitted orders (h ~ N^-1/2) for the radial spacing exponents 1 and
+    1.25 at Taylor orders 4 and 2, five sizes each (``run(order=..., timing=False)``)."""
+    jax.config.update("jax_enable_x64", True)
+    ns = [1000, 2000, 4000, 8000, 16000]
+    keys = ("sif_error", "hole_stress_max", "displacement_l2")
+    for order in (4, 2):
+        for g in (1.0, 1.25):
+            reps = [
+                mf.scenes.kirsch(n, radial_exponent=g).run(order=order, timing=False) for n in ns
+            ]
+            h = np.array([r.n_particles for r in reps], float) ** -0.5
+            errs = {k: np.array([r.errors[k] for r in reps]) for k in keys}
+            fit = {k: np.polyfit(np.log(h), np.log(e), 1)[0] for k, e in errs.items()}
+            last4 = {k: np.polyfit(np.log(h[1:]), np.log(e[1:]), 1)[0] for k, e in errs.items()}
+            print(f"order {order}, g = {g}:")
+            for r in reps:
+                print(
+                    f"  N {r.n_particles:6d}  " + "  ".join(f"{k} {r.errors[k]:.2e}" for k in keys)
+                )
+            print(
+                "  fitted (all / last 4): "
+                + ", ".join(f"{k} {fit[k]:.2f} / {last4[k]:.2f}" for k in keys),
+                flush=True,
+            )
+
+
 if __name__ == "__main__":
     probes = {
         "annulus_order": annulus_order,
@@ -836,5 +864,6 @@ if __name__ == "__main__":
         "pattern": pattern,
         "sif_rate": sif_rate,
         "reruns": reruns,
+        "radial_orders": radial_orders,
     }
     probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()
