@@ -63,7 +63,9 @@ def main(n, trim=False, factor_precision="auto"):
     data, b = phase("system", lambda: jax.block_until_ready(kernel(disc.d2, disc.d1, lam, mu, f)))
     if trim:
         phase("malloc_trim", lambda: ctypes.CDLL("libc.so.6").malloc_trim(0))
-    phase("host solve", lambda: st.solver.solve(np.asarray(data), np.asarray(b), False))
+    # as solve_static passes them: a concrete JAX array's view, kept by the factor as is
+    solve = lambda: st.solver.solve(np.asarray(data), np.asarray(b), False, persistent=True)  # noqa: E731
+    phase("host solve", solve)
     fac = st.solver.factor(np.asarray(data))  # the cached factor (equal values)
     print(f"factor ({type(fac).__name__}): {fac.nbytes / 1e9:.2f} GB counted")
     gc.collect()

@@ -226,7 +226,8 @@ def _solve_concrete(structure: Structure, d2, d1, lam, mu, f):
     one jitted program, then the same host solve that the kernel's callback runs."""
     data, b = _system_kernel(structure)(d2, d1, lam, mu, f)
     b = np.asarray(b)
-    s = structure.solver.solve(np.asarray(data), b, False).astype(b.dtype)
+    # The host view of a concrete JAX array keeps its buffer: the factor may keep it as is.
+    s = structure.solver.solve(np.asarray(data), b, False, persistent=True).astype(b.dtype)
     return jax.device_put(s.reshape(structure.n, structure.dim))
 
 

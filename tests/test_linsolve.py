@@ -98,6 +98,76 @@ def test_every_solver_agrees_with_superlu_plain_and_transposed(system):
     cache.close()
 
 
+def test_persistent_values_are_kept_as_a_read_only_view_not_a_copy(system):
+    # solve_static's host path passes a concrete JAX array's view, which keeps its buffer:
+    # the factor keeps that read-only view (no second copy of K's values) and every solver
+    # still works on it; without `persistent` (a callback's buffers) it keeps a copy.
+    disc, data = system
+    cache = FactorCache()
+    pts = np.asarray(disc.points)
+    view = data.copy()
+    view.flags.writeable = False  # as np.asarray of a JAX array is
+    b = np.random.default_rng(2).standard_normal(disc.structure.pattern.shape[0])
+    ref = HostSolver(disc.structure.pattern, "superlu", disc.dim, cache=cache)
+    want = {t: ref.solve(data, b, trans=t) for t in (False, True)}
+    for name in SOLVERS:
+        for persistent in (True, False):
+            host = HostSolver(disc.structure.pattern, name, disc.dim, points=pts, cache=cache)
+            for t in (False, True):
+                x = host.solve(view, b, trans=t, persistent=persistent)
+                err = np.abs(x - want[t]).max() / np.abs(want[t]).max()
+                assert err <= 1e-10, (name, persistent, t, err)
+            kept = getattr(host.factor(view), "A", None)
+            if kept is not None:  # the Krylov factors keep K for their products
+                shared = np.shares_memory(kept.data, view)
+                assert shared == (persistent and name != "amg"), (name, persistent)
+                pattern = disc.structure.pattern
+                assert np.shares_memory(kept.indices, pattern.indices) == shared
+            host.clear()
+    cache.close()
+
+
+def test_solve_static_lends_its_values_only_outside_a_trace(monkeypatch):
+    # The concrete path's values are a concrete JAX array's host view (it keeps its buffer);
+    # under a trace the host solve runs in a callback, whose buffers do not outlive it.
+    disc = mf.discretize(cantilever_problem(), solver="superlu")
+    seen = []
+    make = HostSolver._make
+
+    def spy(self, data, persistent=False):
+        seen.append(persistent)
+        return make(self, data, persistent)
+
+    monkeypatch.setattr(HostSolver, "_make", spy)
+    mf.solve_static(disc)
+    loss = lambda E: mf.solve_static(disc, material=mf.Material(E=E, nu=0.3)).displacement.sum()  # noqa: E731
+    jax.grad(loss)(90.0)
+    assert seen == [True, False], seen
+
+
+def test_only_a_canonical_pattern_lends_its_index_arrays():
+    from types import SimpleNamespace
+
+    def pattern(indptr, indices):
+        indptr, indices = np.array(indptr, np.int32), np.array(indices, np.int32)
+        n = len(indptr) - 1
+        return SimpleNamespace(shape=(n, n), indptr=indptr, indices=indices)
+
+    data = np.arange(1.0, 6.0)
+    for ptr, idx, canonical in (
+        ([0, 2, 3, 5], [0, 2, 1, 0, 2], True),
+        ([0, 0, 2, 5], [0, 1, 0, 1, 2], True),  # an empty first row
+        ([0, 2, 3, 5], [2, 0, 1, 0, 2], False),  # unsorted
+        ([0, 2, 3, 5], [0, 2, 1, 2, 2], False),  # a duplicate
+    ):
+        host = HostSolver(pattern(ptr, idx), "superlu", 1, cache=FactorCache())
+        assert host._canonical == canonical, (ptr, idx)
+        A = host.matrix(data, share=True)
+        assert np.shares_memory(A.indices, host.pattern.indices) == canonical
+        A.sum_duplicates()  # what scipy does in place to a non-canonical matrix
+        np.testing.assert_array_equal(host.pattern.indices, idx)  # the pattern is intact
+
+
 @pytest.mark.parametrize(
     "solver",
     SOLVERS + ["block_jacobi, several groups"] + (["pardiso, mixed"] if HAVE_PARDISO else []),

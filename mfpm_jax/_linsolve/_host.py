@@ -196,18 +196,41 @@ class HostSolver:
     def n_factorisations(self) -> int:
         return self.cache.made(self)
 
-    def matrix(self, data) -> sp.csr_matrix:
-        # Own index arrays: scipy sorts a non-canonical CSR's indices in place (max(axis),
-        # sum_duplicates), and shared ones would corrupt the pattern for every later matrix.
+    @functools.cached_property
+    def _canonical(self) -> bool:
+        """Whether every row's column indices strictly increase (sorted, no duplicates)."""
         p = self.pattern
-        return sp.csr_matrix(
-            (np.asarray(data, np.float64), np.array(p.indices), np.array(p.indptr)), shape=p.shape
-        )
+        if len(p.indices) < 2:
+            return True
+        rising = np.diff(p.indices) > 0
+        starts = p.indptr[1:-1]
+        rising[starts[(starts > 0) & (starts < len(p.indices))] - 1] = True  # a new row
+        return bool(rising.all())
 
-    def _make(self, data):
+    def matrix(self, data, share: bool = False) -> sp.csr_matrix:
+        """CSR ``K`` with values ``data``.
+
+        scipy sorts a non-canonical CSR's indices in place (``max(axis)``,
+        ``sum_duplicates``), which would corrupt the pattern for every later matrix, so the
+        index arrays are copies unless ``share`` is set and the pattern is canonical; shared
+        ones are read-only views, so that a write fails instead of corrupting.
+        """
+        p = self.pattern
+        data = np.asarray(data, np.float64)
+        if share and self._canonical:
+            A = sp.csr_matrix((data, _read_only(p.indices), _read_only(p.indptr)), shape=p.shape)
+            A.has_canonical_format = True
+            return A
+        return sp.csr_matrix((data, np.array(p.indices), np.array(p.indptr)), shape=p.shape)
+
+    def _make(self, data, persistent: bool = False):
         if not np.all(np.isfinite(data)):
             raise FloatingPointError("the stiffness matrix has NaN or inf entries")
-        A = self.matrix(np.array(data))  # a copy: JAX's buffers are read-only, pyamg writes
+        # The factor keeps A. Its values are a copy unless the caller's array outlives the
+        # factor (``persistent``: a concrete JAX array's host view, say); a callback's views
+        # of XLA's buffers do not outlive the callback. pyamg's hierarchy writes into A.
+        keep = persistent and self.method != "amg"
+        A = self.matrix(data if keep else np.array(data), share=keep)
         m = self.method
         if m == "superlu":
             return _singular_hint(SuperLUFactor, A)
@@ -246,9 +269,14 @@ class HostSolver:
             )
         return BlockJacobiFactor(A, self.groups, SuperLUFactor, self.dim, self.coarse, **kw)
 
-    def factor(self, data):
-        """The factor of the matrix with CSR values ``data`` (kept in the cache)."""
-        return self.cache.get(self, data, self._make)
+    def factor(self, data, persistent: bool = False):
+        """The factor of the matrix with CSR values ``data`` (kept in the cache).
+
+        ``persistent``: ``data`` stays alive and unchanged as long as the factor does (a
+        read-only host view of a concrete JAX array, which keeps its buffer), so the factor
+        may keep it instead of a copy.
+        """
+        return self.cache.get(self, data, functools.partial(self._make, persistent=persistent))
 
     def clear(self) -> None:
         """Free this solver's factors now (on the cache's thread).
@@ -262,9 +290,12 @@ class HostSolver:
         for o in [self._ordering, *(self._block_orderings or ())]:
             o.drop_analysis()
 
-    def solve(self, data, b, trans: bool = False) -> np.ndarray:
-        """Solve ``K x = b`` (or ``K^T x = b``) on the host; ``b``: ``[ndof]`` or ``[ndof, r]``."""
-        fac = self.factor(data)
+    def solve(self, data, b, trans: bool = False, persistent: bool = False) -> np.ndarray:
+        """Solve ``K x = b`` (or ``K^T x = b``) on the host; ``b``: ``[ndof]`` or ``[ndof, r]``.
+
+        ``persistent``: as :meth:`factor`.
+        """
+        fac = self.factor(data, persistent)
         if hasattr(fac, "rtol"):  # iterative: this solver's current settings
             fac.rtol, fac.restart, fac.maxiter = self.rtol, self.restart, self.maxiter
         if self.solve_threads is not None and self.method == "pardiso":
@@ -282,6 +313,12 @@ class HostSolver:
         if getattr(fac, "refine_failed", False):
             self.mixed = False
         return fac
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    view = a.view()
+    view.flags.writeable = False
+    return view
 
 
 def _singular_hint(make, *args, **kwargs):
