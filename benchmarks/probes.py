@@ -23,6 +23,7 @@ python benchmarks/probes.py pattern 4000,16000  # build_pattern: direct vs sorte
 python benchmarks/probes.py sif_rate 4000,16000,64000  # Kirsch o4: solution vs stencil error
 python benchmarks/probes.py reruns kirsch:7000 impulse_bar:600  # run() 3 times: s, compiles
 python benchmarks/probes.py radial_orders  # Kirsch radial exponent 1 / 1.25 at orders 4 and 2
+python benchmarks/probes.py critical_dt_again 100000  # bar: discretize + critical_dt, twice
 """
 
 import sys
@@ -840,6 +841,20 @@ def radial_orders():
             )
 
 
+def critical_dt_again():
+    """The impulse bar's ``discretize`` and ``critical_dt``, twice in one process (a notebook
+    cell run again): seconds of each."""
+    jax.config.update("jax_enable_x64", True)
+    scene = mf.scenes.impulse_bar(n=int(float(sys.argv[2])) if len(sys.argv) > 2 else 100000)
+    for i in range(2):
+        t0 = time.perf_counter()
+        disc = scene.discretize()
+        t1 = time.perf_counter()
+        dt = mf.critical_dt(disc)
+        t2 = time.perf_counter()
+        print(f"run {i + 1}: discretize {t1 - t0:.2f} s, critical_dt {t2 - t1:.2f} s ({dt:.6e})")
+
+
 if __name__ == "__main__":
     probes = {
         "annulus_order": annulus_order,
@@ -865,5 +880,6 @@ if __name__ == "__main__":
         "sif_rate": sif_rate,
         "reruns": reruns,
         "radial_orders": radial_orders,
+        "critical_dt_again": critical_dt_again,
     }
     probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()

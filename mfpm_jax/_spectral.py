@@ -27,8 +27,10 @@ on both sides, so that system is not what the estimate iterates on.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
+import hashlib
 import logging
 import math
 
@@ -168,6 +170,31 @@ def dense_condensed(problem_or_disc, material=None) -> np.ndarray:
     return np.asarray(cols)
 
 
+# Spectral results by (structure, positions), least recently used dropped beyond
+# _SHARED_KEPT: a discretisation built again from the same cloud (a notebook cell run again)
+# finds the ARPACK results of the one before instead of paying them again. The dense
+# condensed matrices, large, live and die with their own discretisation.
+_SHARED: collections.OrderedDict = collections.OrderedDict()
+_SHARED_KEPT = 8
+
+
+def _results(disc, name: str) -> dict:
+    """The cache of ``name`` results (keyed by material and scheme) for ``disc``'s operator."""
+    if is_traced(disc.points):
+        return disc._cache.setdefault(name, {})
+    key = disc._cache.get("spectral_key")
+    if key is None:
+        pts = np.ascontiguousarray(np.asarray(disc.points))
+        digest = hashlib.sha256(pts.view(np.uint8).reshape(-1)).digest()
+        key = disc._cache["spectral_key"] = (disc.structure, pts.dtype.str, pts.shape, digest)
+    if key not in _SHARED:
+        _SHARED[key] = {}
+        while len(_SHARED) > _SHARED_KEPT:
+            _SHARED.popitem(last=False)
+    _SHARED.move_to_end(key)
+    return _SHARED[key].setdefault(name, {})
+
+
 def _dense(disc, material):
     cache = disc._cache.setdefault("dense_condensed", {})
     key = _material_key(material)
@@ -242,7 +269,7 @@ def omega_max(problem_or_disc, material=None) -> float:
     disc = as_discretization(problem_or_disc)
     material, _, _ = resolve(disc, material, None, None)
     _concrete(material, "omega_max")
-    cache = disc._cache.setdefault("omega_max", {})
+    cache = _results(disc, "omega_max")
     key = _material_key(material)
     if key not in cache:
         # under an outer jit (e.g. jax.jit(jax.grad(loss)) around simulate) the concrete
@@ -266,7 +293,7 @@ def _damping_max(disc, material, res, omega):
         return res.beta * omega ** (2 * res.p)  # exact per mode: C = beta (-A)^p
     if res.kind == "none":
         return 0.0
-    cache = disc._cache.setdefault("damping_max", {})
+    cache = _results(disc, "damping_max")
     key = _material_key(material) + res.key
     if key not in cache:
         with eager():
@@ -338,7 +365,7 @@ class Spectrum:
 def _eigenvalues(disc, material, dense_max, n_extreme):
     """Eigenvalues of A (all, or the extreme ones), cached per material."""
     nI = len(blocks(disc.structure).I)
-    ecache = disc._cache.setdefault("eigenvalues", {})
+    ecache = _results(disc, "eigenvalues")
     ekey = _material_key(material) + (nI <= dense_max, n_extreme)
     if ekey not in ecache:
         if nI <= dense_max:
@@ -417,13 +444,13 @@ def spectrum(
         decay,
     )
     # simulate() reads this to warn about runs that the spectrum says will grow
-    disc._cache.setdefault("spectrum", {})[_material_key(material) + res.key] = spec
+    _results(disc, "spectrum")[_material_key(material) + res.key] = spec
     return spec
 
 
 def cached_spectrum(disc, material, res):
     """The spectrum last computed for this material and resolved stabilisation, or None."""
-    return disc._cache.get("spectrum", {}).get(_material_key(material) + res.key)
+    return _results(disc, "spectrum").get(_material_key(material) + res.key)
 
 
 def _damped_first_order(disc, material, res, lam, dense_max, n_extreme):
@@ -521,7 +548,7 @@ def growth_estimate(disc, material, res):
     later :func:`cached_spectrum` finds it; a full spectrum, once computed, replaces it.
     """
     key = _material_key(material) + res.key
-    cache = disc._cache.setdefault("spectrum", {})
+    cache = _results(disc, "spectrum")
     if key in cache:
         return cache[key]
     nI = len(blocks(disc.structure).I)
@@ -530,7 +557,7 @@ def growth_estimate(disc, material, res):
     # K~ is homogeneous of degree 1 in (lambda, mu), i.e. in E at fixed nu (value rows, which
     # do not scale, cancel in K_BB^-1 K_BI), so A's Ritz values scale with E / rho: one Arnoldi
     # run serves every E and rho of a nu, and a sweep over them pays it once.
-    unit = disc._cache.setdefault("growth_ritz", {})
+    unit = _results(disc, "growth_ritz")
     ukey = (float(material.nu), material.plane)
     scale = float(material.E) / float(material.rho)
     if ukey not in unit:

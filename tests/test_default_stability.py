@@ -83,6 +83,11 @@ class _Counted(logging.Handler):
 def counting_estimates():
     """Counts the Arnoldi runs of simulate's growth estimate through the library's debug
     records (logger ``mfpm_jax``): a list of their step counts, appended to as they run."""
+    from mfpm_jax import _spectral
+
+    # Spectral results are shared by discretisations of the same cloud: start from none, so
+    # that the counts are those of the discretisations a test builds.
+    _spectral._SHARED.clear()
     calls = []
     log = logging.getLogger("mfpm_jax")
     handler, level = _Counted(calls), log.level

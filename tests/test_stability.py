@@ -356,3 +356,24 @@ def test_growth_check_does_not_run_under_a_trace(count_estimates):
     with pytest.raises(Started):  # concrete: it runs
         run(float(mat.E))
     assert len(count_estimates) == 1
+
+
+def test_a_new_discretisation_of_the_same_cloud_reuses_the_critical_step(monkeypatch):
+    # A notebook cell run again discretises the same cloud afresh: its ARPACK results are
+    # found, not paid again. The same tables at other positions are another operator.
+    from mfpm_jax import _spectral
+
+    _spectral._SHARED.clear()
+    calls = []
+    arpack = _spectral._arpack
+    monkeypatch.setattr(_spectral, "_arpack", lambda *a, **k: calls.append(1) or arpack(*a, **k))
+    problem = mf.scenes.impulse_bar(n=300).problem
+    disc = mf.discretize(problem, k=13, weights="kernel")
+    first = mf.critical_dt(disc)
+    assert len(calls) >= 1
+    made = len(calls)
+    assert mf.critical_dt(mf.discretize(problem, k=13, weights="kernel")) == first
+    assert len(calls) == made
+    stretched = disc.with_points(np.asarray(disc.points) * np.array([1.0, 1.1]))
+    assert stretched.structure == disc.structure
+    assert mf.critical_dt(stretched) != first and len(calls) > made
