@@ -14,6 +14,7 @@ import functools
 import math
 import sys
 import time
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +30,8 @@ __all__ = [
     "start",
     "tail",
     "run_chunks",
+    "Schedule",
+    "schedule",
     "saved_times",
     "kept_frames",
     "blow_up_error",
@@ -130,6 +133,35 @@ def _bar(frac, elapsed):
     sys.stderr.flush()
 
 
+CHUNK_SAVES = 200  # saved groups per chunk by default: the host checks between them
+
+
+class Schedule(NamedTuple):
+    """How a run's steps are cut: ``n_saves`` groups of ``save_every`` steps, then ``rest``
+    steps, scanned ``chunk`` groups at a time."""
+
+    n_steps: int
+    save_every: int
+    chunk: int
+
+    @property
+    def n_saves(self) -> int:
+        return self.n_steps // self.save_every
+
+    @property
+    def rest(self) -> int:
+        return self.n_steps % self.save_every
+
+
+def schedule(n_steps: int, save_every: int, chunk=None, traced: bool = False) -> Schedule:
+    """The :class:`Schedule` of a run; ``chunk`` None: ``CHUNK_SAVES`` groups, or every group
+    when traced (under grad / jit / vmap there is no host to report to between chunks)."""
+    n_saves = n_steps // save_every
+    if not chunk:
+        chunk = max(n_saves, 1) if traced else max(1, min(n_saves, CHUNK_SAVES))
+    return Schedule(int(n_steps), int(save_every), int(chunk))
+
+
 def run_chunks(
     advance,
     finish,
@@ -137,11 +169,7 @@ def run_chunks(
     state,
     frames,
     done,
-    n_saves,
-    rest,
-    chunk,
-    save_every,
-    n_steps,
+    plan: Schedule,
     *,
     save=None,
     checkpoint_every=1,
@@ -156,7 +184,7 @@ def run_chunks(
         failed: ``failed(state) -> bool``, the chunk's one host read of the blow-up check.
         state, frames, done: where the run stands: its state, the list of frame blocks so
             far (extended in place) and the saved groups done.
-        n_saves, rest, chunk, save_every, n_steps: the run's plan.
+        plan: the run's :class:`Schedule`.
         save: ``save(state, n_done, n_frames) -> path`` writes a checkpoint (None: none),
             every ``checkpoint_every`` chunks and after the last full one.
         progress: ``True`` for a bar on stderr, or ``f(step, n_steps)`` after each chunk.
@@ -169,6 +197,8 @@ def run_chunks(
         ``(state, done, fail, tail)``: ``fail`` where the check failed (no chunk runs after
         it; the last steps' too), ``tail`` where ``finish`` ran.
     """
+    n_saves, rest, chunk = plan.n_saves, plan.rest, plan.chunk
+    save_every, n_steps = plan.save_every, plan.n_steps
     t0, fail = time.perf_counter(), failed(state)
     committed, since = (state, done, len(frames)), 0
     try:

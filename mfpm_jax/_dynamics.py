@@ -23,7 +23,7 @@ from . import _checkpoint
 from ._checks import is_traced
 from ._condense import check_boundary_solver
 from ._discretize import Discretization
-from ._driver import blow_up_error, kept_frames, kernels, run_chunks, saved_times
+from ._driver import blow_up_error, kept_frames, kernels, run_chunks, saved_times, schedule
 from ._prepare import (
     GROWTH_BOUND,
     MAX_STEPS,
@@ -298,10 +298,10 @@ def simulate(
             "simulate: `checkpoint_dir=` is host-only, but this call is traced "
             "(jit / grad / vmap); checkpoint outside the transformation."
         )
-    n_saves, rest, dt = plan.n_saves, plan.rest, plan.dt
-    # Traced (under grad/jit/vmap) there is no host to report to between chunks, so one chunk
-    # holds every saved frame and the checkpointing above spans the whole run.
-    chunk = int(chunk or (max(n_saves, 1) if traced else max(1, min(n_saves, 200))))
+    dt = plan.dt
+    # Traced, one chunk holds every saved frame and the checkpointing above spans the run.
+    sched = schedule(plan.n_steps, save_every, chunk, traced)
+    chunk = sched.chunk
     # Jitted kernels unless an outer jit compiles them with the caller's program: under an
     # eager grad or vmap they are still one compiled program each, not op-by-op dispatch.
     K = kernels(load_static, observe, prep.static, jit=not _in_trace())
@@ -363,11 +363,7 @@ def simulate(
         state,
         frames,
         done,
-        n_saves,
-        rest,
-        chunk,
-        save_every,
-        plan.n_steps,
+        sched,
         save=None if checkpoint_dir is None else save,
         checkpoint_every=checkpoint_every,
         progress=False if traced else progress,

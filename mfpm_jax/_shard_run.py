@@ -24,7 +24,7 @@ from jax.sharding import PartitionSpec as P
 from . import _checkpoint
 from ._checks import is_traced
 from ._condense import blocks, boundary_method, check_boundary_solver
-from ._driver import blow_up_error, kept_frames, run_chunks, saved_times
+from ._driver import blow_up_error, kept_frames, run_chunks, saved_times, schedule
 from ._problem import evaluate
 from ._shard import Sharded, shard
 from ._shard_step import State, operator_values, program
@@ -253,7 +253,8 @@ def simulate_sharded(
         )
     n_steps = max(1, math.ceil(t_end / dt - 1e-9))
     dt = t_end / n_steps
-    n_saves, rest = divmod(n_steps, save_every)
+    sched = schedule(n_steps, save_every, chunk)
+    n_saves, rest = sched.n_saves, sched.rest
 
     x, dim = disc.points, disc.dim
     interior = disc.plan.interior
@@ -290,9 +291,7 @@ def simulate_sharded(
                 "(jit / grad / vmap); checkpoint outside the transformation."
             )
         frames, status, failed = jax.jit(run)(params, U0, V0)
-        times = np.concatenate(
-            [np.arange(n_saves + 1) * save_every * dt, [n_steps * dt] if rest else []]
-        )
+        times = saved_times(n_saves, save_every, dt, n_steps, bool(rest))
         return _trajectory(
             Trajectory, disc, material, dt, n_steps, times, frames, observe, status, failed
         )
@@ -320,7 +319,7 @@ def simulate_sharded(
     V = sh.put(operator_values(sh, disc.d2, disc.d1, lam, mu, xp=np, method=method))
     c, fI, fB = start_j(V, dev["d"], dev["T"], params, U0r, V0r)
     frames = [host((fI, fB))]
-    chunk = int(chunk or max(1, min(n_saves, 200)))
+    chunk = sched.chunk
     done, status, failed, segments, written = 0, 0, -1, [], 0
     damped = res.kind != "none"
     fp = None
@@ -384,11 +383,7 @@ def simulate_sharded(
         (c, status, failed),
         frames,
         done,
-        n_saves,
-        rest,
-        chunk,
-        save_every,
-        n_steps,
+        sched,
         save=None if checkpoint_dir is None else lambda st, *a: save(st[0], *a),
         checkpoint_every=checkpoint_every,
         progress=progress,
