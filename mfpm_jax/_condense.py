@@ -398,8 +398,8 @@ def condensed_apply(structure: Structure, arr: dict, method: str = "auto"):
         return solve_bb(g / arr["scale"] - _ell_matvec(arr["BI"], cBI, s_I), guess)
 
     def force_I(s_I, s_B):
-        # One contraction over the flattened (neighbour, component) axis: as a four-index
-        # einsum ("pcke,pke->pc") XLA:CPU was 1.5-2.8x slower (probes.py force_layout).
+        # One contraction over the flattened (neighbour, component) axis: XLA:CPU runs the
+        # four-index einsum ("pcke,pke->pc") slower (benchmarks/README.md, force_layout).
         G = jnp.concatenate([s_I, s_B]).reshape(-1, dim)[nav_idx]  # [nI, W, dim(e)]
         return jnp.einsum("pcq,pq->pc", arr["nav"], G.reshape(G.shape[0], -1)).reshape(-1)
 
