@@ -47,13 +47,16 @@ MANIFEST = "manifest.json"
 def fingerprint(disc, t_end, dt, n_steps, save_every, chunk, res, material, observe) -> dict:
     """What a checkpoint must match to be resumed: the run's arguments after resolution.
 
-    The device count and the boundary solver are not in it: they change the trajectory only
-    at round-off, so a state written by ``mf.simulate`` on one device resumes on a mesh of any
-    size and back.
+    The cloud enters by its structure's and positions' digests. The device count and the
+    boundary solver are not in it: they change the trajectory only at round-off, so a state
+    written by ``mf.simulate`` on one device resumes on a mesh of any size and back.
     """
     return {
         "n": disc.n,
         "dim": disc.dim,
+        # the cloud itself: another cloud of the same size (another seed, say) is another run
+        "structure": disc.structure.fingerprint.hex(),
+        "positions": disc.points_digest,
         "t_end": t_end,
         "dt": dt,
         "n_steps": n_steps,

@@ -192,6 +192,20 @@ class Discretization:
 
         return self._cached("d1_all", build)
 
+    @property
+    def points_digest(self) -> str:
+        """SHA-256 (hex) of the concrete positions: with :attr:`Structure.fingerprint`, what
+        identifies this discretisation's operator (for results kept across discretisations
+        and for checkpoints). Positions under a trace have none: ``ValueError``."""
+        if "points_digest" not in self._cache:
+            if is_traced(self.points):
+                raise ValueError("points_digest: the positions are traced (no concrete digest).")
+            pts = np.ascontiguousarray(np.asarray(self.points))
+            h = hashlib.sha256(repr((pts.dtype.str, pts.shape)).encode())
+            h.update(pts.view(np.uint8).reshape(-1))
+            self._cache["points_digest"] = h.hexdigest()
+        return self._cache["points_digest"]
+
     def with_points(self, new_points) -> Discretization:
         """The same tables, volumes, tags and normals at new (possibly traced) positions.
 

@@ -30,7 +30,6 @@ from __future__ import annotations
 import collections
 import dataclasses
 import functools
-import hashlib
 import logging
 import math
 
@@ -182,11 +181,7 @@ def _results(disc, name: str) -> dict:
     """The cache of ``name`` results (keyed by material and scheme) for ``disc``'s operator."""
     if is_traced(disc.points):
         return disc._cache.setdefault(name, {})
-    key = disc._cache.get("spectral_key")
-    if key is None:
-        pts = np.ascontiguousarray(np.asarray(disc.points))
-        digest = hashlib.sha256(pts.view(np.uint8).reshape(-1)).digest()
-        key = disc._cache["spectral_key"] = (disc.structure, pts.dtype.str, pts.shape, digest)
+    key = (disc.structure, disc.points_digest)
     if key not in _SHARED:
         _SHARED[key] = {}
         while len(_SHARED) > _SHARED_KEPT:

@@ -363,6 +363,16 @@ def test_resume_after_a_crash_continues_from_the_last_checkpoint(bar150, tmp_pat
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match="n_steps"):  # a checkpoint of another run
         mf.simulate(bar150, 61 * dt, checkpoint_dir=d, resume=True, **kw)
+    # ... and of another cloud of the same size: the same tables at other positions, or
+    # another jittered cloud (other tables)
+    moved = bar150.with_points(np.asarray(bar150.points) * 1.001)
+    with pytest.raises(ValueError, match="positions: checkpoint") as info:
+        mf.simulate(moved, 60 * dt, checkpoint_dir=d, resume=True, **kw)
+    assert "structure:" not in str(info.value)
+    other = mf.discretize(mf.scenes.impulse_bar(n=150, jitter=0.1).problem, k=9)
+    assert other.n == bar150.n
+    with pytest.raises(ValueError, match="structure: checkpoint"):
+        mf.simulate(other, 60 * dt, checkpoint_dir=d, resume=True, **kw)
 
 
 def test_simulate_refuses_absurd_runs_and_non_finite_initial_values(bar150):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import collections
-import hashlib
 
 import jax.numpy as jnp
 import numpy as np
@@ -138,9 +137,8 @@ def _bar_simulate_kwargs(disc, keep_frames):
     repeated runs, each with a discretisation of its own, reuse it instead of compiling again.
     """
     m = disc.problem.material
-    points = np.ascontiguousarray(np.asarray(disc.points))
-    digest = hashlib.blake2b(points.view(np.uint8).reshape(-1), digest_size=20).digest()
-    key = (disc.structure, digest, float(m.E), float(m.nu), float(m.rho), m.plane, keep_frames)
+    key = (disc.structure, disc.points_digest, float(m.E), float(m.nu), float(m.rho), m.plane)
+    key += (keep_frames,)
     if key not in _OBSERVERS:
         sigma = _sigma_xx_observer(disc, m, _axis(disc))
         _OBSERVERS[key] = (lambda t, u: (sigma(t, u), u)) if keep_frames else sigma
