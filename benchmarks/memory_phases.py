@@ -1,4 +1,4 @@
-"""Peak and resident memory of each phase of a Lamé-sphere static solve (Linux only).
+"""Peak and resident memory of each phase of a Lamé-sphere (or Kirsch) static solve (Linux only).
 
 Each phase runs with the process's peak-RSS mark reset (``/proc/self/clear_refs``), so
 "peak" is that phase's own high-water mark and "after" what stays resident when it ends:
@@ -6,6 +6,7 @@ Each phase runs with the process's peak-RSS mark reset (``/proc/self/clear_refs`
     python benchmarks/memory_phases.py 100000          # N = 1e5 (about 3 minutes, 9 GB)
     python benchmarks/memory_phases.py 30000 --trim    # glibc malloc_trim(0) before the solve
     python benchmarks/memory_phases.py 100000 --factor-precision=float64  # float64 blocks
+    python benchmarks/memory_phases.py 250000 --kirsch  # the Kirsch plate (order 4) instead
 
 The phases are those of ``mf.solve_static`` on a concrete discretisation: ``discretize``,
 the rigid-motion check, the right-hand side, the jitted system (CSR values and load), and the
@@ -49,8 +50,8 @@ def phase(name, fn):
     return result
 
 
-def main(n, trim=False, factor_precision="auto"):
-    scene = phase("scene", lambda: mf.scenes.lame_sphere(n=n))
+def main(n, trim=False, factor_precision="auto", name="lame_sphere"):
+    scene = phase("scene", lambda: getattr(mf.scenes, name)(n=n))
     disc = phase("discretize", lambda: scene.discretize(factor_precision=factor_precision))
     st = disc.structure
     sizes = {k: getattr(st.pattern, k).nbytes / 1e9 for k in _solve._PATTERN_ARRAYS}
@@ -80,4 +81,5 @@ if __name__ == "__main__":
         int(float(args[0])) if args else 30000,
         trim="--trim" in sys.argv,
         factor_precision=(precision or ["auto"])[-1],
+        name="kirsch" if "--kirsch" in sys.argv else "lame_sphere",
     )

@@ -124,6 +124,17 @@ def test_persistent_values_are_kept_as_a_read_only_view_not_a_copy(system):
                 pattern = disc.structure.pattern
                 assert np.shares_memory(kept.indices, pattern.indices) == shared
             host.clear()
+    if HAVE_PARDISO:  # a mixed factor refines with the view itself (PARDISO gets copies)
+        for persistent in (True, False):
+            host = HostSolver(disc.structure.pattern, "pardiso", disc.dim, cache=cache)
+            host.mixed = True
+            x = host.solve(view, b, persistent=persistent)
+            assert np.abs(x - want[False]).max() <= 1e-10 * np.abs(want[False]).max()
+            fac = host.factor(view)
+            assert fac.precision == "mixed"
+            assert np.shares_memory(fac._A.data, view) == persistent
+            assert not np.shares_memory(fac._a, view)
+            host.clear()
     cache.close()
 
 

@@ -236,7 +236,9 @@ class HostSolver:
             return _singular_hint(SuperLUFactor, A)
         if m == "pardiso":
             mixed = A.shape[0] >= MIXED_MIN_DOFS if self.mixed is None else self.mixed
-            fac = _singular_hint(_pardiso.checked_factor, A, self._ordering, single=mixed)
+            fac = _singular_hint(
+                _pardiso.checked_factor, A, self._ordering, single=mixed, copy=not keep
+            )
             return self._note_precision(fac)
         kw = {"rtol": self.rtol, "restart": self.restart, "maxiter": self.maxiter}
         if m == "ilu_gmres":

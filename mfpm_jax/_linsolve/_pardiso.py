@@ -331,6 +331,10 @@ class PardisoFactor:
             blocks, where GMRES does the refining).
         refinements: refinement steps the last solve took (0 for a float64 factor).
         refine_failed: a mixed-precision factor whose refinement stalled, now float64.
+
+    ``copy=False`` lets a mixed-precision factor keep ``A`` itself (a float64, canonical CSR
+    that outlives the factor) for its refinement instead of a copy; PARDISO itself always
+    gets arrays of the factor's own.
     """
 
     def __init__(
@@ -340,6 +344,7 @@ class PardisoFactor:
         spd: bool = False,
         single: bool = False,
         refine: bool = True,
+        copy: bool = True,
     ):
         lib = _load()
         if lib is None:
@@ -351,7 +356,10 @@ class PardisoFactor:
         self.refine_failed = False
         self._swap = threading.RLock()  # a mixed factor's solves and its switch to float64
         full = A.tocsr()
-        A = (sp.triu(full, format="csr") if spd else full).astype(np.float64, copy=True)
+        # float64 PARDISO reads A.data in place: only the float32 factor's refinement may
+        # keep the caller's matrix (its PARDISO values are a float32 copy)
+        keep = not copy and single and refine and not spd
+        A = (sp.triu(full, format="csr") if spd else full).astype(np.float64, copy=not keep)
         A.sort_indices()
         if precision == "mixed":  # the float64 matrix the solves are refined with (all of it)
             self._A = full.astype(np.float64, copy=True) if spd else A
@@ -359,8 +367,8 @@ class PardisoFactor:
         n = A.shape[0]
         self.n = n
         self._a = np.ascontiguousarray(A.data, np.float32 if single else np.float64)
-        ia = np.ascontiguousarray(A.indptr, np.int32)
-        ja = np.ascontiguousarray(A.indices, np.int32)
+        ia = np.array(A.indptr, np.int32)  # copies: PARDISO's, not the caller's
+        ja = np.array(A.indices, np.int32)
         self._handle, self._mnum = None, 0
         self.reused_analysis = False
         shared = None if ordering is None else ordering.handle
@@ -536,6 +544,7 @@ def checked_factor(
     fallback: bool = True,
     single: bool = False,
     refine: bool = True,
+    copy: bool = True,
 ):
     """A PARDISO factor of ``A`` that passed its checks, else a SuperLU factor.
 
@@ -548,14 +557,14 @@ def checked_factor(
     factor (:class:`PardisoFactor`); the check's solve is then a refined one, and it redoes
     the factor in float64 if the refinement does not converge. With ``refine=False`` as well
     the factor's solves stay float32 (a preconditioner's), checked against
-    ``PARDISO_CHECK_RTOL_SINGLE``.
+    ``PARDISO_CHECK_RTOL_SINGLE``. ``copy``: as :class:`PardisoFactor`'s.
     """
     from ._superlu import SuperLUFactor, backward_error
 
     if rtol is None:
         rtol = PARDISO_CHECK_RTOL if refine or not single else PARDISO_CHECK_RTOL_SINGLE
     try:
-        fac = PardisoFactor(A, ordering, single=single, refine=refine)
+        fac = PardisoFactor(A, ordering, single=single, refine=refine, copy=copy)
     except PardisoError as err:
         reason = str(err)
     else:
