@@ -788,20 +788,14 @@ def sif_rate():
 def reruns():
     """A scene's ``run(timing=False)`` three times in one process, each with a discretisation
     of its own (as a notebook re-running a cell does): seconds and XLA compiles per run."""
-    import logging
-
     jax.config.update("jax_enable_x64", True)
     compiles = []
 
-    class Count(logging.Handler):
-        def emit(self, record):
-            if record.getMessage().startswith("Finished XLA compilation"):
-                compiles.append(1)
+    def listen(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
 
-    logging.getLogger("jax._src.dispatch").addHandler(Count())
-    logging.getLogger("jax._src.dispatch").setLevel(logging.DEBUG)
-    logging.getLogger("jax._src.dispatch").propagate = False
-    jax.config.update("jax_log_compiles", True)
+    jax.monitoring.register_event_duration_secs_listener(listen)
     for spec in sys.argv[2:] or ["kirsch:7000", "impulse_bar:600"]:
         name, n = spec.split(":")
         scene = getattr(mf.scenes, name)(n=int(n))

@@ -22,6 +22,7 @@ import numpy as np
 
 from ._checks import eager, head, is_traced
 from ._condense import blocks, boundary_method, condensed_arrays
+from ._lru import kept
 from ._problem import evaluate
 from ._solve import body_force_at, boundary_rhs
 from ._spectral import critical_dt
@@ -189,12 +190,7 @@ def jitted(fn, key, **jit_kw):
     functions, observers), so an entry can never be matched by a new object that reuses a
     freed one's id; dropping an entry frees its compiled code."""
     k = (fn, key, tuple(sorted(jit_kw.items())))
-    if k not in _JITTED:
-        _JITTED[k] = jax.jit(functools.partial(fn, key), **jit_kw)
-        while len(_JITTED) > _JIT_CACHE:
-            _JITTED.popitem(last=False)
-    _JITTED.move_to_end(k)
-    return _JITTED[k]
+    return kept(_JITTED, k, lambda: jax.jit(functools.partial(fn, key), **jit_kw), _JIT_CACHE)
 
 
 def initial(value, x, dim, name, interior):

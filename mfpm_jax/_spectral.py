@@ -40,6 +40,7 @@ import scipy.sparse.linalg as spla
 
 from ._checks import eager, is_traced
 from ._condense import blocks, condensed_apply, condensed_arrays, condensed_operator
+from ._lru import kept
 from ._solve import as_discretization, resolve
 from ._stabilize import (
     DEFAULT_STABILIZATION,
@@ -181,13 +182,9 @@ def _results(disc, name: str) -> dict:
     """The cache of ``name`` results (keyed by material and scheme) for ``disc``'s operator."""
     if is_traced(disc.points):
         return disc._cache.setdefault(name, {})
-    key = (disc.structure, disc.points_digest)
-    if key not in _SHARED:
-        _SHARED[key] = {}
-        while len(_SHARED) > _SHARED_KEPT:
-            _SHARED.popitem(last=False)
-    _SHARED.move_to_end(key)
-    return _SHARED[key].setdefault(name, {})
+    return kept(_SHARED, (disc.structure, disc.points_digest), dict, _SHARED_KEPT).setdefault(
+        name, {}
+    )
 
 
 def _dense(disc, material):

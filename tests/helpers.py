@@ -3,6 +3,7 @@
 import itertools
 import math
 
+import jax
 import numpy as np
 import scipy.sparse as sp
 
@@ -11,6 +12,23 @@ from mfpm_jax._condense import blocks
 from mfpm_jax._solve import boundary_rhs
 
 AX = "xyz"
+
+
+def backend_compiles(fn):
+    """``(fn(), number of XLA backend compiles while it ran)``."""
+    compiles = []
+
+    def listen(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        out = fn()
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    return out, len(compiles)
+
 
 # The report keys API.md promises, in its order (the JSON of every scene and of the CLI).
 API_KEYS = [

@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 import pytest
-from helpers import API_KEYS
+from helpers import API_KEYS, backend_compiles
 
 import mfpm_jax as mf
 from mfpm_jax.scenes import exact
@@ -85,20 +85,8 @@ def test_rod_frequencies_are_those_of_the_scenes_own_particles():
 def test_running_a_dynamic_scene_again_compiles_nothing(name):
     # Each run() discretises afresh; the condensed operators, the leapfrog loop and the bar's
     # observer are kept per structure content, so the second run reuses their programs.
-    import jax
-
     scene = getattr(mf.scenes, name)(n=150)
-    compiles = []
-
-    def listen(event, duration, **kw):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiles.append(duration)
-
     first = scene.run(t_end=0.5, timing=False)
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
-        second = scene.run(t_end=0.5, timing=False)
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
-    assert compiles == []
+    second, compiles = backend_compiles(lambda: scene.run(t_end=0.5, timing=False))
+    assert compiles == 0
     assert second.errors == first.errors

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import API_KEYS
+from helpers import API_KEYS, backend_compiles
 
 import mfpm_jax as mf
 from mfpm_jax.scenes import _layouts
@@ -325,22 +325,6 @@ def test_static_solve_lowers_one_program_per_stage(caplog):
     assert 1 <= len(lowered) <= 6, lowered
 
 
-def _backend_compiles(fn):
-    """``(result, number of XLA compiles while fn() ran)``."""
-    compiles = []
-
-    def listen(event, duration, **kw):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiles.append(duration)
-
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
-        out = fn()
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
-    return out, len(compiles)
-
-
 def test_rediscretising_the_same_cloud_compiles_nothing_again():
     # A notebook that runs a cell again builds a new discretisation of the same cloud: its
     # structure equals the first one's, so the static programs are reused, not compiled again.
@@ -350,8 +334,8 @@ def test_rediscretising_the_same_cloud_compiles_nothing_again():
         disc = scene.discretize(order=2, k=13)
         return disc, mf.solve_static(disc)
 
-    (d1, s1), first = _backend_compiles(run)
-    (d2, s2), second = _backend_compiles(run)
+    (d1, s1), first = backend_compiles(run)
+    (d2, s2), second = backend_compiles(run)
     assert first > 0 and second == 0, (first, second)
     assert d2.structure is not d1.structure and d2.structure == d1.structure
     assert hash(d2.structure) == hash(d1.structure)

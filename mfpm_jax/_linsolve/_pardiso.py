@@ -367,8 +367,8 @@ class PardisoFactor:
         n = A.shape[0]
         self.n = n
         self._a = np.ascontiguousarray(A.data, np.float32 if single else np.float64)
-        ia = np.array(A.indptr, np.int32)  # copies: PARDISO's, not the caller's
-        ja = np.array(A.indices, np.int32)
+        own = np.array if keep else np.ascontiguousarray  # PARDISO's arrays, not the caller's
+        ia, ja = own(A.indptr, np.int32), own(A.indices, np.int32)
         self._handle, self._mnum = None, 0
         self.reused_analysis = False
         shared = None if ordering is None else ordering.handle

@@ -7,6 +7,7 @@ import collections
 import jax.numpy as jnp
 import numpy as np
 
+from .._lru import kept
 from .._operators import build_weights
 from .._problem import Displacement, Material, Problem, Traction
 from .._stabilize import DEFAULT_STABILIZATION
@@ -139,13 +140,12 @@ def _bar_simulate_kwargs(disc, keep_frames):
     m = disc.problem.material
     key = (disc.structure, disc.points_digest, float(m.E), float(m.nu), float(m.rho), m.plane)
     key += (keep_frames,)
-    if key not in _OBSERVERS:
+
+    def make():
         sigma = _sigma_xx_observer(disc, m, _axis(disc))
-        _OBSERVERS[key] = (lambda t, u: (sigma(t, u), u)) if keep_frames else sigma
-        while len(_OBSERVERS) > _OBSERVERS_KEPT:
-            _OBSERVERS.popitem(last=False)
-    _OBSERVERS.move_to_end(key)
-    return {"observe": _OBSERVERS[key]}
+        return (lambda t, u: (sigma(t, u), u)) if keep_frames else sigma
+
+    return {"observe": kept(_OBSERVERS, key, make, _OBSERVERS_KEPT)}
 
 
 def _bar_errors(disc, traj) -> Scores:
