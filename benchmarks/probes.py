@@ -12,7 +12,7 @@ python benchmarks/probes.py splu_ordering [--rss]  # SuperLU orderings: time, fi
 python benchmarks/probes.py solver_3d [3310 10094]  # Lame k=60: direct / ILU / block Jacobi
 python benchmarks/probes.py boundary_gmres [--float32]  # K_BB dense / host / gmres agreement
 python benchmarks/probes.py annulus_spectra  # annulus growth and critical step, orders 2 / 4
-python benchmarks/probes.py warm_resolve [8000]  # Kirsch: solve_static with a new E, 4 times
+python benchmarks/probes.py warm_resolve [8000 [g [4]]]  # Kirsch: solve_static, new E, 4 times
 python benchmarks/probes.py neighbours_cost  # the neighbour stage of four scenes' discretize
 python benchmarks/probes.py pardiso_orderings kirsch-16000  # PARDISO ordering/matching variants
 python benchmarks/probes.py pardiso_memory kirsch-16000  # RSS as shared-analysis factors go
@@ -24,6 +24,7 @@ python benchmarks/probes.py sif_rate 4000,16000,64000  # Kirsch o4: solution vs 
 python benchmarks/probes.py reruns kirsch:7000 impulse_bar:600  # run() 3 times: s, compiles
 python benchmarks/probes.py radial_orders  # Kirsch radial exponent 1 / 1.25 at orders 4 and 2
 python benchmarks/probes.py critical_dt_again 100000  # bar: discretize + critical_dt, twice
+python benchmarks/probes.py order4_k 30/37 25/33  # Kirsch order 4: k in / k boundary, warm s
 """
 
 import sys
@@ -481,22 +482,33 @@ def annulus_spectra():
 
 def warm_resolve():
     """The Kirsch scene's warm re-solve: ``solve_static`` with a slightly different E (a new
-    factorisation of the same pattern), four times after a first solve; wall seconds each."""
+    factorisation of the same pattern), ``repeats`` times after a first solve; wall seconds
+    each and their median. ``argv``: sizes (comma-separated), the radial spacing exponent and
+    the repeats (defaults 8000, 1, 4)."""
     import dataclasses
+    import statistics
 
     jax.config.update("jax_enable_x64", True)
-    n = int(sys.argv[2]) if len(sys.argv) > 2 else 8000
-    sc = mf.scenes.kirsch(n=n)
-    disc = sc.discretize()
-    jax.block_until_ready(mf.solve_static(disc).displacement)
-    mat = sc.problem.material
-    ts = []
-    for i in range(4):
-        m = dataclasses.replace(mat, E=mat.E * (1 + 1e-12 * (i + 1)))
-        t0 = time.perf_counter()
-        jax.block_until_ready(mf.solve_static(disc, material=m).displacement)
-        ts.append(time.perf_counter() - t0)
-    print(f"Kirsch N = {disc.n}: warm re-solves {', '.join(f'{t:.3f}' for t in ts)} s")
+    sizes = [int(v) for v in (sys.argv[2] if len(sys.argv) > 2 else "8000").split(",")]
+    g = float(sys.argv[3]) if len(sys.argv) > 3 else 1.0
+    repeats = int(sys.argv[4]) if len(sys.argv) > 4 else 4
+    for n in sizes:
+        sc = mf.scenes.kirsch(n=n, radial_exponent=g)
+        disc = sc.discretize()
+        jax.block_until_ready(mf.solve_static(disc).displacement)
+        mat = sc.problem.material
+        ts = []
+        for i in range(repeats):
+            m = dataclasses.replace(mat, E=mat.E * (1 + 1e-12 * (i + 1)))
+            t0 = time.perf_counter()
+            jax.block_until_ready(mf.solve_static(disc, material=m).displacement)
+            ts.append(time.perf_counter() - t0)
+        print(
+            f"Kirsch N = {disc.n}, g = {g:g}: warm re-solves {', '.join(f'{t:.3f}' for t in ts)} s"
+            f" (median {statistics.median(ts):.4f} s)",
+            flush=True,
+        )
+        disc.structure.solver.clear()
 
 
 def neighbours_cost():
@@ -849,6 +861,59 @@ def critical_dt_again():
         print(f"run {i + 1}: discretize {t1 - t0:.2f} s, critical_dt {t2 - t1:.2f} s ({dt:.6e})")
 
 
+def order4_k():
+    """Kirsch at order 4 with other stencil sizes (k inside / k on and next to the boundary):
+    errors, nonzeros per row, grown stencils and the warm stages of a second ``run()`` (as
+    ``statics.py`` sums them), then the warm time to SIF 1e-4 and to hole_stress_max 1e-3,
+    log-interpolated between sizes. ``argv``: ``k_in/k_b`` pairs, e.g. ``30/37 25/33``."""
+    import statistics
+
+    from mfpm_jax import _stencils
+
+    jax.config.update("jax_enable_x64", True)
+    pairs = [tuple(map(int, a.split("/"))) for a in sys.argv[2:]] or [(30, 37), (25, 33)]
+    ns, default = (2000, 4000, 8000), _stencils.STENCIL_K[2, 4]
+    stages = ("neighbours", "volumes", "assemble", "operators", "solve")
+
+    def time_to(ts, es, target):
+        for (t0, e0), (t1, e1) in zip(zip(ts, es), zip(ts[1:], es[1:])):
+            if e0 > target >= e1:
+                f = np.log(e0 / target) / np.log(e0 / e1)
+                return float(np.exp(np.log(t0) + f * np.log(t1 / t0)))
+        return float("nan")
+
+    try:
+        for g in (1.0, 1.25):
+            for pair in pairs:
+                _stencils.STENCIL_K[2, 4] = pair
+                rows = []
+                for n in ns:
+                    scene = mf.scenes.kirsch(n, radial_exponent=g)
+                    scene.run(order=4)  # compiles this shape
+                    warm = []
+                    for _ in range(3):
+                        r = scene.run(order=4)
+                        warm.append(sum(r.timings[s] for s in stages))
+                        disc = r.disc
+                        r.disc.structure.solver.clear()
+                    q = disc.stencil_quality()
+                    nnz = disc.structure.pattern.nnz / (2 * disc.n)
+                    rows.append((r, statistics.median(warm), nnz, q["grown"]))
+                    print(
+                        f"g {g:g} k {pair[0]}/{pair[1]} N {r.n_particles:6d} "
+                        f"sif {r.errors['sif_error']:.2e} hole {r.errors['hole_stress_max']:.2e} "
+                        f"u {r.errors['displacement_l2']:.2e} nnz/row {nnz:.1f} grown {q['grown']} "
+                        f"warm {statistics.median(warm):.3f} s",
+                        flush=True,
+                    )
+                ts = [w for _, w, _, _ in rows]
+                sif = time_to(ts, [r.errors["sif_error"] for r, *_ in rows], 1e-4)
+                hole = time_to(ts, [r.errors["hole_stress_max"] for r, *_ in rows], 1e-3)
+                print(f"  -> time to SIF 1e-4 {sif:.3f} s, to hole_stress_max 1e-3 {hole:.3f} s")
+    finally:
+        _stencils.STENCIL_K[2, 4] = default
+
+
 if __name__ == "__main__":
     probes = {
         "annulus_order": annulus_order,
@@ -875,5 +940,6 @@ if __name__ == "__main__":
         "reruns": reruns,
         "radial_orders": radial_orders,
         "critical_dt_again": critical_dt_again,
+        "order4_k": order4_k,
     }
     probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()

@@ -145,9 +145,9 @@ def test_solve_static_lends_its_values_only_outside_a_trace(monkeypatch):
     seen = []
     make = HostSolver._make
 
-    def spy(self, data, persistent=False):
+    def spy(self, data, persistent=False, **kw):
         seen.append(persistent)
-        return make(self, data, persistent)
+        return make(self, data, persistent, **kw)
 
     monkeypatch.setattr(HostSolver, "_make", spy)
     mf.solve_static(disc)
@@ -694,6 +694,44 @@ def test_host_solver_goes_float64_for_a_pattern_too_ill_conditioned_for_float32(
     x = other.solve(well.data, np.ones(well.shape[0]))
     assert other.mixed is False and other.factor(well.data).precision == "double"
     np.testing.assert_allclose(well @ x, np.ones(well.shape[0]), atol=1e-12)
+    cache.close()
+
+
+@needs_pardiso
+def test_a_mixed_factor_made_for_a_solve_checks_itself_on_its_right_hand_side(monkeypatch):
+    """The check's solve of a factor made inside ``HostSolver.solve`` is that call's answer
+    (one refined solve, not a random check's plus the caller's); a zero or non-finite ``b``
+    falls back to the random check instead of rejecting PARDISO."""
+    A = _nonsymmetric()
+
+    class P:
+        shape, indptr, indices = A.shape, A.indptr, A.indices
+
+    solves, real = [], _pardiso.PardisoFactor.solve
+    monkeypatch.setattr(
+        _pardiso.PardisoFactor, "solve", lambda f, b, t=False: solves.append(t) or real(f, b, t)
+    )
+    b = np.random.default_rng(6).standard_normal((A.shape[0], 2))
+    cache = FactorCache()
+    host = HostSolver(P, "pardiso", 2, cache=cache)
+    host.mixed = True
+    for trans, M, scale in ((False, A, 1.0), (True, A.T, 2.0)):
+        solves.clear()
+        x = host.solve(A.data * scale, b, trans)
+        assert solves == [trans], solves  # the check's solve, and only that
+        assert _eta(scale * M, x, b).max() <= _pardiso.REFINE_ETA
+        solves.clear()
+        host.solve(A.data * scale, b, trans)  # the kept factor: one plain solve again
+        assert solves == [trans], solves
+    for odd in (np.zeros(A.shape[0]), np.full(A.shape[0], np.nan)):
+        got = []
+        f = _pardiso.checked_factor(A, single=True, b=odd, solution=got)
+        assert isinstance(f, _pardiso.PardisoFactor) and got == []  # checked on the random b
+        f.close()
+    got = []
+    f = _pardiso.checked_factor(A, b=b, solution=got)  # float64: the random b as well
+    assert f.precision == "double" and got == []
+    f.close()
     cache.close()
 
 

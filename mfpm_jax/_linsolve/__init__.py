@@ -14,9 +14,11 @@ Solvers (``solver=`` of ``discretize``; factor classes, one module each, with
   solver where ``libmkl_rt`` loads (the ``mkl`` wheel, x86-64 Linux). Its ordering and
   symbolic analysis are computed once per pattern (new values refactorise numerically only,
   up to ``_pardiso.MAXFCT`` factors at once); a factor with perturbed pivots or a backward
-  error above 1e-10 is redone by SuperLU. From ``MIXED_MIN_DOFS`` = 2000 unknowns its LU is
-  computed in float32 and every solve refined in float64 to a float64 solve's backward error
-  (``HostSolver.mixed``; a matrix too ill-conditioned for that gets a float64 factor).
+  error above 1e-10 (on a random right-hand side, or for a mixed-precision factor made inside
+  a solve on that solve's own) is redone by SuperLU. From ``MIXED_MIN_DOFS`` = 2000 unknowns
+  its LU is computed in float32 and every solve refined in float64 to a float64 solve's
+  backward error (``HostSolver.mixed``; a matrix too ill-conditioned for that gets a float64
+  factor).
 - ``"superlu"``: ``scipy.sparse.linalg.splu`` (``_superlu.py``), everywhere.
 - ``"ilu_gmres"``: GMRES with SuperLU's incomplete LU (``_ilu.py``).
 - ``"block_jacobi"``: GMRES with factors (PARDISO, else SuperLU) of the diagonal blocks of

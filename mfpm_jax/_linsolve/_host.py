@@ -223,7 +223,7 @@ class HostSolver:
             return A
         return sp.csr_matrix((data, np.array(p.indices), np.array(p.indptr)), shape=p.shape)
 
-    def _make(self, data, persistent: bool = False):
+    def _make(self, data, persistent: bool = False, first=None):
         if not np.all(np.isfinite(data)):
             raise FloatingPointError("the stiffness matrix has NaN or inf entries")
         # The factor keeps A. Its values are a copy unless the caller's array outlives the
@@ -236,8 +236,16 @@ class HostSolver:
             return _singular_hint(SuperLUFactor, A)
         if m == "pardiso":
             mixed = A.shape[0] >= MIXED_MIN_DOFS if self.mixed is None else self.mixed
+            b, trans, solution = first or (None, False, None)
             fac = _singular_hint(
-                _pardiso.checked_factor, A, self._ordering, single=mixed, copy=not keep
+                _pardiso.checked_factor,
+                A,
+                self._ordering,
+                single=mixed,
+                copy=not keep,
+                b=b,
+                transpose=trans,
+                solution=solution,
             )
             return self._note_precision(fac)
         kw = {"rtol": self.rtol, "restart": self.restart, "maxiter": self.maxiter}
@@ -297,7 +305,12 @@ class HostSolver:
 
         ``persistent``: as :meth:`factor`.
         """
-        fac = self.factor(data, persistent)
+        # A factor made for this call checks itself on ``b``; that solve is then the answer.
+        first = []
+        make = functools.partial(self._make, persistent=persistent, first=(b, trans, first))
+        fac = self.cache.get(self, data, make)
+        if first:
+            return first[0]
         if hasattr(fac, "rtol"):  # iterative: this solver's current settings
             fac.rtol, fac.restart, fac.maxiter = self.rtol, self.restart, self.maxiter
         if self.solve_threads is not None and self.method == "pardiso":

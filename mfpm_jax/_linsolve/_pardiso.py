@@ -545,6 +545,9 @@ def checked_factor(
     single: bool = False,
     refine: bool = True,
     copy: bool = True,
+    b=None,
+    transpose: bool = False,
+    solution: list | None = None,
 ):
     """A PARDISO factor of ``A`` that passed its checks, else a SuperLU factor.
 
@@ -558,6 +561,13 @@ def checked_factor(
     the factor in float64 if the refinement does not converge. With ``refine=False`` as well
     the factor's solves stay float32 (a preconditioner's), checked against
     ``PARDISO_CHECK_RTOL_SINGLE``. ``copy``: as :class:`PardisoFactor`'s.
+
+    ``b`` (with ``transpose``): the right-hand side the caller solves first. A mixed factor's
+    check solves it instead of a random one and appends its solution to ``solution``, so that
+    the caller's first solve is the check's: every later solve of a mixed factor checks itself
+    (its refinement reaches ``REFINE_ETA`` or the factor redoes itself in float64). A float64
+    factor's later solves check nothing, so it keeps the random check, as does a ``b`` that
+    is zero or not finite.
     """
     from ._superlu import SuperLUFactor, backward_error
 
@@ -568,9 +578,14 @@ def checked_factor(
     except PardisoError as err:
         reason = str(err)
     else:
-        b = np.random.default_rng(0).standard_normal(A.shape[0])
-        eta = backward_error(A, fac.solve(b), b)
+        own = b is not None and fac.precision == "mixed" and np.all(np.isfinite(b)) and np.any(b)
+        if not own:
+            b, transpose = np.random.default_rng(0).standard_normal(A.shape[0]), False
+        x = fac.solve(b, transpose)
+        eta = backward_error(A.T if transpose else A, x, b)
         if fac.perturbed <= PERTURBED_MAX and eta <= rtol:
+            if own and solution is not None:
+                solution.append(x)
             return fac
         reason = f"{fac.perturbed} perturbed pivots, backward error {eta:.1e}"
         fac.close()
