@@ -25,6 +25,7 @@ python benchmarks/probes.py reruns kirsch:7000 impulse_bar:600  # run() 3 times:
 python benchmarks/probes.py radial_orders  # Kirsch radial exponent 1 / 1.25 at orders 4 and 2
 python benchmarks/probes.py critical_dt_again 100000  # bar: discretize + critical_dt, twice
 python benchmarks/probes.py order4_k 30/37 25/33  # Kirsch order 4: k in / k boundary, warm s
+python benchmarks/probes.py system_values 5500,16000  # static system: gather vs scatter-add
 """
 
 import sys
@@ -914,6 +915,58 @@ def order4_k():
         _stencils.STENCIL_K[2, 4] = default
 
 
+def system_values():
+    """The static system's jitted program (CSR values, row equilibration, right-hand side) at
+    Kirsch order 4, g = 1.25, alternated in one process, medians of 15 calls each: the
+    library's (the CSR values as one gather from the blocks) against the general pattern's
+    scatter-add of the same entries (the program before 2026-12-25). ``argv``: sizes
+    (default 5500,16000)."""
+    import dataclasses
+    import functools
+    import statistics
+
+    from mfpm_jax import _assembly, _solve
+
+    jax.config.update("jax_enable_x64", True)
+
+    def program(structure, pattern, system):
+        st = dataclasses.replace(structure, pattern=pattern)
+        arrays = {name: getattr(pattern, name) for name in _solve._PATTERN_ARRAYS}
+        run = jax.jit(lambda d2, d1, lam, mu, f, arrays: system(st, arrays, d2, d1, lam, mu, f)[:2])
+        return functools.partial(run, arrays=arrays)
+
+    sizes = [int(v) for v in (sys.argv[2] if len(sys.argv) > 2 else "5500,16000").split(",")]
+    for n in sizes:
+        disc = mf.scenes.kirsch(n=n, radial_exponent=1.25).discretize(order=4)
+        st = disc.structure
+        general = _assembly._general_pattern(
+            st.neighbours.astype(np.int64), st.mask, st.plan, st.dim, st.pattern.indices.dtype
+        )
+        lam, mu = _solve._lame(disc.problem.material, disc.dim, disc.points.dtype)
+        f = _solve.assemble_rhs(disc, *_solve.resolve(disc, None, None, None)[1:], 0.0)
+        runs = {
+            "gather": program(st, st.pattern, _solve._equilibrated),
+            "scatter-add": program(st, general, _solve._equilibrated),
+        }
+        out = {
+            k: jax.block_until_ready(run(disc.d2, disc.d1, lam, mu, f)) for k, run in runs.items()
+        }
+        same = np.array_equal(np.asarray(out["gather"][0]), np.asarray(out["scatter-add"][0]))
+        ts = {k: [] for k in runs}
+        for _ in range(15):
+            for k, run in runs.items():
+                t0 = time.perf_counter()
+                jax.block_until_ready(run(disc.d2, disc.d1, lam, mu, f))
+                ts[k].append(time.perf_counter() - t0)
+        med = {k: statistics.median(v) for k, v in ts.items()}
+        print(
+            f"Kirsch N = {disc.n}, nnz {st.pattern.nnz}: "
+            + ", ".join(f"{k} {1e3 * v:.2f} ms" for k, v in med.items())
+            + f" ({med['scatter-add'] / med['gather']:.2f}x; equal values: {same})",
+            flush=True,
+        )
+
+
 if __name__ == "__main__":
     probes = {
         "annulus_order": annulus_order,
@@ -941,5 +994,6 @@ if __name__ == "__main__":
         "radial_orders": radial_orders,
         "critical_dt_again": critical_dt_again,
         "order4_k": order4_k,
+        "system_values": system_values,
     }
     probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()

@@ -68,6 +68,10 @@ class Pattern:
             traction ``[nT, K, dim]`` value blocks (padding dropped).
         to_csr: ``[n_coo]`` CSR position of each kept COO entry (duplicates summed).
         t_unique: ``[nT]`` position of each traction row's particle in ``plan.traction_particles``.
+        from_blocks: ``[nnz]`` position of each CSR entry in the flat Navier, traction and value
+            blocks laid end to end, where every entry has one source (:func:`build_pattern`'s
+            direct path): the CSR data is then one gather of the blocks instead of a
+            scatter-add, and ``n_keep``, ``t_keep`` and ``to_csr`` are empty. None otherwise.
     """
 
     shape: tuple
@@ -78,6 +82,7 @@ class Pattern:
     t_keep: np.ndarray
     to_csr: np.ndarray
     t_unique: np.ndarray
+    from_blocks: np.ndarray | None = None
 
     @property
     def nnz(self) -> int:
@@ -103,7 +108,8 @@ def build_pattern(nbr: np.ndarray, mask: np.ndarray, plan: RowPlan, dim: int) ->
     n_coo = int(cnt[I].sum()) * dim * dim + int(cnt[tp].sum()) * dim + len(vp) * dim
     # int32 wherever every index fits (the flat value blocks included): half the memory of the
     # nnz-long arrays, and scipy keeps int32 CSR indices as they are (no conversion copy).
-    biggest = max(n_coo, ndof, int(np.prod(shape_n)), len(tp) * K * dim)
+    n_flat = int(np.prod(shape_n)) + len(tp) * K * dim + len(vp) * dim  # the blocks end to end
+    biggest = max(n_coo, ndof, n_flat)
     idx = np.int32 if biggest < INDEX_INT32_LIMIT else np.int64
     c = np.arange(dim, dtype=idx)
     nav_rows = (I[:, None] * dim + c).astype(idx)  # [nI, dim]
@@ -167,19 +173,28 @@ def build_pattern(nbr: np.ndarray, mask: np.ndarray, plan: RowPlan, dim: int) ->
     every = np.arange(len(vp) * dim, dtype=idx)
     dest = place(every, start[v_rows][:, None] + c, at)
     put_columns(dest, every, (vp * dim).astype(idx)[:, None] + c)
+    # from_blocks: the flat block position of each entry, at its CSR position (to_csr is a
+    # permutation here, so the Navier, traction and value entries each land once)
+    a1, n_nav = len(n_keep), int(np.prod(shape_n))
+    from_blocks = np.empty(n_coo, idx)
+    from_blocks[to_csr[:a1]] = n_keep
+    from_blocks[to_csr[a1:at]] = t_keep + idx(n_nav)
+    from_blocks[to_csr[at:]] = every + idx(n_nav + len(tp) * K * dim)
     # row_ids: 1 at each row's first entry (rows are never empty), summed along
     row_ids[:] = 0
     row_ids[indptr[1:-1]] = 1
     np.cumsum(row_ids, out=row_ids)
+    e = np.zeros(0, idx)
     return Pattern(
         (ndof, ndof),
         indptr.astype(idx),
         indices,
         row_ids,
-        n_keep,
-        t_keep,
-        to_csr,
+        e,
+        e,
+        e,
         np.searchsorted(plan.traction_particles, tp).astype(idx),
+        from_blocks,
     )
 
 
@@ -277,9 +292,11 @@ def matrix_values(pattern: Pattern, plan: RowPlan, d2: dict, d1: dict, lam, mu, 
     Returns:
         ``[nnz]`` CSR data.
     """
+    direct = pattern.from_blocks is not None
     parts = []
     if len(plan.interior):
-        parts.append(navier_block(d2, lam, mu, dim).reshape(-1)[pattern.n_keep])
+        nav = navier_block(d2, lam, mu, dim).reshape(-1)
+        parts.append(nav if direct else nav[pattern.n_keep])
     if len(plan.t_particle):
         beta = jnp.asarray(plan.t_beta)
         nrm = jnp.asarray(plan.t_normal)
@@ -291,10 +308,13 @@ def matrix_values(pattern: Pattern, plan: RowPlan, d2: dict, d1: dict, lam, mu, 
             + mu * nrm[:, :, None] * beta[:, None, :]
         )  # [nT, e, b]
         D1 = jnp.stack([d1[a] for a in first_names(dim)], axis=-1)[pattern.t_unique]  # [nT,K,b]
-        parts.append(jnp.einsum("tkb,teb->tke", D1, C).reshape(-1)[pattern.t_keep])
+        tr = jnp.einsum("tkb,teb->tke", D1, C).reshape(-1)
+        parts.append(tr if direct else tr[pattern.t_keep])
     if len(plan.v_particle):
         parts.append(jnp.asarray(plan.v_alpha).reshape(-1) * jnp.ones((), jnp.result_type(lam)))
     coo = jnp.concatenate(parts)
+    if direct:  # one gather: cheaper on the CPU than XLA's scatter-add of the same entries
+        return coo[jnp.asarray(pattern.from_blocks)]
     return jax.ops.segment_sum(coo, jnp.asarray(pattern.to_csr), num_segments=pattern.nnz)
 
 

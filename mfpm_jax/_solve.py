@@ -176,7 +176,7 @@ def _rhs_kernel(structure: Structure):
 # The pattern's nnz-long index arrays go into the static kernel as arguments: closed over,
 # they were constants, copied into each compiled executable and kept alive by this cache
 # (Lame N = 20k, k = 60: resident 1.91 -> 1.78 GB when the first factorisation starts).
-_PATTERN_ARRAYS = ("indices", "row_ids", "n_keep", "t_keep", "to_csr", "t_unique")
+_PATTERN_ARRAYS = ("indices", "row_ids", "n_keep", "t_keep", "to_csr", "t_unique", "from_blocks")
 
 
 def _equilibrated(structure: Structure, arrays, d2, d1, lam, mu, f):

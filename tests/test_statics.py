@@ -288,19 +288,39 @@ def test_csr_pattern_maps_every_coo_entry(repeats):
 )
 def test_direct_pattern_is_the_sorted_coo_pattern(scene):
     """build_pattern places each entry from its stencil's sorted order; the general path sorts
-    the COO entries. Both give the same arrays, and a stencil that lists a neighbour twice
-    takes the general path, which sums the repeated pair."""
+    the COO entries. Both give the same CSR structure, the direct path's one gather from the
+    blocks is the general path's kept entries permuted into CSR order, and both give the same
+    matrix values; a stencil that lists a neighbour twice takes the general path, which sums
+    the repeated pair."""
     from mfpm_jax import _assembly
 
-    st = scene().structure
-    names = ("indptr", "indices", "row_ids", "n_keep", "t_keep", "to_csr", "t_unique")
+    disc = scene()
+    st = disc.structure
     nbr = st.neighbours.astype(np.int64)
     idx = st.pattern.indices.dtype
     general = _assembly._general_pattern(nbr, st.mask, st.plan, st.dim, idx)
-    for a in names:
+    for a in ("indptr", "indices", "row_ids", "t_unique"):
         x, y = getattr(st.pattern, a), getattr(general, a)
         assert x.dtype == y.dtype == idx, a
         np.testing.assert_array_equal(x, y, err_msg=a)
+    assert general.from_blocks is None and st.pattern.from_blocks.dtype == idx
+    n_nav = len(st.plan.interior) * st.dim * st.neighbours.shape[1] * st.dim
+    n_tr = len(st.plan.t_particle) * st.neighbours.shape[1] * st.dim
+    flat = np.concatenate(
+        [
+            general.n_keep,
+            general.t_keep + n_nav,
+            np.arange(len(st.plan.v_particle) * st.dim) + n_nav + n_tr,
+        ]
+    )
+    want = np.empty(general.nnz, np.int64)
+    want[general.to_csr] = flat  # a permutation: every CSR entry has one source
+    np.testing.assert_array_equal(st.pattern.from_blocks, want)
+    values = [
+        np.asarray(_assembly.matrix_values(p, st.plan, disc.d2, disc.d1, 2.0, 0.7, st.dim))
+        for p in (st.pattern, general)
+    ]
+    np.testing.assert_array_equal(values[0], values[1])
 
     i = int(st.plan.interior[0])
     last = int(np.flatnonzero(st.mask[i])[-1])
@@ -393,6 +413,7 @@ def test_pattern_indices_are_int32_where_they_fit_and_int64_beyond(monkeypatch):
 
     problem = mf.scenes.kirsch(n=300).problem
     names = ("indptr", "indices", "row_ids", "n_keep", "t_keep", "to_csr", "t_unique")
+    names += ("from_blocks",)
     out = {}
     for limit, dtype in ((2**31, np.int32), (100, np.int64)):
         monkeypatch.setattr(_assembly, "INDEX_INT32_LIMIT", limit)
