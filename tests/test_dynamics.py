@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import fitted_order, reference_trajectory, stop_after
+from helpers import backend_compiles, fitted_order, reference_trajectory, stop_after
 
 import mfpm_jax as mf
 from mfpm_jax._condense import blocks
@@ -302,8 +302,6 @@ def test_spectrum_default_is_the_scheme_simulate_runs(bar150):
 
 
 def test_second_call_with_new_material_values_does_not_recompile(bar150):
-    import jax.monitoring
-
     dt = 0.5 * mf.critical_dt(bar150)
     run = lambda E: mf.simulate(
         bar150,
@@ -313,15 +311,8 @@ def test_second_call_with_new_material_values_does_not_recompile(bar150):
         material=mf.Material(E=E, nu=0.0, rho=100.0),
     )
     run(100.0)
-    compiles = []
-    jax.monitoring.register_event_duration_secs_listener(
-        lambda name, *a, **k: compiles.append(name) if "backend_compile" in name else None
-    )
-    try:
-        b = run(120.0)
-    finally:
-        jax.monitoring.clear_event_listeners()
-    assert compiles == [], compiles
+    b, compiles = backend_compiles(lambda: run(120.0))
+    assert compiles == 0, compiles
     assert not np.array_equal(np.asarray(run(100.0).displacement), np.asarray(b.displacement))
 
 

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from helpers import backend_compiles
 
 import mfpm_jax as mf
 from mfpm_jax.scenes import _exact
@@ -119,19 +120,9 @@ def test_repeated_eager_gradient_reuses_the_compiled_kernels(bar_disc):
         tr = mf.simulate(bar_disc, 0.3, dt=0.01, save_every=5, material=mat)
         return 1e6 * jnp.sum(tr.displacement[-1] ** 2)
 
-    compiles = []
-
-    def listen(event, duration, **kw):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiles.append(duration)
-
     g0 = jax.grad(loss)(BAR["E"])
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
-        g1 = jax.grad(loss)(1.01 * BAR["E"])
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
-    assert compiles == []
+    g1, compiles = backend_compiles(lambda: jax.grad(loss)(1.01 * BAR["E"]))
+    assert compiles == 0, compiles
     # a new value, not a stale one (test_dynamics checks eager gradients against differences)
     assert np.isfinite(float(g1)) and float(g0) != float(g1)
 
