@@ -95,8 +95,9 @@ def build_pattern(nbr: np.ndarray, mask: np.ndarray, plan: RowPlan, dim: int) ->
     Every equation has one row source (a Navier, traction or value row) and no stencil lists a
     neighbour twice, so a row's CSR entries are its particle's neighbours in index order,
     each with its ``dim`` components: the CSR position of every value-block entry follows from
-    one sort of each (short) neighbour row, with no global sort of the COO entries and few
-    nnz-long temporaries (on a host where fresh memory is slow to map, these dominate).
+    one sort of each (short) neighbour row, with no global sort of the COO entries, and each
+    block is written pair by pair, without its padding (on a host where fresh memory is slow
+    to map, nnz-long temporaries dominate).
     Anything else (a repeated neighbour, two rows on one equation) goes through the general
     COO -> CSR path, which sums repeated pairs.
     """
@@ -137,49 +138,47 @@ def build_pattern(nbr: np.ndarray, mask: np.ndarray, plan: RowPlan, dim: int) ->
     np.cumsum(lengths, out=indptr[1:])
     start = indptr[:-1].astype(idx)
     nbr_ = nbr.astype(idx)
-    # The nnz-long outputs are written in place (np.take's `out`), one block after another;
-    # `row_ids` holds each block's gathered columns until it is filled, and the Navier block's
-    # positions and columns share one buffer: each fresh array is memory the host must map.
-    to_csr = np.empty(n_coo, idx)
     indices = np.empty(int(indptr[-1]), idx)
-    row_ids = np.empty_like(indices)
+    from_blocks = np.empty(len(indices), idx)
+    n_nav = int(np.prod(shape_n))
 
-    def place(keep, pos, at):
-        """The block's kept CSR positions, written into ``to_csr[at:]``."""
-        dest = to_csr[at : at + len(keep)]
-        np.take(pos.reshape(-1), keep, out=dest)
-        return dest
+    def place(rows, r, k, rank_rows, nbr_rows, first, flat):
+        """Write one block's entries into ``indices`` and ``from_blocks``.
 
-    def put_columns(dest, keep, cols):
-        scratch = row_ids[: len(keep)]
-        np.take(cols.reshape(-1), keep, out=scratch)
-        indices[dest] = scratch
+        ``(r, k)``: the block's kept (row, neighbour) pairs; ``rank_rows``, ``nbr_rows``: its
+        rows of ``rank`` and of the table; ``rows``: the CSR rows of its ``[R, dim]``
+        equations (Navier) or ``[R]`` single ones (traction); ``flat``: each pair's flat block
+        position at component 0, ``first`` the block's offset. The entry of component c and
+        column component e lands at ``start[row_c] + rank * dim + e`` (the rows of one
+        particle's components are equally long), so each (c, e) is one pass over the pairs.
+        """
+        p = rows[r] if rows.ndim == 1 else rows[r, 0]
+        pos = start[p] + rank_rows[r, k] * idx(dim)  # component 0, column component 0
+        cols = nbr_rows[r, k] * idx(dim)
+        step = lengths[p]  # from one component's row to the next
+        comps = range(dim) if rows.ndim == 2 else range(1)
+        for ci in comps:
+            for ei in range(dim):
+                at = pos + idx(ei)
+                indices[at] = cols + idx(ei)
+                from_blocks[at] = flat + idx(first + ci * K * dim + ei)
+            if ci + 1 < len(comps):
+                pos += step
 
-    # Navier block [nI, dim(c), K, dim(e)]
-    n_keep = np.flatnonzero(np.broadcast_to(mask[I][:, None, :, None], shape_n)).astype(idx)
-    buf = np.empty(shape_n, idx)
-    np.add(start[nav_rows][:, :, None, None], (rank[I] * dim)[:, None, :, None], out=buf)
-    buf += c
-    dest = place(n_keep, buf, 0)
-    np.copyto(buf, ((nbr_[I] * dim)[:, :, None] + c)[:, None])  # now the columns
-    put_columns(dest, n_keep, buf)
-    at = len(n_keep)
-    # Traction block [nT, K, dim(e)]
-    t_keep = np.flatnonzero(np.broadcast_to(mask[tp][:, :, None], (len(tp), K, dim))).astype(idx)
-    dest = place(t_keep, start[t_rows][:, None, None] + (rank[tp] * dim)[:, :, None] + c, at)
-    put_columns(dest, t_keep, (nbr_[tp] * dim)[:, :, None] + c)
-    at += len(t_keep)
+    # Navier block [nI, dim(c), K, dim(e)]: pair (i, k) of row c, column e at
+    # ((i dim + c) K + k) dim + e
+    pi, pk = (a.astype(idx) for a in np.nonzero(mask[I]))
+    place(nav_rows, pi, pk, rank[I], nbr_[I], 0, (pi * idx(dim * K) + pk) * idx(dim))
+    # Traction block [nT, K, dim(e)]: pair (t, k), column e at n_nav + (t K + k) dim + e
+    ti, tk = (a.astype(idx) for a in np.nonzero(mask[tp]))
+    place(t_rows, ti, tk, rank[tp], nbr_[tp], n_nav, (ti * idx(K) + tk) * idx(dim))
     # Value block [nV, dim(e)]: the particle's own components, in order
-    every = np.arange(len(vp) * dim, dtype=idx)
-    dest = place(every, start[v_rows][:, None] + c, at)
-    put_columns(dest, every, (vp * dim).astype(idx)[:, None] + c)
-    # from_blocks: the flat block position of each entry, at its CSR position (to_csr is a
-    # permutation here, so the Navier, traction and value entries each land once)
-    a1, n_nav = len(n_keep), int(np.prod(shape_n))
-    from_blocks = np.empty(n_coo, idx)
-    from_blocks[to_csr[:a1]] = n_keep
-    from_blocks[to_csr[a1:at]] = t_keep + idx(n_nav)
-    from_blocks[to_csr[at:]] = every + idx(n_nav + len(tp) * K * dim)
+    at = start[v_rows][:, None] + c
+    indices[at] = (vp * dim).astype(idx)[:, None] + c
+    from_blocks[at] = idx(n_nav + len(tp) * K * dim) + np.arange(len(vp) * dim, dtype=idx).reshape(
+        -1, dim
+    )
+    row_ids = np.empty_like(indices)
     # row_ids: 1 at each row's first entry (rows are never empty), summed along
     row_ids[:] = 0
     row_ids[indptr[1:-1]] = 1
