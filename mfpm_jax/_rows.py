@@ -147,14 +147,20 @@ def classify(cloud, bcs: dict) -> RowPlan:
 
 
 def _check_value_rows(V, dim):
-    by_particle: dict = {}
-    for r in V:
-        by_particle.setdefault(r[0], []).append(r[2])
-    bad = [
-        i
-        for i, rows in by_particle.items()
-        if np.linalg.matrix_rank(np.array(rows), tol=1e-8) < len(rows)
-    ]
+    # Singular values of each particle's value-row directions, one batched SVD per row count
+    # (as np.linalg.matrix_rank with tol 1e-8: a rank below the count is a dependent row).
+    p = np.array([r[0] for r in V], np.int64)
+    d = np.array([r[2] for r in V], float).reshape(len(V), dim)
+    order = np.argsort(p, kind="stable")
+    p, d = p[order], d[order]
+    first, counts = np.unique(p, return_index=True, return_counts=True)[1:]
+    dependent = np.zeros(len(first), bool)
+    for m in np.unique(counts):
+        sel = np.flatnonzero(counts == m)
+        rows = d[first[sel, None] + np.arange(m)]  # [G, m, dim]
+        sv = np.linalg.svd(rows, compute_uv=False)
+        dependent[sel] = (sv > 1e-8).sum(axis=1) < m
+    bad = p[first[dependent]].tolist()
     if bad:
         raise ValueError(
             f"bcs: particle(s) {head(bad)} get dependent displacement/symmetry rows (e.g. two "

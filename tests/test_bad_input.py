@@ -29,6 +29,27 @@ def _square(bcs=None, n=6):
     return mf.Problem(mf.Cloud(x, tags=tags, normals=nrm), mf.Material(E=1.0, nu=0.3), bcs)
 
 
+def _parallel_symmetry_planes():
+    """The square with a second symmetry plane on one particle of x = 0, parallel to the
+    first, both tilted: the two planes' value rows at that particle are the same row."""
+    g = np.linspace(0.0, 1.0, 6)
+    x = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    tags, nrm = np.zeros((len(x), 2), np.int64), np.zeros((len(x), 2, 2))
+    left, right = x[:, 0] == 0, x[:, 0] == 1
+    tags[left, 0], nrm[left, 0] = 1, [-1.0, 0.0]
+    tags[right, 0], nrm[right, 0] = 2, [1.0, 0.0]
+    i = int(np.flatnonzero(left)[2])
+    tags[i] = [3, 4]
+    nrm[i] = [0.6, 0.8]  # both planes
+    bcs = {
+        1: mf.Displacement(0.0),
+        2: mf.Traction([1.0, 0.0]),
+        3: mf.Symmetry(),
+        4: mf.Symmetry(),
+    }
+    return mf.Problem(mf.Cloud(x, tags=tags, normals=nrm), mf.Material(E=1.0, nu=0.3), bcs)
+
+
 def _grid_points():
     g = np.linspace(0.0, 1.0, 5)
     return np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
@@ -57,6 +78,10 @@ CASES = {
     "bc without tag": (
         lambda: _square({1: mf.Displacement(0.0), 2: mf.Traction(0.0), 7: mf.Traction(0.0)}),
         "`bcs` has tag(s) [7] that no particle carries",
+    ),
+    "dependent value rows": (
+        lambda: mf.discretize(_parallel_symmetry_planes()),
+        "particle(s) 2 get dependent displacement/symmetry rows",
     ),
     # discretize
     "problem type": (lambda: mf.discretize("x"), "`problem` must be an mf.Problem"),
