@@ -26,8 +26,6 @@ factors").
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
@@ -146,9 +144,11 @@ class BlockJacobiFactor(KrylovFactor):
     def _set_coarse(self, Z):
         AZ = (self.A @ Z).tocsr()  # a few nonzeros per row: the groups a row's stencil touches
         Ac = (Z.T @ AZ).toarray()
-        with warnings.catch_warnings():  # a singular Ac is detected, and reported, below
-            warnings.simplefilter("ignore", sla.LinAlgWarning)
-            lu, piv = sla.lu_factor(Ac, check_finite=False)
+        # LAPACK's getrf itself, not sla.lu_factor: that warns on a singular Ac, and silencing
+        # it would touch the global warning filters from the factor cache's thread. A singular
+        # Ac is detected, and reported, below.
+        (getrf,) = sla.get_lapack_funcs(("getrf",), (Ac,))
+        lu, piv, _ = getrf(Ac)
         d = np.abs(np.diag(lu))
         if not np.all(np.isfinite(lu)) or d.min() <= 1e-13 * d.max():
             self.coarse_dropped = (
