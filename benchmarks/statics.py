@@ -11,7 +11,8 @@ Every MFPM size is run twice on the same scene object in the same process:
   solve incl. its compile);
 * warm  = neighbours + volumes + assemble + operators + solve of the *second* run (the kernels
   are cached for that shape, so ``operators`` excludes compile; ``solve`` is the warm re-solve:
-  assembly values + LU factorisation + solve).
+  assembly values + LU factorisation + solve); with ``--repeats R``, the median of R such runs
+  (and each FEM row the median of R solves).
 
 Outputs (``benchmarks/results/``): ``statics.csv`` (all rows), ``kirsch_work_precision.png``,
 ``lame_work_precision.png``; fitted convergence orders and time-to-accuracy ratios on stdout.
@@ -74,6 +75,7 @@ FEM_DOFS_QUICK = [1000, 3000]
 FEM_METHODS = [("fem_p2_graded", 2, True), ("fem_p2_uniform", 2, False), ("fem_p1_graded", 1, True)]
 SIZE_CAP_S = 240.0  # stop a sweep once one size takes longer than this
 SINGLE_RUN = False  # --single-run: one scene.run() per size (memory; see _mfpm_row)
+REPEATS = 1  # --repeats: warm runs per size (MFPM) and solves per size (FEM); the median kept
 
 
 # -- csv -----------------------------------------------------------------------------------------
@@ -134,6 +136,10 @@ def _mfpm_methods(rows):
     return MFPM_METHODS + [m for m in extra if m not in MFPM_METHODS]
 
 
+def _warm(t):
+    return t["neighbours"] + t["volumes"] + t["assemble"] + t["operators"] + t["solve"]
+
+
 def _mfpm_row(scene_name, scene, dim, order=None, radial=1.0):
     t0 = time.perf_counter()
     opts = {} if order is None else {"order": order}
@@ -147,11 +153,15 @@ def _mfpm_row(scene_name, scene, dim, order=None, radial=1.0):
         # warm solve, and the operators' time includes their JIT, so "warm" is an upper bound.
         t2 = dict(t1)
     else:
-        rep2 = scene.run(**opts)
-        t2 = rep2["timings"]
-        rep2["_disc"].structure.solver.clear()
-        del rep2
-    warm = t2["neighbours"] + t2["volumes"] + t2["assemble"] + t2["operators"] + t2["solve"]
+        # REPEATS warm runs; the one with the median warm time gives every stage column
+        runs = []
+        for _ in range(REPEATS):
+            rep2 = scene.run(**opts)
+            runs.append(rep2["timings"])
+            rep2["_disc"].structure.solver.clear()
+            del rep2
+        t2 = sorted(runs, key=_warm)[len(runs) // 2]
+    warm = _warm(t2)
     nan = float("nan")
     row = {
         "method": _method(order, radial),
@@ -214,7 +224,8 @@ def sweep_fem(rows, dofs, deadline):
             if time.time() > deadline:
                 print("  deadline reached", flush=True)
                 return
-            r = solve_kirsch_fem(nd, order=order, graded=graded)
+            solves = [solve_kirsch_fem(nd, order=order, graded=graded) for _ in range(REPEATS)]
+            r = sorted(solves, key=lambda x: x["timings"]["total"])[len(solves) // 2]
             tm = r["timings"]
             nan = float("nan")
             row = {
@@ -500,9 +511,19 @@ def main(argv=None):
         help="one run per MFPM size, warm = its second solve (Lame 1e5: two runs "
         "needed more than 22 GB)",
     )
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=1,
+        help="warm runs per MFPM size and solves per FEM size; each row keeps the median "
+        "(its stages those of the median run), against the machine's noise",
+    )
     args = ap.parse_args(argv)
-    global KIRSCH_N, LAME_N, SINGLE_RUN
+    global KIRSCH_N, LAME_N, SINGLE_RUN, REPEATS
     SINGLE_RUN = args.single_run
+    if args.repeats < 1:
+        ap.error(f"--repeats = {args.repeats}; use 1 or more")
+    REPEATS = args.repeats
     if args.kirsch_n:
         KIRSCH_N = [int(float(v)) for v in args.kirsch_n.split(",")]
     if args.lame_n:
