@@ -32,7 +32,7 @@ def _one_line_error(capsys, phrase):
 
 
 def _fake_report(n=4):
-    from mfpm_jax.scenes._report import Report
+    from mfpm_jax.scenes import Report
 
     disc = types.SimpleNamespace(points=np.arange(2.0 * n).reshape(n, 2), dim=2, n=n)
     sol = types.SimpleNamespace(displacement=np.ones((n, 2)), stress=np.ones((n, 2, 2)))

@@ -11,8 +11,8 @@ import pytest
 from helpers import backend_compiles
 
 import mfpm_jax as mf
-from mfpm_jax.scenes import _exact
-from mfpm_jax.scenes._dynamic import BAR
+from mfpm_jax.scenes import exact
+from mfpm_jax.scenes.exact import BAR
 
 RTOL = 1e-5  # API.md: gradients agree with central differences to 1e-5 relative
 
@@ -91,7 +91,7 @@ def bar_loss(disc, E=BAR["E"], rho=BAR["rho"], amp=1.0, v_scale=0.0, checkpoint=
     def load(x, t):
         e0 = jnp.asarray([1.0, 0.0], x.dtype)
         return jnp.broadcast_to(
-            e0 * amp * _exact.bar_load(t, BAR["sigma0"], BAR["b"], BAR["t0"]), x.shape
+            e0 * amp * exact.bar_load(t, BAR["sigma0"], BAR["b"], BAR["t0"]), x.shape
         )
 
     bcs = {1: mf.Displacement(0.0), 2: mf.Traction(0.0), 3: mf.Traction(load)}

@@ -56,8 +56,8 @@ def interior_bar():  # traction boundaries, K_BB particle-local: recovered on ea
     return mf.discretize(p, k=9, weights="kernel", boundary_stencils="interior")
 
 def annulus_v0(x):
-    from mfpm_jax.scenes import _exact
-    return _exact.annulus_velocity(x, 0.0)
+    from mfpm_jax.scenes import exact
+    return exact.annulus_velocity(x, 0.0)
 
 def uneven(disc, n_parts):
     # blocks of very different sizes: cuts at x-quantiles 0.1, 0.35, 0.55 (P = 4)

@@ -209,7 +209,7 @@ def test_long_annulus_run_keeps_energy_history():
     # exact history is the same discrete energy of the exact field. Measured: max deviation
     # over the last period 0.60 % of the peak energy (order 2, k = 13, t ~ 781: 0.65 %, first
     # period 1.3 %: the spatial error, not drift). Without damping the run blows up.
-    from mfpm_jax.scenes import _exact
+    from mfpm_jax.scenes import exact
 
     sc = mf.scenes.annulus(n=510)
     disc = sc.discretize()
@@ -221,7 +221,7 @@ def test_long_annulus_run_keeps_energy_history():
     )
     rho = float(disc.problem.material.rho)
     dt = 0.9 * mf.critical_dt(disc, stabilization="caughey")
-    v0 = lambda x: _exact.annulus_velocity(x, 0.0)
+    v0 = lambda x: exact.annulus_velocity(x, 0.0)
     tr = mf.simulate(
         disc,
         20000 * dt,
@@ -240,7 +240,7 @@ def test_long_annulus_run_keeps_energy_history():
     x = disc.points
 
     def exact_energy(t):
-        u, v = _exact.annulus_displacement(x, t), _exact.annulus_velocity(x, t)
+        u, v = exact.annulus_displacement(x, t), exact.annulus_velocity(x, t)
         return float(W_of(t, u)) + 0.5 * rho * float(jnp.sum(vol[:, None] * v**2))
 
     E_ex = np.array([exact_energy(float(t)) for t in times])

@@ -134,7 +134,7 @@ def test_lame_sphere_converges_over_the_cube_sphere_patches():
     # M = 7..10 cube-sphere patches: 1183, 1736, 2439, 3310 particles; at 2439: 0.048 / 0.052,
     # so the fitted orders over these four are 4.9 (displacement) and 4.3 (stress).
     # The scene's report errors, computed without run()'s second (timing) solve.
-    from mfpm_jax.scenes._scene import rel_l2
+    from mfpm_jax.scenes.exact import rel_l2
 
     ns, disp, strs = [], [], []
     for n in (1183, 1736, 2439, 3310):
