@@ -107,11 +107,10 @@ def test_default_stabilization_removes_growing_modes(scene, ns, jitter):
 def test_rod_default_k_has_no_growing_mode(jitter):
     # rod_frequencies' default k = 3; the 1D statics default k = 5 grows (asserted too)
     from mfpm_jax.scenes import _layouts
-    from mfpm_jax.scenes._scene import _cloud
 
     p, tags, nrm = _layouts.rod_layout(100, None, jitter, 0)
     prob = mf.Problem(
-        _cloud(p, tags, nrm),
+        mf.Cloud(p, tags=tags, normals=nrm),
         mf.Material(E=1.0, nu=0.0, rho=1.0),
         {1: mf.Displacement(0.0), 2: mf.Traction(0.0)},
     )
