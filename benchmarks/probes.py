@@ -869,19 +869,14 @@ def order4_k():
     log-interpolated between sizes. ``argv``: ``k_in/k_b`` pairs, e.g. ``30/37 25/33``."""
     import statistics
 
+    from statics import time_to_error  # the work-precision benchmark's interpolation
+
     from mfpm_jax import _stencils
 
     jax.config.update("jax_enable_x64", True)
     pairs = [tuple(map(int, a.split("/"))) for a in sys.argv[2:]] or [(30, 37), (25, 33)]
     ns, default = (2000, 4000, 8000), _stencils.STENCIL_K[2, 4]
     stages = ("neighbours", "volumes", "assemble", "operators", "solve")
-
-    def time_to(ts, es, target):
-        for (t0, e0), (t1, e1) in zip(zip(ts, es), zip(ts[1:], es[1:])):
-            if e0 > target >= e1:
-                f = np.log(e0 / target) / np.log(e0 / e1)
-                return float(np.exp(np.log(t0) + f * np.log(t1 / t0)))
-        return float("nan")
 
     try:
         for g in (1.0, 1.25):
@@ -908,8 +903,8 @@ def order4_k():
                         flush=True,
                     )
                 ts = [w for _, w, _, _ in rows]
-                sif = time_to(ts, [r.errors["sif_error"] for r, *_ in rows], 1e-4)
-                hole = time_to(ts, [r.errors["hole_stress_max"] for r, *_ in rows], 1e-3)
+                sif = time_to_error(ts, [r.errors["sif_error"] for r, *_ in rows], 1e-4)
+                hole = time_to_error(ts, [r.errors["hole_stress_max"] for r, *_ in rows], 1e-3)
                 print(f"  -> time to SIF 1e-4 {sif:.3f} s, to hole_stress_max 1e-3 {hole:.3f} s")
     finally:
         _stencils.STENCIL_K[2, 4] = default

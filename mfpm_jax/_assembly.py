@@ -156,14 +156,12 @@ def build_pattern(nbr: np.ndarray, mask: np.ndarray, plan: RowPlan, dim: int) ->
         pos = start[p] + rank_rows[r, k] * idx(dim)  # component 0, column component 0
         cols = nbr_rows[r, k] * idx(dim)
         step = lengths[p]  # from one component's row to the next
-        comps = range(dim) if rows.ndim == 2 else range(1)
-        for ci in comps:
+        for ci in range(dim if rows.ndim == 2 else 1):
             for ei in range(dim):
                 at = pos + idx(ei)
                 indices[at] = cols + idx(ei)
                 from_blocks[at] = flat + idx(first + ci * K * dim + ei)
-            if ci + 1 < len(comps):
-                pos += step
+            pos += step
 
     # Navier block [nI, dim(c), K, dim(e)]: pair (i, k) of row c, column e at
     # ((i dim + c) K + k) dim + e

@@ -279,14 +279,17 @@ class HostSolver:
             )
         return BlockJacobiFactor(A, self.groups, SuperLUFactor, self.dim, self.coarse, **kw)
 
-    def factor(self, data, persistent: bool = False):
+    def factor(self, data, persistent: bool = False, first=None):
         """The factor of the matrix with CSR values ``data`` (kept in the cache).
 
         ``persistent``: ``data`` stays alive and unchanged as long as the factor does (a
         read-only host view of a concrete JAX array, which keeps its buffer), so the factor
-        may keep it instead of a copy.
+        may keep it instead of a copy. ``first``: ``(b, transpose, solution)``, the solve the
+        caller makes next; a mixed PARDISO factor made now checks itself on it and appends
+        its solution to the list ``solution`` (``_pardiso.checked_factor``).
         """
-        return self.cache.get(self, data, functools.partial(self._make, persistent=persistent))
+        make = functools.partial(self._make, persistent=persistent, first=first)
+        return self.cache.get(self, data, make)
 
     def clear(self) -> None:
         """Free this solver's factors now (on the cache's thread).
@@ -306,11 +309,10 @@ class HostSolver:
         ``persistent``: as :meth:`factor`.
         """
         # A factor made for this call checks itself on ``b``; that solve is then the answer.
-        first = []
-        make = functools.partial(self._make, persistent=persistent, first=(b, trans, first))
-        fac = self.cache.get(self, data, make)
-        if first:
-            return first[0]
+        solution = []
+        fac = self.factor(data, persistent, first=(b, trans, solution))
+        if solution:
+            return solution[0]
         if hasattr(fac, "rtol"):  # iterative: this solver's current settings
             fac.rtol, fac.restart, fac.maxiter = self.rtol, self.restart, self.maxiter
         if self.solve_threads is not None and self.method == "pardiso":
