@@ -54,8 +54,9 @@ def main(n, trim=False, factor_precision="auto", name="lame_sphere"):
     scene = phase("scene", lambda: getattr(mf.scenes, name)(n=n))
     disc = phase("discretize", lambda: scene.discretize(factor_precision=factor_precision))
     st = disc.structure
-    sizes = {k: getattr(st.pattern, k).nbytes / 1e9 for k in _solve._PATTERN_ARRAYS}
-    print(f"pattern: {st.pattern.nnz} nonzeros, index arrays {sum(sizes.values()):.2f} GB")
+    arrays = [getattr(st.pattern, k) for k in _solve._PATTERN_ARRAYS]
+    sizes = [a.nbytes / 1e9 for a in arrays if a is not None]
+    print(f"pattern: {st.pattern.nnz} nonzeros, index arrays {sum(sizes):.2f} GB")
     phase("rigid check", lambda: _solve.check_rigid_motions(disc))
     lam, mu = _solve._lame(disc.problem.material, disc.dim, disc.points.dtype)
     _, bcs, body = _solve.resolve(disc, None, None, None)

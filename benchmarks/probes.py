@@ -913,12 +913,15 @@ def order4_k():
 def system_values():
     """The static system's jitted program (CSR values, row equilibration, right-hand side) at
     Kirsch order 4, g = 1.25, alternated in one process, medians of 15 calls each: the
-    library's (the CSR values as one gather from the blocks) against the general pattern's
-    scatter-add of the same entries (the program before 2026-12-25). ``argv``: sizes
-    (default 5500,16000)."""
+    library's (the blocks scaled by their row maxima, then one gather into CSR order) against
+    the same gather with the rows scaled afterwards by a scatter-max over an nnz-long row
+    index ("gather, row-max"), and the general pattern's scatter-add of the same entries.
+    ``argv``: sizes (default 5500,16000)."""
     import dataclasses
     import functools
     import statistics
+
+    import jax.numpy as jnp
 
     from mfpm_jax import _assembly, _solve
 
@@ -930,6 +933,13 @@ def system_values():
         run = jax.jit(lambda d2, d1, lam, mu, f, arrays: system(st, arrays, d2, d1, lam, mu, f)[:2])
         return functools.partial(run, arrays=arrays)
 
+    def row_max(structure, arrays, d2, d1, lam, mu, f):  # the rows scaled after the gather
+        pattern = dataclasses.replace(structure.pattern, **arrays)
+        data = _assembly.matrix_values(pattern, structure.plan, d2, d1, lam, mu, structure.dim)
+        rows = pattern.row_ids
+        r = jax.lax.stop_gradient(jax.ops.segment_max(jnp.abs(data), rows, f.shape[0]))
+        return data / r[rows], f / r
+
     sizes = [int(v) for v in (sys.argv[2] if len(sys.argv) > 2 else "5500,16000").split(",")]
     for n in sizes:
         disc = mf.scenes.kirsch(n=n, radial_exponent=1.25).discretize(order=4)
@@ -939,14 +949,20 @@ def system_values():
         )
         lam, mu = _solve._lame(disc.problem.material, disc.dim, disc.points.dtype)
         f = _solve.assemble_rhs(disc, *_solve.resolve(disc, None, None, None)[1:], 0.0)
+        with_rows = dataclasses.replace(st.pattern, _row_ids=st.pattern.row_ids)
         runs = {
             "gather": program(st, st.pattern, _solve._equilibrated),
+            "gather, row-max": program(st, with_rows, row_max),
             "scatter-add": program(st, general, _solve._equilibrated),
         }
         out = {
             k: jax.block_until_ready(run(disc.d2, disc.d1, lam, mu, f)) for k, run in runs.items()
         }
         same = np.array_equal(np.asarray(out["gather"][0]), np.asarray(out["scatter-add"][0]))
+        near = max(
+            float(np.max(np.abs(np.asarray(a) - np.asarray(b)) / np.max(np.abs(np.asarray(a)))))
+            for a, b in zip(out["gather"], out["gather, row-max"])
+        )
         ts = {k: [] for k in runs}
         for _ in range(15):
             for k, run in runs.items():
@@ -957,7 +973,9 @@ def system_values():
         print(
             f"Kirsch N = {disc.n}, nnz {st.pattern.nnz}: "
             + ", ".join(f"{k} {1e3 * v:.2f} ms" for k, v in med.items())
-            + f" ({med['scatter-add'] / med['gather']:.2f}x; equal values: {same})",
+            + f" (against gather: {med['gather, row-max'] / med['gather']:.2f}x, "
+            + f"{med['scatter-add'] / med['gather']:.2f}x; scatter-add's values equal: {same}, "
+            + f"row-max's within {near:.1e})",
             flush=True,
         )
 

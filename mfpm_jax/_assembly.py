@@ -30,10 +30,12 @@ from ._rows import RowPlan
 __all__ = [
     "Pattern",
     "build_pattern",
+    "equilibrated_values",
     "matrix_values",
     "navier_block",
     "second_names",
     "first_names",
+    "value_blocks",
 ]
 
 _AX = "xyz"
@@ -63,7 +65,9 @@ class Pattern:
         shape: ``(N dim, N dim)``.
         indptr, indices: CSR structure (numpy; like every index array here int32 where all
             indices fit, else int64).
-        row_ids: ``[nnz]`` row of each CSR entry (for JAX matvecs).
+        row_ids: ``[nnz]`` row of each CSR entry (a property: kept where the general path
+            needs it for the row scaling, derived from ``indptr`` on the direct path, where
+            it would be one more nnz-long array resident for every discretisation).
         n_keep, t_keep: flat positions kept from the dense Navier ``[nI, dim, K, dim]`` and
             traction ``[nT, K, dim]`` value blocks (padding dropped).
         to_csr: ``[n_coo]`` CSR position of each kept COO entry (duplicates summed).
@@ -72,21 +76,33 @@ class Pattern:
             blocks laid end to end, where every entry has one source (:func:`build_pattern`'s
             direct path): the CSR data is then one gather of the blocks instead of a
             scatter-add, and ``n_keep``, ``t_keep`` and ``to_csr`` are empty. None otherwise.
+        row_source: ``[N dim]`` on the direct path, the place of each CSR row among the
+            blocks' rows laid end to end (Navier ``[nI, dim]``, traction ``[nT]``, value
+            ``[nV]``; each row has exactly one): the row scaling then comes from the blocks
+            (:func:`equilibrated_values`). None otherwise.
     """
 
     shape: tuple
     indptr: np.ndarray
     indices: np.ndarray
-    row_ids: np.ndarray
+    _row_ids: np.ndarray | None
     n_keep: np.ndarray
     t_keep: np.ndarray
     to_csr: np.ndarray
     t_unique: np.ndarray
     from_blocks: np.ndarray | None = None
+    row_source: np.ndarray | None = None
 
     @property
     def nnz(self) -> int:
         return len(self.indices)
+
+    @property
+    def row_ids(self) -> np.ndarray:
+        if self._row_ids is not None:
+            return self._row_ids
+        indptr = np.asarray(self.indptr)
+        return np.repeat(np.arange(self.shape[0], dtype=self.indices.dtype), np.diff(indptr))
 
 
 def build_pattern(nbr: np.ndarray, mask: np.ndarray, plan: RowPlan, dim: int) -> Pattern:
@@ -176,22 +192,20 @@ def build_pattern(nbr: np.ndarray, mask: np.ndarray, plan: RowPlan, dim: int) ->
     from_blocks[at] = idx(n_nav + len(tp) * K * dim) + np.arange(len(vp) * dim, dtype=idx).reshape(
         -1, dim
     )
-    row_ids = np.empty_like(indices)
-    # row_ids: 1 at each row's first entry (rows are never empty), summed along
-    row_ids[:] = 0
-    row_ids[indptr[1:-1]] = 1
-    np.cumsum(row_ids, out=row_ids)
+    row_source = np.empty(ndof, idx)  # each row has one source (checked above)
+    row_source[np.concatenate([nav_rows.ravel(), t_rows, v_rows])] = np.arange(ndof, dtype=idx)
     e = np.zeros(0, idx)
     return Pattern(
         (ndof, ndof),
         indptr.astype(idx),
         indices,
-        row_ids,
+        None,
         e,
         e,
         e,
         np.searchsorted(plan.traction_particles, tp).astype(idx),
         from_blocks,
+        row_source,
     )
 
 
@@ -275,6 +289,43 @@ def navier_block(d2: dict, lam, mu, dim: int):
     )
 
 
+def value_blocks(pattern: Pattern, plan: RowPlan, d2: dict, d1: dict, lam, mu, dim: int) -> dict:
+    """K's values as dense blocks with their padding (JAX, traceable): ``"navier"``
+    ``[nI, dim(c), K, dim(e)]``, ``"traction"`` ``[nT, K, dim(e)]`` and ``"value"``
+    ``[nV, dim(e)]``, those the row plan has, in that order. A padded entry is 0 (its weight
+    is), so a block row's largest magnitude is its CSR row's."""
+    out = {}
+    if len(plan.interior):
+        out["navier"] = navier_block(d2, lam, mu, dim)
+    if len(plan.t_particle):
+        beta = jnp.asarray(plan.t_beta)
+        nrm = jnp.asarray(plan.t_normal)
+        eye = jnp.eye(dim)
+        bn = jnp.sum(beta * nrm, axis=1)
+        C = (
+            lam * bn[:, None, None] * eye
+            + mu * beta[:, :, None] * nrm[:, None, :]
+            + mu * nrm[:, :, None] * beta[:, None, :]
+        )  # [nT, e, b]
+        D1 = jnp.stack([d1[a] for a in first_names(dim)], axis=-1)[pattern.t_unique]  # [nT,K,b]
+        out["traction"] = jnp.einsum("tkb,teb->tke", D1, C)
+    if len(plan.v_particle):
+        out["value"] = jnp.asarray(plan.v_alpha) * jnp.ones((), jnp.result_type(lam))
+    return out
+
+
+def _csr_data(pattern: Pattern, blocks: dict):
+    if pattern.from_blocks is not None:
+        # one gather: cheaper on the CPU than XLA's scatter-add of the same entries
+        coo = jnp.concatenate([b.reshape(-1) for b in blocks.values()])
+        return coo[jnp.asarray(pattern.from_blocks)]
+    keep = {"navier": pattern.n_keep, "traction": pattern.t_keep}
+    coo = jnp.concatenate(
+        [b.reshape(-1)[keep[k]] if k in keep else b.reshape(-1) for k, b in blocks.items()]
+    )
+    return jax.ops.segment_sum(coo, jnp.asarray(pattern.to_csr), num_segments=pattern.nnz)
+
+
 def matrix_values(pattern: Pattern, plan: RowPlan, d2: dict, d1: dict, lam, mu, dim: int):
     """CSR data of K (JAX, traceable).
 
@@ -289,34 +340,43 @@ def matrix_values(pattern: Pattern, plan: RowPlan, d2: dict, d1: dict, lam, mu, 
     Returns:
         ``[nnz]`` CSR data.
     """
-    direct = pattern.from_blocks is not None
-    parts = []
-    if len(plan.interior):
-        nav = navier_block(d2, lam, mu, dim).reshape(-1)
-        parts.append(nav if direct else nav[pattern.n_keep])
-    if len(plan.t_particle):
-        beta = jnp.asarray(plan.t_beta)
-        nrm = jnp.asarray(plan.t_normal)
-        eye = jnp.eye(dim)
-        bn = jnp.sum(beta * nrm, axis=1)
-        C = (
-            lam * bn[:, None, None] * eye
-            + mu * beta[:, :, None] * nrm[:, None, :]
-            + mu * nrm[:, :, None] * beta[:, None, :]
-        )  # [nT, e, b]
-        D1 = jnp.stack([d1[a] for a in first_names(dim)], axis=-1)[pattern.t_unique]  # [nT,K,b]
-        tr = jnp.einsum("tkb,teb->tke", D1, C).reshape(-1)
-        parts.append(tr if direct else tr[pattern.t_keep])
-    if len(plan.v_particle):
-        parts.append(jnp.asarray(plan.v_alpha).reshape(-1) * jnp.ones((), jnp.result_type(lam)))
-    coo = jnp.concatenate(parts)
-    if direct:  # one gather: cheaper on the CPU than XLA's scatter-add of the same entries
-        return coo[jnp.asarray(pattern.from_blocks)]
-    return jax.ops.segment_sum(coo, jnp.asarray(pattern.to_csr), num_segments=pattern.nnz)
+    return _csr_data(pattern, value_blocks(pattern, plan, d2, d1, lam, mu, dim))
+
+
+def equilibrated_values(pattern: Pattern, plan: RowPlan, d2: dict, d1: dict, lam, mu, dim: int):
+    """``(data * scale[rows], scale)``: K's CSR data with each row multiplied by ``scale``
+    (``[N dim]``), the reciprocal of the row's largest magnitude, held out of
+    differentiation. The arguments are :func:`matrix_values`'s.
+
+    On the direct path the scale comes from the blocks (``Pattern.row_source``) and the
+    blocks are scaled before their gather: no nnz-long row index, no scatter-max over every
+    entry. Both paths multiply by the reciprocal (XLA would turn the blocks' division by a
+    broadcast row maximum into that product anyway), so they give the same values.
+    """
+    blocks = value_blocks(pattern, plan, d2, d1, lam, mu, dim)
+    if pattern.from_blocks is None:
+        data = _csr_data(pattern, blocks)
+        rows = jnp.asarray(pattern.row_ids)
+        peak = jax.ops.segment_max(jnp.abs(data), rows, pattern.shape[0])
+        scale = jax.lax.stop_gradient(1.0 / peak)
+        return data * scale[rows], scale
+    axes = {"navier": (2, 3), "traction": (1, 2), "value": (1,)}
+    scale = {
+        k: jax.lax.stop_gradient(1.0 / jnp.max(jnp.abs(b), axis=axes[k])) for k, b in blocks.items()
+    }
+    scaled = {k: b * jnp.expand_dims(scale[k], axes[k]) for k, b in blocks.items()}
+    rows = jnp.concatenate([m.reshape(-1) for m in scale.values()])
+    return _csr_data(pattern, scaled), rows[jnp.asarray(pattern.row_source)]
 
 
 def matvec(pattern: Pattern, data, x):
     """``K x`` in JAX for CSR ``data``; ``x`` is ``[ndof]`` or ``[ndof, b]``."""
     gathered = x[jnp.asarray(pattern.indices)]
     prod = data[:, None] * gathered if x.ndim == 2 else data * gathered
-    return jax.ops.segment_sum(prod, jnp.asarray(pattern.row_ids), num_segments=pattern.shape[0])
+    n = pattern.shape[0]
+    if pattern._row_ids is not None:
+        rows = jnp.asarray(pattern._row_ids)
+    else:  # made here from indptr (traced where the caller passes it), not kept
+        counts = jnp.diff(jnp.asarray(pattern.indptr))
+        rows = jnp.repeat(jnp.arange(n, dtype=counts.dtype), counts, total_repeat_length=len(data))
+    return jax.ops.segment_sum(prod, rows, num_segments=n, indices_are_sorted=True)

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._assembly import matrix_values
+from ._assembly import equilibrated_values, matrix_values
 from ._checks import (
     NOT_TRACEABLE,
     check_finite_loads,
@@ -176,21 +176,30 @@ def _rhs_kernel(structure: Structure):
 # The pattern's nnz-long index arrays go into the static kernel as arguments: closed over,
 # they were constants, copied into each compiled executable and kept alive by this cache
 # (Lame N = 20k, k = 60: resident 1.91 -> 1.78 GB when the first factorisation starts).
-_PATTERN_ARRAYS = ("indices", "row_ids", "n_keep", "t_keep", "to_csr", "t_unique", "from_blocks")
+_PATTERN_ARRAYS = (
+    "indptr",
+    "indices",
+    "_row_ids",
+    "n_keep",
+    "t_keep",
+    "to_csr",
+    "t_unique",
+    "from_blocks",
+    "row_source",
+)
 
 
 def _equilibrated(structure: Structure, arrays, d2, d1, lam, mu, f):
-    """``(data / r[rows], f / r)``: K's CSR data and the right-hand side, rows equilibrated.
+    """``(data * scale[rows], f * scale)``: K's CSR data and the right-hand side, rows
+    equilibrated (:func:`equilibrated_values`).
 
     Navier rows scale like E/h^2, traction rows like E/h, value rows like 1. Any positive row
     scaling leaves the solution (and its derivatives) unchanged, so the scale is held out of
     differentiation.
     """
     pattern = dataclasses.replace(structure.pattern, **arrays)
-    data = matrix_values(pattern, structure.plan, d2, d1, lam, mu, structure.dim)
-    rows = pattern.row_ids
-    r = jax.lax.stop_gradient(jax.ops.segment_max(jnp.abs(data), rows, num_segments=f.shape[0]))
-    return data / r[rows], f / r, pattern
+    data, scale = equilibrated_values(pattern, structure.plan, d2, d1, lam, mu, structure.dim)
+    return data, f * scale, pattern
 
 
 @functools.lru_cache(maxsize=8)

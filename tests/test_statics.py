@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.sparse as sp
 from helpers import API_KEYS, backend_compiles
 
 import mfpm_jax as mf
@@ -321,6 +322,20 @@ def test_direct_pattern_is_the_sorted_coo_pattern(scene):
         for p in (st.pattern, general)
     ]
     np.testing.assert_array_equal(values[0], values[1])
+    # the row scaling: from the blocks on the direct path, from the CSR rows on the general
+    # one, both the reciprocal of each row's largest magnitude
+    eq = [
+        [
+            np.asarray(a)
+            for a in _assembly.equilibrated_values(p, st.plan, disc.d2, disc.d1, 2.0, 0.7, st.dim)
+        ]
+        for p in (st.pattern, general)
+    ]
+    A = sp.csr_matrix((values[0], st.pattern.indices, st.pattern.indptr), shape=st.pattern.shape)
+    scale = 1.0 / abs(A).max(axis=1).toarray().ravel()
+    for data, row_scale in eq:
+        np.testing.assert_array_equal(row_scale, scale)
+        np.testing.assert_array_equal(data, values[0] * scale[st.pattern.row_ids])
 
     i = int(st.plan.interior[0])
     last = int(np.flatnonzero(st.mask[i])[-1])
@@ -413,7 +428,7 @@ def test_pattern_indices_are_int32_where_they_fit_and_int64_beyond(monkeypatch):
 
     problem = mf.scenes.kirsch(n=300).problem
     names = ("indptr", "indices", "row_ids", "n_keep", "t_keep", "to_csr", "t_unique")
-    names += ("from_blocks",)
+    names += ("from_blocks", "row_source")
     out = {}
     for limit, dtype in ((2**31, np.int32), (100, np.int64)):
         monkeypatch.setattr(_assembly, "INDEX_INT32_LIMIT", limit)
