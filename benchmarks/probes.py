@@ -26,6 +26,7 @@ python benchmarks/probes.py radial_orders  # Kirsch radial exponent 1 / 1.25 at 
 python benchmarks/probes.py critical_dt_again 100000  # bar: discretize + critical_dt, twice
 python benchmarks/probes.py order4_k 30/37 25/33  # Kirsch order 4: k in / k boundary, warm s
 python benchmarks/probes.py system_values 5500,16000  # static system: gather vs scatter-add
+python benchmarks/probes.py condensed_build 100000,1000000  # dynamics' condensed blocks: s, MB
 """
 
 import sys
@@ -980,6 +981,42 @@ def system_values():
         )
 
 
+def condensed_build():
+    """The dynamics' condensed-block build (``_condense.condensed_arrays``, which ``simulate``'s
+    prepare, ``critical_dt`` and the spectra run) on the 2D traction bar of the dynamics
+    benchmark (k = 9, kernel weights): compile time, its serialized executable's size (what
+    JAX's persistent cache stores), and the warm call, median of 5. ``argv``: sizes (default
+    100000,1000000)."""
+    import statistics
+
+    from jax.experimental.serialize_executable import serialize
+
+    from mfpm_jax import _condense
+
+    jax.config.update("jax_enable_x64", True)
+    sizes = [int(float(v)) for v in (sys.argv[2] if len(sys.argv) > 2 else "1e5,1e6").split(",")]
+    for n in sizes:
+        disc = mf.discretize(mf.scenes.impulse_bar(n=n).problem, k=9, weights="kernel")
+        st = disc.structure
+        lam, mu = disc.problem.material.lame(disc.dim)
+        build = _condense._builder(st, "auto")
+        t0 = time.perf_counter()
+        compiled = build.lower(disc.d2, disc.d1, lam, mu).compile()
+        t_compile = time.perf_counter() - t0
+        size = len(serialize(compiled)[0]) / 1e6
+        ts = []
+        for _ in range(6):
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(disc.d2, disc.d1, lam, mu))
+            ts.append(time.perf_counter() - t0)
+        print(
+            f"bar N = {disc.n}, nnz {st.pattern.nnz}, boundary dofs "
+            f"{len(_condense.blocks(st).B)}: compile {t_compile:.2f} s, executable "
+            f"{size:.1f} MB, warm {1e3 * statistics.median(ts[1:]):.1f} ms",
+            flush=True,
+        )
+
+
 if __name__ == "__main__":
     probes = {
         "annulus_order": annulus_order,
@@ -1008,5 +1045,6 @@ if __name__ == "__main__":
         "critical_dt_again": critical_dt_again,
         "order4_k": order4_k,
         "system_values": system_values,
+        "condensed_build": condensed_build,
     }
     probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()

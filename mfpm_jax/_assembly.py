@@ -29,6 +29,7 @@ from ._rows import RowPlan
 
 __all__ = [
     "Pattern",
+    "boundary_sources",
     "build_pattern",
     "equilibrated_values",
     "matrix_values",
@@ -289,15 +290,20 @@ def navier_block(d2: dict, lam, mu, dim: int):
     )
 
 
-def value_blocks(pattern: Pattern, plan: RowPlan, d2: dict, d1: dict, lam, mu, dim: int) -> dict:
+BLOCKS = ("navier", "traction", "value")
+
+
+def value_blocks(
+    pattern: Pattern, plan: RowPlan, d2: dict, d1: dict, lam, mu, dim: int, kinds=BLOCKS
+) -> dict:
     """K's values as dense blocks with their padding (JAX, traceable): ``"navier"``
     ``[nI, dim(c), K, dim(e)]``, ``"traction"`` ``[nT, K, dim(e)]`` and ``"value"``
-    ``[nV, dim(e)]``, those the row plan has, in that order. A padded entry is 0 (its weight
-    is), so a block row's largest magnitude is its CSR row's."""
+    ``[nV, dim(e)]``, those of ``kinds`` that the row plan has, in that order. A padded entry
+    is 0 (its weight is), so a block row's largest magnitude is its CSR row's."""
     out = {}
-    if len(plan.interior):
+    if len(plan.interior) and "navier" in kinds:
         out["navier"] = navier_block(d2, lam, mu, dim)
-    if len(plan.t_particle):
+    if len(plan.t_particle) and "traction" in kinds:
         beta = jnp.asarray(plan.t_beta)
         nrm = jnp.asarray(plan.t_normal)
         eye = jnp.eye(dim)
@@ -309,9 +315,22 @@ def value_blocks(pattern: Pattern, plan: RowPlan, d2: dict, d1: dict, lam, mu, d
         )  # [nT, e, b]
         D1 = jnp.stack([d1[a] for a in first_names(dim)], axis=-1)[pattern.t_unique]  # [nT,K,b]
         out["traction"] = jnp.einsum("tkb,teb->tke", D1, C)
-    if len(plan.v_particle):
+    if len(plan.v_particle) and "value" in kinds:
         out["value"] = jnp.asarray(plan.v_alpha) * jnp.ones((), jnp.result_type(lam))
     return out
+
+
+def boundary_sources(pattern: Pattern, plan: RowPlan, dim: int, K: int, positions):
+    """Where the CSR entries at ``positions`` (numpy) come from in the traction and value
+    blocks laid end to end (as ``value_blocks(..., kinds=("traction", "value"))`` gives them),
+    on the direct path (``K``: the neighbour table's width); None on the general one. The
+    entries must lie in traction or value rows, so their values need no Navier block."""
+    if pattern.from_blocks is None:
+        return None
+    src = pattern.from_blocks[positions].astype(np.int64) - len(plan.interior) * dim * K * dim
+    if len(src) and src.min() < 0:
+        raise RuntimeError("internal: a boundary entry comes from a Navier block")
+    return src
 
 
 def _csr_data(pattern: Pattern, blocks: dict):

@@ -46,7 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._assembly import Pattern, matrix_values, navier_block
+from ._assembly import Pattern, boundary_sources, matrix_values, navier_block, value_blocks
 from ._discretize import Structure
 from ._linsolve import HostSolver, linear_solve
 
@@ -308,10 +308,30 @@ def _resolved_builder(structure: Structure, method: str):
     def ell_vals(d, name):
         return jnp.concatenate([d, jnp.zeros((1,), d.dtype)])[bl.ell[name][0]]
 
+    # The boundary rows are traction and value rows: on the direct path their entries are
+    # gathered from those blocks alone, not from all of K's values (whose Navier entries the
+    # interior force takes from navier_blocks), and no nnz-long index enters the program.
+    K = structure.neighbours.shape[1]
+    src = {
+        k: boundary_sources(structure.pattern, structure.plan, dim, K, bl.pos[k])
+        for k in ("BI", "BB")
+    }
+
+    def boundary_values(d2, d1, lam, mu):
+        p, plan = structure.pattern, structure.plan
+        if src["BI"] is None:
+            data = matrix_values(p, plan, d2, d1, lam, mu, dim)
+            return tuple(data[bl.pos[k]] for k in ("BI", "BB"))
+        parts = value_blocks(p, plan, d2, d1, lam, mu, dim, kinds=("traction", "value"))
+        if not parts:  # no boundary rows
+            z = jnp.zeros((0,), jnp.result_type(*d2.values(), *d1.values(), lam, mu))
+            return z, z
+        coo = jnp.concatenate([b.reshape(-1) for b in parts.values()])
+        return tuple(coo[src[k]] for k in ("BI", "BB"))
+
     @jax.jit
     def build(d2, d1, lam, mu):
-        data = matrix_values(structure.pattern, structure.plan, d2, d1, lam, mu, dim)
-        dBI, dBB = (data[bl.pos[k]] for k in ("BI", "BB"))
+        dBI, dBB = boundary_values(d2, d1, lam, mu)
         # Equilibrate boundary rows (value rows ~1, traction rows ~E/h): exact, better
         # conditioned.
         scale = jax.lax.stop_gradient(
@@ -325,13 +345,13 @@ def _resolved_builder(structure: Structure, method: str):
         dBI = dBI / scale[bl.rows["BI"]]
         if method == "block":
             pb, cc, ee = bl.bb_block
-            bb = jnp.linalg.inv(jnp.zeros((bl.n_bp, dim, dim), data.dtype).at[pb, cc, ee].add(dBB))
+            bb = jnp.linalg.inv(jnp.zeros((bl.n_bp, dim, dim), dBB.dtype).at[pb, cc, ee].add(dBB))
         elif method == "dense":  # small general K_BB: dense inverse, once per operator build
-            K_BB = jnp.zeros((nB, nB), data.dtype).at[bl.rows["BB"], bl.cols["BB"]].add(dBB)
+            K_BB = jnp.zeros((nB, nB), dBB.dtype).at[bl.rows["BB"], bl.cols["BB"]].add(dBB)
             bb = jnp.linalg.inv(K_BB)
         elif method == "gmres":
             (pos, _), (sel, pb, cc, ee) = bb_gmres_tables(structure)
-            D = jnp.zeros((bl.n_bp, dim, dim), data.dtype).at[pb, cc, ee].add(dBB[sel])
+            D = jnp.zeros((bl.n_bp, dim, dim), dBB.dtype).at[pb, cc, ee].add(dBB[sel])
             vals = jnp.concatenate([dBB, jnp.zeros((1,), dBB.dtype)])[pos]
             bb = {"vals": vals, "jac": jnp.linalg.inv(D)}
         else:

@@ -269,6 +269,32 @@ def test_matrix_free_force_equals_assembled_rows(scene, n, k):
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
 
 
+@pytest.mark.parametrize("scene,n", [(mf.scenes.impulse_bar, 150), (mf.scenes.impulse_bar_3d, 250)])
+def test_condensed_boundary_rows_come_from_the_traction_and_value_blocks(scene, n):
+    # On the direct pattern the condensed build gathers the boundary rows (K_BI, K_BB and
+    # their scaling) from the traction and value blocks alone; on the general pattern it
+    # takes them from all of K's values. Both must give the same arrays, for every K_BB method.
+    import dataclasses
+
+    from mfpm_jax import _assembly, _condense
+
+    disc = mf.discretize(scene(n=n).problem)
+    st = disc.structure
+    assert len(st.plan.t_particle) and len(st.plan.v_particle)  # both kinds of boundary row
+    nbr = st.neighbours.astype(np.int64)
+    general = _assembly._general_pattern(nbr, st.mask, st.plan, st.dim, st.pattern.indices.dtype)
+    assert st.pattern.from_blocks is not None and general.from_blocks is None
+    lam, mu = disc.problem.material.lame(disc.dim)
+    for method in ("host", "dense", "gmres"):
+        got, want = (
+            _condense._resolved_builder.__wrapped__(s, method)(disc.d2, disc.d1, lam, mu)
+            for s in (st, dataclasses.replace(st, pattern=general))
+        )
+        assert jax.tree.structure(got) == jax.tree.structure(want)
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=method)
+
+
 # -- prepare / step / driver: transforms, checkpoints, refusals ---------------------------------
 
 
