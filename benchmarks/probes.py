@@ -27,6 +27,7 @@ python benchmarks/probes.py critical_dt_again 100000  # bar: discretize + critic
 python benchmarks/probes.py order4_k 30/37 25/33  # Kirsch order 4: k in / k boundary, warm s
 python benchmarks/probes.py system_values 5500,16000  # static system: gather vs scatter-add
 python benchmarks/probes.py condensed_build 100000,1000000  # dynamics' condensed blocks: s, MB
+python benchmarks/probes.py condensed_force 100000,1000000  # ARPACK's matvec: one pass / blocks
 """
 
 import sys
@@ -1017,6 +1018,62 @@ def condensed_build():
         )
 
 
+def condensed_force():
+    """The condensed operator as ARPACK calls it (``_spectral._apply_kernel``: one jitted call
+    per matvec, device arrays in and out) on the 2D traction bar of the dynamics benchmark
+    (k = 9), with the interior force in one pass and by row blocks
+    (``condensed_apply(blocked=True)`` past its size threshold, forced here), alternated in
+    one process, medians of 15 calls each. ``argv``: sizes (default 100000,1000000)."""
+    import statistics
+
+    import jax.numpy as jnp
+
+    from mfpm_jax import _condense
+
+    jax.config.update("jax_enable_x64", True)
+    sizes = [int(float(v)) for v in (sys.argv[2] if len(sys.argv) > 2 else "1e5,1e6").split(",")]
+    for n in sizes:
+        disc = mf.discretize(mf.scenes.impulse_bar(n=n).problem, k=9)
+        st = disc.structure
+        lam, mu = disc.problem.material.lame(disc.dim)
+        arr = _condense.condensed_arrays(st, disc.d2, disc.d1, lam, mu)
+        bl = _condense.blocks(st)
+        nB = len(bl.B)
+        v = jnp.asarray(np.random.default_rng(0).standard_normal(len(bl.I)))
+
+        def program(blocked):
+            @jax.jit
+            def apply(arr, s_I):
+                boundary, force = _condense.condensed_apply(st, arr, blocked=blocked)
+                return force(s_I, boundary(s_I, jnp.zeros((nB,), s_I.dtype))) / 2.0
+
+            return apply
+
+        saved = _condense.FORCE_ONE_PASS_BYTES
+        _condense.FORCE_ONE_PASS_BYTES = 0  # blocks at any size in this probe
+        try:
+            runs = {"one pass": program(False), "blocks": program(True)}
+            out = {k: jax.block_until_ready(f(arr, v)) for k, f in runs.items()}
+        finally:
+            _condense.FORCE_ONE_PASS_BYTES = saved
+        same = float(jnp.max(jnp.abs(out["one pass"] - out["blocks"])))
+        ts = {k: [] for k in runs}
+        for _ in range(15):
+            for k, f in runs.items():
+                t0 = time.perf_counter()
+                jax.block_until_ready(f(arr, v))
+                ts[k].append(time.perf_counter() - t0)
+        med = {k: statistics.median(t) for k, t in ts.items()}
+        temp = bl.nav_idx.size * disc.dim * 8 / 2**20
+        print(
+            f"bar N = {disc.n} (one-pass temporary {temp:.0f} MiB): "
+            + ", ".join(f"{k} {1e3 * t:.1f} ms" for k, t in med.items())
+            + f" (one pass / blocks {med['one pass'] / med['blocks']:.2f}x; max difference "
+            f"{same:.1e})",
+            flush=True,
+        )
+
+
 if __name__ == "__main__":
     probes = {
         "annulus_order": annulus_order,
@@ -1046,5 +1103,6 @@ if __name__ == "__main__":
         "order4_k": order4_k,
         "system_values": system_values,
         "condensed_build": condensed_build,
+        "condensed_force": condensed_force,
     }
     probes[sys.argv[1] if len(sys.argv) > 1 else "float32"]()

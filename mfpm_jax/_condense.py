@@ -67,6 +67,14 @@ __all__ = [
 # step. The crossover of the two per-step costs is near 2 000 rows on the 2D traction bar
 # (benchmarks/README.md, "Boundary recovery"); the inverse is 18 MB at this bound.
 DENSE_BB_MAX = 1500
+# The condensed force by row blocks (condensed_apply's ``blocked``): interior particles per
+# block (of 2k / 8k / 32k on the 2D bar at 1e6, 8k and 32k were fastest and 2k slow), and the
+# largest gathered temporary kept in one pass. glibc maps allocations above 32 MiB afresh on
+# every call (its largest dynamic mmap threshold); below it the buffer is reused, and blocks
+# made the 2D bar's matvec at 1e5 (a 17 MB temporary) slower, not faster
+# (benchmarks/README.md, "The condensed force by row blocks").
+FORCE_BLOCK_ROWS = 8192
+FORCE_ONE_PASS_BYTES = 32 * 2**20
 BOUNDARY_SOLVERS = ("auto", "dense", "host", "gmres")
 # GMRES on K_BB: Krylov basis size and restarts (the 2D bar's K_BB needs 17-22 iterations
 # at any N with the particle-block Jacobi preconditioner) and the target relative residual
@@ -387,9 +395,16 @@ def condensed_arrays(structure: Structure, d2, d1, lam, mu, method: str = "auto"
     return _builder(structure, method)(d2, d1, lam, mu)
 
 
-def condensed_apply(structure: Structure, arr: dict, method: str = "auto"):
+def condensed_apply(structure: Structure, arr: dict, method: str = "auto", blocked: bool = False):
     """``(boundary, accel_I)`` closures of :func:`condensed_operator` over prebuilt
-    :func:`condensed_arrays` (built with the same ``method``)."""
+    :func:`condensed_arrays` (built with the same ``method``).
+
+    ``blocked``: apply the interior force by row blocks of ``FORCE_BLOCK_ROWS`` particles
+    where the one-pass contraction's ``[nI, W, dim]`` gathered temporary would exceed
+    ``FORCE_ONE_PASS_BYTES``, for a program called once at a time (ARPACK's matvecs): there
+    such a temporary is memory mapped afresh on every call. Inside the stepping loop its
+    buffer is reused, and blocks gave no gain beyond the machine's noise
+    (benchmarks/README.md, "The condensed force by row blocks")."""
     bl = blocks(structure)
     dim, bb = structure.dim, arr["bb"]
     method = boundary_method(structure, method)
@@ -417,10 +432,31 @@ def condensed_apply(structure: Structure, arr: dict, method: str = "auto"):
     def boundary(s_I, g, guess=None):
         return solve_bb(g / arr["scale"] - _ell_matvec(arr["BI"], cBI, s_I), guess)
 
-    def force_I(s_I, s_B):
+    def rows_force(nav, idx, full):
         # One contraction over the flattened (neighbour, component) axis: XLA:CPU runs the
         # four-index einsum ("pcke,pke->pc") slower (benchmarks/README.md, force_layout).
-        G = jnp.concatenate([s_I, s_B]).reshape(-1, dim)[nav_idx]  # [nI, W, dim(e)]
-        return jnp.einsum("pcq,pq->pc", arr["nav"], G.reshape(G.shape[0], -1)).reshape(-1)
+        G = full[idx]  # [rows, W, dim(e)]
+        return jnp.einsum("pcq,pq->pc", nav, G.reshape(G.shape[0], -1))
+
+    def force_I(s_I, s_B):
+        full = jnp.concatenate([s_I, s_B]).reshape(-1, dim)
+        nav, P, c = arr["nav"], nav_idx.shape[0], FORCE_BLOCK_ROWS
+        one_pass = nav_idx.size * dim * jnp.dtype(jnp.result_type(nav, full)).itemsize
+        if not blocked or P <= 2 * c or one_pass <= FORCE_ONE_PASS_BYTES:
+            return rows_force(nav, nav_idx, full).reshape(-1)
+        # By row blocks, written in place: the gathered values stay a cache-sized temporary.
+        # The last block is aligned to the end; the rows it shares with the one before come
+        # out equal.
+        idx = jnp.asarray(nav_idx)
+
+        def body(b, out):
+            s = jnp.minimum(b * c, P - c)
+            cut = lambda a: jax.lax.dynamic_slice_in_dim(a, s, c)  # noqa: E731
+            return jax.lax.dynamic_update_slice_in_dim(
+                out, rows_force(cut(nav), cut(idx), full), s, 0
+            )
+
+        out = jnp.zeros((P, dim), jnp.result_type(nav, full))
+        return jax.lax.fori_loop(0, -(-P // c), body, out).reshape(-1)
 
     return boundary, force_I

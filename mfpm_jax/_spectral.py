@@ -107,7 +107,7 @@ def _apply_kernel(structure):
 
     @jax.jit
     def apply(arr, rho, s_I):
-        boundary, force = condensed_apply(structure, arr)
+        boundary, force = condensed_apply(structure, arr, blocked=True)
         return force(s_I, boundary(s_I, jnp.zeros((nB,), s_I.dtype))) / rho
 
     return apply

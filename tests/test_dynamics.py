@@ -270,6 +270,40 @@ def test_matrix_free_force_equals_assembled_rows(scene, n, k):
 
 
 @pytest.mark.parametrize("scene,n", [(mf.scenes.impulse_bar, 150), (mf.scenes.impulse_bar_3d, 250)])
+def test_condensed_force_by_row_blocks_equals_the_one_pass_force(scene, n, monkeypatch):
+    # ARPACK's matvecs apply the interior force by row blocks on large clouds (the last one
+    # aligned to the end, overlapping the one before); small blocks here put these clouds on
+    # that path. Values and reverse-mode derivatives must be those of the one-pass force.
+    from mfpm_jax import _condense
+
+    disc = mf.discretize(scene(n=n).problem)
+    st = disc.structure
+    lam, mu = disc.problem.material.lame(disc.dim)
+    bl = blocks(st)
+    P = bl.nav_idx.shape[0]
+    rng = np.random.default_rng(2)
+    s_I, s_B = (
+        jnp.asarray(rng.standard_normal(len(bl.I))),
+        jnp.asarray(rng.standard_normal(len(bl.B))),
+    )
+    w = jnp.asarray(rng.standard_normal(len(bl.I)))
+    out = {}
+    c_small = 20 if P % 20 else 21
+    for c in (P, c_small):  # one pass; small blocks, the last one partial
+        assert c == P or (P > 2 * c and P % c)
+        monkeypatch.setattr(_condense, "FORCE_BLOCK_ROWS", c)
+        monkeypatch.setattr(_condense, "FORCE_ONE_PASS_BYTES", 0)
+        arr = _condense.condensed_arrays(st, disc.d2, disc.d1, lam, mu)
+        _, force = _condense.condensed_apply(st, arr, blocked=True)
+        f, vjp = jax.vjp(force, s_I, s_B)
+        out[c] = (f, *vjp(w))
+    for a, b in zip(out[P], out[c_small]):
+        np.testing.assert_allclose(
+            np.asarray(b), np.asarray(a), rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(a)))
+        )
+
+
+@pytest.mark.parametrize("scene,n", [(mf.scenes.impulse_bar, 150), (mf.scenes.impulse_bar_3d, 250)])
 def test_condensed_boundary_rows_come_from_the_traction_and_value_blocks(scene, n):
     # On the direct pattern the condensed build gathers the boundary rows (K_BI, K_BB and
     # their scaling) from the traction and value blocks alone; on the general pattern it
