@@ -39,7 +39,7 @@ import numpy as np
 import scipy.sparse.linalg as spla
 
 from ._checks import eager, is_traced
-from ._condense import blocks, condensed_apply, condensed_arrays, condensed_operator
+from ._condense import blocks, condensed_apply, condensed_arrays
 from ._lru import kept
 from ._solve import as_discretization, resolve
 from ._stabilize import (
@@ -133,7 +133,8 @@ def damping_matvec(disc, material, res):
     Boundary velocities follow from the boundary rows with g = 0, as in the stepping.
     """
     lam, mu = material.lame(disc.dim)
-    boundary, force = condensed_operator(disc.structure, disc.d2, disc.d1, lam, mu)
+    arr = condensed_arrays(disc.structure, disc.d2, disc.d1, lam, mu)
+    boundary, force = condensed_apply(disc.structure, arr, blocked=True)  # ARPACK's matvec
     bl = blocks(disc.structure)
     nB = len(bl.B)
     rho = jnp.asarray(material.rho)
