@@ -538,6 +538,41 @@ def test_pardiso_factors_of_one_pattern_share_its_analysis(monkeypatch):
     f.close(), g.close()
 
 
+_FEWER_THREADS = """
+import numpy as np, scipy.sparse as sp
+from mfpm_jax._linsolve import _pardiso
+T = sp.diags([-1.0, 2.5, -1.3], [-1, 0, 1], shape=(120, 120))
+A = (sp.kron(T, sp.eye(120)) + sp.kron(sp.eye(120), T)).tocsr()
+A.sort_indices()
+b = np.random.default_rng(0).standard_normal(A.shape[0])
+order = _pardiso.Ordering()
+_pardiso.set_threads(2)
+print("threads", _pardiso.max_threads())
+f0 = _pardiso.PardisoFactor(A, order)
+f1 = _pardiso.PardisoFactor(A * 1.5, order)  # same threads: joins the analysis
+_pardiso.set_threads(1)
+f2 = _pardiso.PardisoFactor(A * 2.0, order)  # fewer: analyses afresh
+res = np.linalg.norm(A @ (2.0 * f2.solve(b)) - b) / np.linalg.norm(b)
+print("reused", f1.reused_analysis, f2.reused_analysis, f2.reused_ordering, "residual", res)
+"""
+
+
+@needs_pardiso
+def test_fewer_mkl_threads_than_the_shared_analysis_analyse_afresh():
+    # PARDISO's numeric phase on an analysis made with more MKL threads than it now has
+    # (a caller's threadpool limit between two solves) crashes the process, so such a factor
+    # analyses afresh on the kept permutation. In a subprocess, which a crash would end.
+    run = subprocess.run(
+        [sys.executable, "-c", _FEWER_THREADS], capture_output=True, text=True, timeout=300
+    )
+    assert run.returncode == 0, (run.returncode, run.stderr[-2000:])
+    if "threads 1" in run.stdout:
+        pytest.skip("MKL runs on one thread here: nothing to lower")
+    words = run.stdout.split()
+    assert words[words.index("reused") + 1 : words.index("reused") + 4] == ["True", "False", "True"]
+    assert float(words[-1]) < 1e-12, run.stdout
+
+
 @needs_pardiso
 def test_local_mkl_threads_are_restored_for_the_calling_thread():
     # the dynamics' K_BB solves run PARDISO on one MKL thread from the callback thread; the

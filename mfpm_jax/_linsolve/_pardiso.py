@@ -225,6 +225,7 @@ class _Handle:
         self.live = 0  # slots holding a factor
         self.offered = False  # an Ordering hands it to new factors of the pattern
         self.alive = True  # until phase -1
+        self.threads = max_threads()  # MKL's threads for this thread's calls: the analysis' own
 
     def call(self, phase, mnum, a, perm, iparm, b=None, x=None, nrhs=1):
         i32 = ctypes.c_int32
@@ -372,11 +373,14 @@ class PardisoFactor:
         self._handle, self._mnum = None, 0
         self.reused_analysis = False
         shared = None if ordering is None else ordering.handle
+        # PARDISO's numeric phase on an analysis made with more MKL threads than it now has
+        # (a caller's threadpool limit, say) crashes the process: analyse afresh instead.
         if (
             shared is not None
             and shared.mtype == self.MTYPE
             and shared.n == n
             and shared.iparm[27] == int(single)
+            and shared.threads == max_threads()
         ):
             same = np.array_equal(shared.ia, ia) and np.array_equal(shared.ja, ja)
             try:
