@@ -68,7 +68,7 @@ __all__ = [
 # (benchmarks/README.md, "Boundary recovery"); the inverse is 18 MB at this bound.
 DENSE_BB_MAX = 1500
 # The condensed force by row blocks (condensed_apply's ``blocked``): interior particles per
-# block (of 2k / 8k / 32k on the 2D bar at 1e6, 8k and 32k were fastest and 2k slow), and the
+# block (of 2k / 8k / 32k on the 2D bar at 1e6, 2k was slowest), and the
 # largest gathered temporary kept in one pass. glibc maps allocations above 32 MiB afresh on
 # every call (its largest dynamic mmap threshold); below it the buffer is reused, and blocks
 # made the 2D bar's matvec at 1e5 (a 17 MB temporary) slower, not faster
