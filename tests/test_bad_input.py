@@ -102,7 +102,7 @@ CASES = {
     "factor_precision mixed without PARDISO": (
         lambda: mf.discretize(_rod(), solver="superlu", factor_precision="mixed"),
         "factor_precision='mixed' needs PARDISO's factors (the direct solver, or block "
-        "Jacobi's blocks with pyamg's flexible GMRES), and the solver resolves to 'superlu' here",
+        "Jacobi's blocks), and the solver resolves to 'superlu' here",
     ),
     "knn k": (lambda: mf.knn(_grid_points(), 0), "`k` = 0; it counts the particle itself"),
     # solve_static overrides and values

@@ -19,7 +19,7 @@ import scipy.sparse.linalg as spla
 
 import mfpm_jax as mf
 from mfpm_jax import _linsolve
-from mfpm_jax._linsolve import FactorCache, HostSolver, _host, _pardiso, _superlu
+from mfpm_jax._linsolve import FactorCache, HostSolver, _host, _krylov, _pardiso, _superlu
 from mfpm_jax.scenes import _layouts
 
 HAVE_PARDISO = _linsolve.available("pardiso")
@@ -395,18 +395,24 @@ def test_block_jacobi_pardiso_blocks_side_by_side_match_one_after_another(monkey
 
 
 @needs_pardiso
-@pytest.mark.skipif(not _linsolve.available("amg"), reason="pyamg (flexible GMRES) missing")
 def test_block_jacobi_float32_blocks_solve_in_as_many_flexible_gmres_iterations(monkeypatch):
     """Float32 PARDISO blocks by default, float64 with ``factor_precision="float64"``: the
-    same solutions to 1e-10, and flexible GMRES takes no more iterations with the float32
-    blocks than GMRES with the float64 ones (plain GMRES with float32 blocks restarts: 3x)."""
+    same solutions to 1e-10. The float32 blocks' flexible solve takes no more iterations than
+    GMRES with the float64 ones (plain GMRES with float32 blocks restarts: 3x), and where its
+    vectors would outgrow ``KRYLOV_BYTES`` it keeps 20 + 10 of them (GCROT) at no more than
+    twice those iterations (1.5-1.7x measured here)."""
     monkeypatch.setattr(_host, "BLOCK_PARTICLES", 150)
     disc, data = _system("lame")
     pts = np.asarray(disc.points)
     v = np.random.default_rng(6).standard_normal(disc.structure.pattern.shape[0])
     ref = _superlu.SuperLUFactor(sp.csr_matrix(HostSolver(disc.structure.pattern).matrix(data)))
     iterations = {}
-    for precision, blocks in (("auto", "single"), ("float64", "double")):
+    for precision, blocks, budget in (
+        ("auto", "single", _krylov.KRYLOV_BYTES),
+        ("auto", "single", 1),
+        ("float64", "double", _krylov.KRYLOV_BYTES),
+    ):
+        monkeypatch.setattr(_krylov, "KRYLOV_BYTES", budget)
         host = HostSolver(
             disc.structure.pattern,
             "block_jacobi",
@@ -421,10 +427,12 @@ def test_block_jacobi_float32_blocks_solve_in_as_many_flexible_gmres_iterations(
         for tr in (False, True):
             x = host.solve(data, v, tr)
             np.testing.assert_allclose(x, ref.solve(v, tr), rtol=0, atol=1e-10 * abs(x).max())
-            iterations[precision, tr] = fac.iterations
+            iterations[fac.krylov, tr] = fac.iterations
         host.cache.close()
+    assert {m for m, _ in iterations} == {"GCROT(200, 0)", "GCROT(20, 10)", "GMRES(200)"}
     for tr in (False, True):
-        assert iterations["auto", tr] <= iterations["float64", tr], iterations
+        assert iterations["GCROT(200, 0)", tr] <= iterations["GMRES(200)", tr], iterations
+        assert iterations["GCROT(20, 10)", tr] <= 2 * iterations["GMRES(200)", tr], iterations
 
 
 # -- PARDISO ---------------------------------------------------------------------------------

@@ -25,8 +25,8 @@ Solvers (``solver=`` of ``discretize``; factor classes, one module each, with
   ~1250-particle groups cut by recursive coordinate bisection, and a coarse correction by
   each group's translations: two-level Schwarz (``_block_jacobi.py``). PARDISO blocks are
   factored and applied side by side, one per thread of ``_pardiso.pool``, in float32 under
-  flexible GMRES where pyamg loads (``_krylov.py``; ``factor_precision="float64"``: float64
-  blocks under GMRES).
+  flexible GCROT(m, k) (``_krylov.py``; ``factor_precision="float64"``: float64 blocks under
+  GMRES).
 - ``"amg"``: GMRES with pyamg's nonsymmetric smoothed aggregation (``_amg.py``; needs pyamg).
 - Aliases: ``"direct"`` (PARDISO where it loads, else SuperLU), ``"iterative"`` (ILU-GMRES).
 - ``"auto"`` (:func:`choose`): 2D direct up to ``PARDISO_MAX_DOFS_2D`` = 1.2M unknowns with

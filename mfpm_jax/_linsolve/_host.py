@@ -119,15 +119,12 @@ def factor_mixed(factor_precision: str, method: str, who: str):
             f"{who}: `factor_precision` = {factor_precision!r}; use one of "
             f"{tuple(FACTOR_PRECISIONS)}."
         )
-    float32 = method == "pardiso" or (
-        method == "block_jacobi" and available("pardiso") and _amg.available()
-    )
+    float32 = method in ("pardiso", "block_jacobi") and available("pardiso")
     if factor_precision == "mixed" and not float32:
         raise ValueError(
             f"{who}: factor_precision='mixed' needs PARDISO's factors (the direct solver, or "
-            f"block Jacobi's blocks with pyamg's flexible GMRES), and the solver resolves to "
-            f"{method!r} here; pass solver='pardiso' (pip install mkl pyamg), or "
-            f"factor_precision='auto'."
+            f"block Jacobi's blocks), and the solver resolves to {method!r} here; pass "
+            f"solver='pardiso' (pip install mkl), or factor_precision='auto'."
         )
     return FACTOR_PRECISIONS[factor_precision]
 
@@ -149,8 +146,7 @@ class HostSolver:
         factor_precision: a key of ``FACTOR_PRECISIONS``: PARDISO's factor in mixed precision
             from ``MIXED_MIN_DOFS`` unknowns (``"auto"``), always (``"mixed"``: only with
             PARDISO) or never (``"float64"``). Sets :attr:`mixed`. Block Jacobi's PARDISO
-            blocks are float32 (unrefined, under flexible GMRES) unless it is ``"float64"``
-            or pyamg is missing.
+            blocks are float32 (unrefined, under flexible GCROT) unless it is ``"float64"``.
 
     Attributes:
         method: the resolved solver name (``method`` as asked, with aliases and ``"auto"``
@@ -258,8 +254,8 @@ class HostSolver:
                 self._block_orderings = [_pardiso.Ordering() for _ in self.groups]
             orderings = self._block_orderings
 
-            # float32 blocks where flexible GMRES (pyamg) is there to solve with them
-            single = self.mixed is not False and _amg.available()
+            # float32 blocks, solved with by flexible GCROT (_krylov.py), unless asked otherwise
+            single = self.mixed is not False
 
             def try_factor(i, Ab):  # on a pool thread: no SuperLU there (_cache.py)
                 return _pardiso.checked_factor(
