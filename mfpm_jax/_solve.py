@@ -233,6 +233,9 @@ def _system_kernel(structure: Structure):
 def _solve_concrete(structure: Structure, d2, d1, lam, mu, f):
     """What ``_static_kernel`` computes, for concrete inputs outside any trace: the system in
     one jitted program, then the same host solve that the kernel's callback runs."""
+    # The values depend on the weights (one set per discretisation) and the Lame parameters.
+    material = tuple(np.asarray(v).tobytes() for v in (lam, mu))
+    structure.solver.new_inputs((id(d2), id(d1), material))
     data, b = _system_kernel(structure)(d2, d1, lam, mu, f)
     b = np.asarray(b)
     # The host view of a concrete JAX array keeps its buffer: the factor may keep it as is.

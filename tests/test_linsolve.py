@@ -947,6 +947,47 @@ def test_cache_keeps_no_copy_of_values_above_the_fast_path_size(monkeypatch):
     cache.close()
 
 
+def test_cache_releases_an_owners_newest_factor_only_when_it_alone_is_over_the_bound():
+    with FactorCache(max_bytes=250) as cache:
+        o = Owner()
+        cache.register(o, count_limit=10)
+        small = cache.get(o, np.zeros(3), lambda d: Fake(d, 100))
+        cache.release_oversize(o)  # 100 <= 250: kept
+        assert cache.keys(o) != [] and small.closed_on is None
+        big = cache.get(o, np.ones(3), lambda d: Fake(d, 1000))
+        cache.release_oversize(o)  # the newest, 1000 > 250: dropped; the older one stays
+        assert big.closed_on == cache.thread_ident and small.closed_on is None
+        assert cache.nbytes(o) == 100
+
+
+def test_a_new_material_frees_an_oversize_factor_before_its_values_are_computed(monkeypatch):
+    """solve_static with other Lame parameters drops a factor over the cache's byte bound
+    before computing the new values (it could not serve them), so the two are never alive
+    together; the same material again reuses the factor."""
+    from mfpm_jax import _solve
+    from mfpm_jax._linsolve import CACHE
+
+    disc = mf.discretize(cantilever_problem())
+    host = disc.structure.solver
+    kernel = _solve._system_kernel
+    held = []
+
+    def system_kernel(structure):
+        run = kernel(structure)
+        return lambda *a: held.append(CACHE.nbytes(host)) or run(*a)
+
+    monkeypatch.setattr(_solve, "_system_kernel", system_kernel)
+    mf.solve_static(disc)
+    monkeypatch.setattr(CACHE, "max_bytes", 1)  # every factor is over the bound now
+    mf.solve_static(disc)  # the same inputs: the factor is reused
+    assert host.n_factorisations == 1 and held[-1] > 0
+    other = mf.Material(E=200.0, nu=0.3)
+    mf.solve_static(disc, material=other)
+    assert held[-1] == 0 and host.n_factorisations == 2
+    mf.solve_static(disc, material=other)  # and this one again is kept
+    assert held[-1] > 0 and host.n_factorisations == 2
+
+
 def test_cache_frees_an_owners_factors_when_the_owner_goes():
     import gc
 

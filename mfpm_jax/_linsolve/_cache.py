@@ -20,6 +20,8 @@ by the caller before it returns, so the last reference dies in the cache, on its
 from __future__ import annotations
 
 import concurrent.futures
+import ctypes
+import functools
 import hashlib
 import itertools
 import threading
@@ -167,6 +169,29 @@ class FactorCache:
                 oid, key = min(cands, key=self._use.__getitem__)
                 self._drop(oid, self._owners[oid], key)
 
+    def release_oversize(self, owner) -> None:
+        """Drop ``owner``'s most recently used factor if it alone exceeds the byte bound.
+
+        The next factorisation would drop it first anyway. A caller that knows its next
+        values differ from that factor's calls this before computing them, so that the factor
+        does not stay alive beside them and their temporaries (benchmarks/README.md, "Lamé
+        1e5 with GCROT"). The factor's arrays go back to the system at once (glibc's
+        ``malloc_trim``): its heap would keep them, and the new values' temporaries, mapped
+        afresh, would come on top. Runs on the cache's thread (submitted if called from
+        another)."""
+        if threading.get_ident() != self.thread_ident:
+            return self._pool.submit(self.release_oversize, owner).result()
+        oid = id(owner)
+        with self._lock:
+            mine = [k for k in self._use if k[0] == oid]
+            if not mine:
+                return
+            key = max(mine, key=self._use.__getitem__)[1]
+            o = self._owners[oid]
+            if o.entries[key].nbytes > self.max_bytes:
+                self._drop(oid, o, key)
+                _trim_heap()
+
     # -- inspection and release ---------------------------------------------------------
     def keys(self, owner) -> list:
         """``owner``'s kept keys, least recently used first."""
@@ -221,6 +246,21 @@ class FactorCache:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _trim_heap() -> None:
+    """Return the C heap's free memory to the system (glibc); a no-op where it is missing."""
+    trim = getattr(_libc(), "malloc_trim", None)
+    if trim is not None:
+        trim(0)
+
+
+@functools.lru_cache(maxsize=1)
+def _libc():
+    try:
+        return ctypes.CDLL(None)  # the process's own symbols, the C library's among them
+    except OSError:
+        return None
 
 
 def _latest(data, key):

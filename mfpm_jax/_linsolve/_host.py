@@ -187,6 +187,7 @@ class HostSolver:
         self.cache.register(self, cache_size)
         self._ordering = _pardiso.Ordering()
         self._block_orderings = None
+        self._inputs = None  # what determined the latest concrete values (new_inputs)
 
     @property
     def n_factorisations(self) -> int:
@@ -274,6 +275,17 @@ class HostSolver:
                 pool=_pardiso.pool(workers) if workers > 1 else None,
             )
         return BlockJacobiFactor(A, self.groups, SuperLUFactor, self.dim, self.coarse, **kw)
+
+    def new_inputs(self, key) -> None:
+        """Say what determines the values about to be computed (``key``, compared with ``==``).
+
+        Where it differs from the previous call's, those values cannot be the newest
+        factor's, and a factor over the cache's byte bound is dropped before they are
+        computed rather than after (:meth:`FactorCache.release_oversize`).
+        """
+        if self._inputs is not None and key != self._inputs:
+            self.cache.release_oversize(self)
+        self._inputs = key
 
     def factor(self, data, persistent: bool = False, first=None):
         """The factor of the matrix with CSR values ``data`` (kept in the cache).
