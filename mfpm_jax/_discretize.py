@@ -231,7 +231,10 @@ class Discretization:
         """
         p = np.asarray(self.points)
         nbr, mask = self.neighbours, self.mask
-        d = np.where(mask[..., None], p[nbr] - p[:, None], 0.0)
+        # in place: one [N, K, dim] array (the offsets, 0 on padding), not three
+        d = p[nbr]
+        d -= p[:, None]
+        d *= mask[..., None]
         cnt = np.maximum(mask.sum(1) - 1, 1)
         h = np.linalg.norm(d, axis=-1).sum(1) / cnt
         asym = np.linalg.norm(d.sum(1) / cnt[:, None], axis=-1) / h
