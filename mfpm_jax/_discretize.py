@@ -231,13 +231,20 @@ class Discretization:
         """
         p = np.asarray(self.points)
         nbr, mask = self.neighbours, self.mask
-        # in place: one [N, K, dim] array (the offsets, 0 on padding), not three
-        d = p[nbr]
-        d -= p[:, None]
-        d *= mask[..., None]
+        # One axis at a time: [N, K] arrays, not [N, K, dim] ones (0.2 GB each at Lame 1e5,
+        # beside the factor that the solve keeps).
+        dist2 = np.zeros(nbr.shape)
+        mean = np.zeros((len(p), p.shape[1]))
+        for a in range(p.shape[1]):
+            da = p[nbr, a]
+            da -= p[:, a, None]
+            da *= mask  # 0 on padding
+            mean[:, a] = da.sum(1)
+            da *= da
+            dist2 += da
         cnt = np.maximum(mask.sum(1) - 1, 1)
-        h = np.linalg.norm(d, axis=-1).sum(1) / cnt
-        asym = np.linalg.norm(d.sum(1) / cnt[:, None], axis=-1) / h
+        h = np.sqrt(dist2, out=dist2).sum(1) / cnt
+        asym = np.linalg.norm(mean / cnt[:, None], axis=-1) / h
         inner = self.plan.interior
         piv = np.asarray(self.pivot) if self.pivot is not None else np.array([np.nan])
         k_rows = self.structure.k_rows
