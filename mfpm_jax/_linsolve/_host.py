@@ -255,7 +255,7 @@ class HostSolver:
                 self._block_orderings = [_pardiso.Ordering() for _ in self.groups]
             orderings = self._block_orderings
 
-            # float32 blocks, solved with by flexible GCROT (_krylov.py), unless asked otherwise
+            # float32 blocks under flexible GCROT (_krylov.py), unless asked otherwise
             single = self.mixed is not False
 
             def try_factor(i, Ab):  # on a pool thread: no SuperLU there (_cache.py)
