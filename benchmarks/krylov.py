@@ -23,20 +23,9 @@ import time
 import numpy as np
 import scipy.sparse.linalg as spla
 import solvers
+from memory_phases import _status, reset_peak
 
 from mfpm_jax._linsolve import _block_jacobi, _host
-
-
-def _status(field):
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith(field):
-                return int(line.split()[1]) / 1e6  # kB -> GB
-
-
-def _reset_peak():
-    with open("/proc/self/clear_refs", "w") as f:
-        f.write("5")
 
 
 def _solve(variant, op, b, fac, transpose):
@@ -76,22 +65,22 @@ def main(name, variants):
     t_factor = time.perf_counter() - t0
     print(
         f"{name}: {A.shape[0]} dofs, {len(host.groups)} groups, factor {t_factor:.2f} s, "
-        f"{fac.nbytes / 1e9:.2f} GB counted, resident {_status('VmRSS'):.2f} GB",
+        f"{fac.nbytes / 1e9:.2f} GB counted, resident {_status()['VmRSS']:.2f} GB",
         flush=True,
     )
     b = np.random.default_rng(0).standard_normal(A.shape[0])
     for variant in variants:
         for transpose in (False, True):
             op = A.T if transpose else A
-            _reset_peak()
-            r0 = _status("VmRSS")
+            reset_peak()
+            r0 = _status()["VmRSS"]
             t0 = time.perf_counter()
             x, info, its = _solve(variant, op, b, fac, transpose)
             dt = time.perf_counter() - t0
             res = np.linalg.norm(op @ x - b) / np.linalg.norm(b)
             print(
                 f"  {variant:12s} {'A^T' if transpose else 'A  '} {dt:7.2f} s  iterations {its:4d}"
-                f"  info {info}  residual {res:.1e}  peak+ {_status('VmHWM') - r0:.2f} GB",
+                f"  info {info}  residual {res:.1e}  peak+ {_status()['VmHWM'] - r0:.2f} GB",
                 flush=True,
             )
 

@@ -39,9 +39,14 @@ def _status():
     return out
 
 
-def phase(name, fn):
+def reset_peak():
+    """Reset the process's peak-RSS mark (VmHWM) to its current RSS."""
     with open("/proc/self/clear_refs", "w") as f:
-        f.write("5")  # reset VmHWM to the current RSS
+        f.write("5")
+
+
+def phase(name, fn):
+    reset_peak()
     t0 = time.perf_counter()
     result = fn()
     dt = time.perf_counter() - t0

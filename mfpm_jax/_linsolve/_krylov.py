@@ -61,38 +61,38 @@ class KrylovFactor:
             self._AT = self.A.T.tocsr()
         op = self._AT if transpose else self.A
         b64 = np.asarray(b, np.float64)
-        M = spla.LinearOperator(
-            op.shape, lambda v: self.precondition(v, transpose), dtype=np.float64
-        )
         cols = b64.reshape(b64.shape[0], -1)
         out = np.empty_like(cols)
         self.iterations = 0
         for j in range(cols.shape[1]):
+            # inner iterations: GMRES's residual callbacks, GCROT's preconditioner applications
             count = [0]
+
+            def counted(v, count=count):
+                count[0] += 1
+                return self.precondition(v, transpose)
 
             def step(_, count=count):
                 count[0] += 1
 
             if self.flexible:
+                M = spla.LinearOperator(op.shape, counted, dtype=np.float64)
                 fit = KRYLOV_BYTES // (3 * 8 * max(op.shape[0], 1))
                 m = min(self.restart, max(FLEXIBLE_M, fit))
                 k = min(m // 2, self.restart - m)
-
-                def precondition(v, count=count):
-                    count[0] += 1  # one per inner iteration
-                    return self.precondition(v, transpose)
-
-                Mc = spla.LinearOperator(op.shape, precondition, dtype=np.float64)
                 cycles = max(1, self.restart * self.maxiter // m)
                 try:
                     x, info = spla.gcrotmk(
-                        op, cols[:, j], M=Mc, rtol=self.rtol, atol=0.0, m=m, k=k, maxiter=cycles
+                        op, cols[:, j], M=M, rtol=self.rtol, atol=0.0, m=m, k=k, maxiter=cycles
                     )
                 except np.linalg.LinAlgError:  # NaN in the Arnoldi process
                     x, info = np.full(op.shape[0], np.nan), -1
                 self.krylov = f"GCROT({m}, {k})"
                 how = f"flexible {self.krylov}, at most {cycles} cycles"
             else:
+                M = spla.LinearOperator(
+                    op.shape, lambda v: self.precondition(v, transpose), dtype=np.float64
+                )
                 x, info = spla.gmres(
                     op,
                     cols[:, j],
