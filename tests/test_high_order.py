@@ -167,6 +167,24 @@ def test_stencils_larger_near_the_boundary_and_visible():
     assert not np.any(np.diff(disc.mask.astype(int), axis=1) > 0)
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_stencil_asymmetry_is_the_mean_offset_over_the_mean_distance(dim):
+    """``stencil_quality``'s asymmetry, ``|mean_j d_ij| / h_i`` over a particle's neighbours
+    (padding excluded), against the formula computed directly here on a jittered cloud."""
+    sc = mf.scenes.kirsch(n=600, jitter=0.2) if dim == 2 else mf.scenes.lame_sphere(n=700)
+    disc = mf.discretize(sc.problem, weights="kernel", order=3 if dim == 2 else 2)
+    p, nbr, mask = np.asarray(disc.points), disc.neighbours, disc.mask
+    d = np.where(mask[..., None], p[nbr] - p[:, None], 0.0)
+    cnt = np.maximum(mask.sum(1) - 1, 1)
+    h = np.linalg.norm(d, axis=-1).sum(1) / cnt
+    asym = np.linalg.norm(d.sum(1) / cnt[:, None], axis=-1) / h
+    inner = disc.plan.interior
+    q = disc.stencil_quality()
+    assert np.isclose(q["asymmetry_interior_median"], np.median(asym[inner]), rtol=1e-12)
+    assert np.isclose(q["asymmetry_interior_max"], np.max(asym[inner]), rtol=1e-12)
+    assert 0 < q["asymmetry_interior_median"] < q["asymmetry_interior_max"]
+
+
 def test_ill_conditioned_stencils_grow_or_fail_clearly():
     """A particle whose neighbours lie close to a line cannot carry a quartic fit: its stencil
     grows until the condition number passes COND_MAX, and if the cloud offers nothing better,
