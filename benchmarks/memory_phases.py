@@ -15,7 +15,6 @@ host solve (factor + one solve).
 
 from __future__ import annotations
 
-import ctypes
 import gc
 import sys
 import time
@@ -25,6 +24,7 @@ import numpy as np
 
 import mfpm_jax as mf
 from mfpm_jax import _solve
+from mfpm_jax._linsolve import _cache
 
 jax.config.update("jax_enable_x64", True)
 
@@ -69,7 +69,7 @@ def main(n, trim=False, factor_precision="auto", name="lame_sphere"):
     kernel = _solve._system_kernel(st)
     data, b = phase("system", lambda: jax.block_until_ready(kernel(disc.d2, disc.d1, lam, mu, f)))
     if trim:
-        phase("malloc_trim", lambda: ctypes.CDLL("libc.so.6").malloc_trim(0))
+        phase("malloc_trim", _cache._trim_heap)
     # as solve_static passes them: a concrete JAX array's view, kept by the factor as is
     solve = lambda: st.solver.solve(np.asarray(data), np.asarray(b), False, persistent=True)  # noqa: E731
     phase("host solve", solve)
