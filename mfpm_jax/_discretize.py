@@ -193,6 +193,11 @@ class Discretization:
         return self._cached("d1_all", build)
 
     @property
+    def neighbours_device(self):
+        """The neighbour table as a JAX array, made once (the stress kernel's argument)."""
+        return self._cached("neighbours_device", lambda: jnp.asarray(self.structure.neighbours))
+
+    @property
     def points_digest(self) -> str:
         """SHA-256 (hex) of the concrete positions: with :attr:`Structure.fingerprint`, what
         identifies this discretisation's operator (for results kept across discretisations

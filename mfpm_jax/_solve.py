@@ -269,11 +269,13 @@ def _lame(material: Material, dim: int, dtype=None):
 
 @functools.lru_cache(maxsize=8)
 def _stress_kernel(structure: Structure):
-    nbr = structure.neighbours  # numpy: a jnp constant made here could leak a tracer
+    # The neighbour table is an argument (``Discretization.neighbours_device``): closed over,
+    # it would be a constant of the program, copied into each executable and into each
+    # persistent-cache entry, one per cloud.
     dim = structure.dim
 
     @jax.jit
-    def run(D1, u, lam, mu):
+    def run(D1, u, lam, mu, nbr):
         grad = jnp.einsum("nkb,nka->nab", D1, u[nbr])  # grad[n, a, b] = d u_a / d x_b
         eps = 0.5 * (grad + jnp.swapaxes(grad, 1, 2))
         tr = jnp.trace(eps, axis1=1, axis2=2)
@@ -299,7 +301,9 @@ def stress(disc: Discretization, u, material: Material | None = None):
     u = jnp.asarray(u)
     if u.shape != (disc.n, disc.dim):
         raise ValueError(f"stress: `u` has shape {u.shape}; expected {(disc.n, disc.dim)}.")
-    return _stress_kernel(disc.structure)(disc.first_derivatives, u, lam, mu)
+    return _stress_kernel(disc.structure)(
+        disc.first_derivatives, u, lam, mu, disc.neighbours_device
+    )
 
 
 # Rigid-body check per structure: None (all motions pinned) or the ValueError's message.
@@ -404,5 +408,7 @@ def solve_static(problem_or_disc, material=None, bcs=None, body_force=None) -> S
         u = _static_kernel(disc.structure, disc.structure.solver)(disc.d2, disc.d1, lam, mu, f)
     else:
         u = _solve_concrete(disc.structure, disc.d2, disc.d1, lam, mu, f)
-    sigma = _stress_kernel(disc.structure)(disc.first_derivatives, u, lam, mu)
+    sigma = _stress_kernel(disc.structure)(
+        disc.first_derivatives, u, lam, mu, disc.neighbours_device
+    )
     return StaticSolution(u, sigma)

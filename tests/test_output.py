@@ -88,6 +88,36 @@ def test_atomic_write_replaces_the_file_with_normal_permissions(tmp_path):
     assert path.stat().st_mode & 0o777 == 0o666 & ~umask
 
 
+def test_persistent_cache_entries_do_not_grow_with_the_cloud(tmp_path):
+    # The compiled programs take the cloud's tables as arguments: one closed over would be a
+    # constant of its program, and every cloud would add a copy of it to the cache directory.
+    import subprocess
+    import sys
+
+    code = """
+import os, sys, jax
+jax.config.update("jax_enable_x64", True)
+import mfpm_jax as mf
+d = sys.argv[1]
+mf.enable_compilation_cache(d)
+total = lambda: sum(os.path.getsize(os.path.join(d, f)) for f in os.listdir(d))
+for n in (500, 4000):
+    before = total()
+    jax.block_until_ready(mf.solve_static(mf.scenes.kirsch(n=n).discretize()).stress)
+    print(total() - before)
+"""
+    env = {k: v for k, v in os.environ.items() if k != "MFPM_JAX_NO_CACHE"}
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path / "c")],
+        capture_output=True,
+        text=True,
+        env=env,
+        check=True,
+    )
+    small, large = (int(v) for v in out.stdout.split())
+    assert small > 0 and large < 1.25 * small, (small, large)
+
+
 def test_compilation_cache_is_opt_in_and_can_be_turned_off(tmp_path, monkeypatch):
     import subprocess
     import sys
