@@ -10,8 +10,10 @@ Spectral code (``critical_dt``) lives in ``_spectral``.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
+import hashlib
 import os
 import warnings
 
@@ -20,10 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checkpoint
-from ._checks import is_traced
+from ._checks import eager, is_traced
 from ._condense import check_boundary_solver
 from ._discretize import Discretization
 from ._driver import blow_up_error, kept_frames, kernels, run_chunks, saved_times, schedule
+from ._lru import kept
 from ._prepare import (
     GROWTH_BOUND,
     MAX_STEPS,
@@ -281,13 +284,14 @@ def simulate(
         )
     base = disc.problem.material  # the dt check uses the problem's concrete material (API.md)
     stab = as_stabilization(stabilization)
-    plan = plan_steps(disc, base, stab, t_end, dt, save_every, max_steps)
+    ref = _planning_disc(disc)
+    plan = plan_steps(ref, base, stab, t_end, dt, save_every, max_steps)
     save_every = int(save_every)
     lay = layout(disc.structure)
     x, interior = disc.points, disc.plan.interior
     U0 = initial(u0, x, disc.dim, "u0", interior).reshape(-1)[lay.I]
     V0 = initial(v0, x, disc.dim, "v0", interior).reshape(-1)[lay.I]
-    _check_growth(check_stability, disc, material, bcs, body_force, plan, U0, V0)
+    _check_growth(check_stability, ref, material, bcs, body_force, plan, U0, V0)
     scale = displacement_scale(disc, material, bcs, body_force, plan.t_end, U0, V0)
     bound = jnp.inf if scale is None else GROWTH_BOUND * scale
     prep = prepare(disc, material, plan, save_every, checkpoint, bound, boundary_solver)
@@ -383,6 +387,29 @@ def simulate(
             traj,
         )
     return traj
+
+
+_PLANNING: collections.OrderedDict = collections.OrderedDict()  # (structure, cloud) -> disc
+
+
+def _planning_disc(disc):
+    """The discretisation a run's step is planned on: critical step, damping coefficients and
+    the growth check.
+
+    ``disc`` itself, unless its positions are traced (``with_points`` under ``jit`` or
+    ``grad``). Then it is the same tables at the cloud's own positions: the step is planned on
+    concrete positions, as it is on the problem's own material rather than a traced override
+    (API.md), and no eigensolve is staged into the trace. Kept per structure and cloud."""
+    if not is_traced(disc.points):
+        return disc
+    cloud = np.ascontiguousarray(disc.problem.cloud.points)
+    key = (disc.structure, cloud.shape, hashlib.sha256(cloud.view(np.uint8)).hexdigest())
+
+    def make():
+        with eager():
+            return disc.with_points(cloud)
+
+    return kept(_PLANNING, key, make, 4)
 
 
 def _in_trace() -> bool:

@@ -112,6 +112,24 @@ def test_dynamic_gradients_match_central_differences(bar_disc):
         assert float(g) == pytest.approx(float(fd), rel=RTOL), f"argument {i}"
 
 
+def test_simulate_differentiates_through_with_points_under_grad_and_jit(bar_disc):
+    # API.md: gradients flow to particle positions through with_points, and simulate supports
+    # jit and grad; its step is planned on the cloud's own (concrete) positions.
+    x0 = jnp.asarray(bar_disc.points)
+
+    def loss(x):
+        tr = bar_disc.with_points(x)
+        return 1e6 * jnp.sum(mf.simulate(tr, 0.3, dt=0.01, save_every=5).displacement[-1] ** 2)
+
+    assert float(jax.jit(loss)(x0)) == pytest.approx(float(loss(x0)), rel=1e-12)
+    g = np.asarray(jax.jit(jax.grad(loss))(x0))
+    i, c = np.unravel_index(np.argmax(np.abs(g)), g.shape)
+    assert abs(g[i, c]) > 0
+    e = jnp.zeros_like(x0).at[i, c].set(1e-6)
+    fd = (loss(x0 + e) - loss(x0 - e)) / 2e-6  # differences of with_points (API.md)
+    assert float(g[i, c]) == pytest.approx(float(fd), rel=RTOL)
+
+
 def test_repeated_eager_gradient_reuses_the_compiled_kernels(bar_disc):
     # An inverse loop that calls jax.grad without jit: with the same loads, the second call
     # compiles nothing (the step kernels are jitted under an eager grad, and cached).
