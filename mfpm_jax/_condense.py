@@ -391,8 +391,21 @@ def condensed_arrays(structure: Structure, d2, d1, lam, mu, method: str = "auto"
     ``nav`` ``[nI_particles, dim, W dim]`` Navier blocks, ``BI`` padded K_BI rows, ``scale``
     ``[nB]`` boundary-row equilibration and ``bb`` (the K_BB inverse, block inverses, values
     for the host LU, or ``{"vals", "jac"}`` for GMRES, as ``boundary_method`` says). Built
-    once, they can be passed to a jitted step as arguments."""
-    return _builder(structure, method)(d2, d1, lam, mu)
+    once, they can be passed to a jitted step as arguments, and so are the interior force's
+    gather indices (``nav_idx``, ``[nI_particles, W]``) and K_BI's columns (``BI_cols``)."""
+    return {**_builder(structure, method)(d2, d1, lam, mu), **_index_arrays(structure)}
+
+
+@functools.lru_cache(maxsize=8)
+def _index_arrays(structure: Structure) -> dict:
+    """The condensed operator's gather indices as device arrays, made once per structure.
+
+    They travel with the operator's values as arguments: closed over, the ``[nI, W]`` table
+    was a constant of every program that applies the operator (the stepping chunks, ARPACK's
+    matvec), compiled into each and copied into each persistent-cache entry."""
+    bl = blocks(structure)
+    with jax.ensure_compile_time_eval():  # concrete even when first asked for under a trace
+        return {"nav_idx": jnp.asarray(bl.nav_idx), "BI_cols": jnp.asarray(bl.ell["BI"][1])}
 
 
 def condensed_apply(structure: Structure, arr: dict, method: str = "auto", blocked: bool = False):
@@ -427,7 +440,8 @@ def condensed_apply(structure: Structure, arr: dict, method: str = "auto", block
         def solve_bb(r, guess):
             return linear_solve(host, bb, r)
 
-    cBI, nav_idx = bl.ell["BI"][1], bl.nav_idx
+    # the arrays' copies (arguments of the caller's program), else the host tables (constants)
+    cBI, nav_idx = arr.get("BI_cols", bl.ell["BI"][1]), arr.get("nav_idx", bl.nav_idx)
 
     def boundary(s_I, g, guess=None):
         return solve_bb(g / arr["scale"] - _ell_matvec(arr["BI"], cBI, s_I), guess)

@@ -119,7 +119,7 @@ class Static:
 
 @functools.partial(
     jax.tree_util.register_dataclass,
-    data_fields=["ops", "points", "rho", "bound", "beta", "hv"],
+    data_fields=["ops", "points", "rho", "bound", "beta", "hv", "index"],
     meta_fields=["static"],
 )
 @dataclasses.dataclass(frozen=True)
@@ -133,6 +133,9 @@ class Prepared:
         beta: ``[]`` Caughey / Rayleigh coefficient (0 otherwise).
         hv: hyperviscosity ``(w [N, K] Laplacian weights, scale [N])``, or None.
         static: :class:`Static`.
+        index: ``{"I": [nI], "B": [nB]}`` int32 dofs of the layout (and ``"nbr"``, the
+            ``[N, K]`` neighbour table, with hyperviscosity) as device arrays: arguments of
+            the step, where the layout's host copies would be constants of its program.
     """
 
     ops: dict
@@ -142,6 +145,7 @@ class Prepared:
     beta: jax.Array
     hv: tuple | None
     static: Static
+    index: dict | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -364,4 +368,15 @@ def prepare(
         jnp.asarray(res.beta, dtype),
         hv,
         static,
+        _index(lay, hv is not None),
     )
+
+
+@functools.lru_cache(maxsize=8)
+def _index(lay: Layout, with_neighbours: bool) -> dict:
+    """:attr:`Prepared.index` of a layout, made once (concrete even under a trace)."""
+    with jax.ensure_compile_time_eval():
+        out = {"I": jnp.asarray(lay.I, jnp.int32), "B": jnp.asarray(lay.B, jnp.int32)}
+        if with_neighbours:
+            out["nbr"] = jnp.asarray(lay.structure.neighbours)
+    return out

@@ -61,8 +61,8 @@ def _body(prep, loads, t):
 
 def full_field(prep, s_I, s_B):
     """``[N, dim]`` displacement from interior and boundary dofs (the cloud's order)."""
-    lay = prep.static.layout
-    u = jnp.zeros((lay.n * lay.dim,), s_I.dtype).at[lay.I].set(s_I).at[lay.B].set(s_B)
+    lay, ix = prep.static.layout, prep.index
+    u = jnp.zeros((lay.n * lay.dim,), s_I.dtype).at[ix["I"]].set(s_I).at[ix["B"]].set(s_B)
     return u.reshape(lay.n, lay.dim)
 
 
@@ -85,7 +85,7 @@ def _accel(prep, loads, s_I, t):
 def _hyperviscous(prep, v):
     # (-1)^(p+1) gamma h^(2p) Delta_h^p v with the MFPM Laplacian weights (_stabilize.py)
     w, scale = prep.hv
-    nbr = prep.static.layout.structure.neighbours
+    nbr = prep.index["nbr"]
     out = v
     for _ in range(prep.static.p):
         out = jnp.einsum("nk,nkc->nc", w, out[nbr])
@@ -110,8 +110,7 @@ def _accel_damped(prep, loads, s_cur, s_prev, sB_prev, t):
             w_B = boundary(w_I, jnp.zeros_like(w_B))
         return (force(s_cur + prep.beta * w_I, s_B + prep.beta * w_B) + f) / prep.rho, s_B
     a = (force(s_cur, s_B) + f) / prep.rho
-    lay = st.layout
-    return a + _hyperviscous(prep, full_field(prep, v_I, v_B)).reshape(-1)[lay.I], s_B
+    return a + _hyperviscous(prep, full_field(prep, v_I, v_B)).reshape(-1)[prep.index["I"]], s_B
 
 
 def step(prep, loads, state: State) -> State:

@@ -88,25 +88,36 @@ def test_atomic_write_replaces_the_file_with_normal_permissions(tmp_path):
     assert path.stat().st_mode & 0o777 == 0o666 & ~umask
 
 
-def test_persistent_cache_entries_do_not_grow_with_the_cloud(tmp_path):
+@pytest.mark.parametrize(
+    "sizes, run",
+    [
+        ((500, 4000), "mf.solve_static(mf.scenes.kirsch(n=n).discretize()).stress"),
+        ((300, 2400), "mf.simulate(mf.scenes.impulse_bar(n=n).discretize(), 0.5).displacement"),
+    ],
+    ids=["static", "dynamic"],
+)
+def test_persistent_cache_entries_do_not_grow_with_the_cloud(tmp_path, sizes, run):
     # The compiled programs take the cloud's tables as arguments: one closed over would be a
     # constant of its program, and every cloud would add a copy of it to the cache directory.
     import subprocess
     import sys
 
-    code = """
+    code = f"""
 import os, sys, jax
 jax.config.update("jax_enable_x64", True)
 import mfpm_jax as mf
 d = sys.argv[1]
 mf.enable_compilation_cache(d)
 total = lambda: sum(os.path.getsize(os.path.join(d, f)) for f in os.listdir(d))
-for n in (500, 4000):
+for n in {sizes}:
     before = total()
-    jax.block_until_ready(mf.solve_static(mf.scenes.kirsch(n=n).discretize()).stress)
+    jax.block_until_ready({run})
     print(total() - before)
 """
-    env = {k: v for k, v in os.environ.items() if k != "MFPM_JAX_NO_CACHE"}
+    # XLA's default passes, as a user's run compiles (the suite's fast settings emit
+    # executables whose sizes do not show the constants)
+    drop = ("MFPM_JAX_NO_CACHE", "JAX_DISABLE_MOST_OPTIMIZATIONS", "XLA_FLAGS")
+    env = {k: v for k, v in os.environ.items() if k not in drop}
     out = subprocess.run(
         [sys.executable, "-c", code, str(tmp_path / "c")],
         capture_output=True,
