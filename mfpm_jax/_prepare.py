@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import eager, head, is_traced
+from ._checks import eager, head, is_traced, under_trace
 from ._condense import blocks, boundary_method, condensed_arrays
 from ._lru import kept
 from ._problem import evaluate
@@ -245,45 +245,74 @@ class _LoadView:
         self.plan, self.points, self.dim = plan, points, dim
 
 
-def displacement_scale(disc, material, bcs, body_force, t_end, U0, V0):
-    """A characteristic displacement, for the growth bound (host; None if traced).
+# What sampling a load function under a trace or on the host may raise when it cannot be
+# vmapped over t (or evaluated at all there).
+_SAMPLE_ERRORS = (
+    jax.errors.ConcretizationTypeError,
+    jax.errors.TracerBoolConversionError,
+    TypeError,
+    ValueError,
+)
 
-    The loads are sampled at up to 1025 times (one jitted ``vmap`` over time, compiled once
-    per load set and size), so a short pulse in a long run is not missed; loads that cannot
-    be vmapped over t fall back to 33 samples.
+
+def displacement_scale(disc, material, bcs, body_force, t_end, U0, V0):
+    """A characteristic displacement, for the growth bound.
+
+    Concrete inputs give a float (host). Under a trace (``jit``, ``grad``, ``vmap``, or any
+    traced material, load, initial value or position) the same estimate is computed from the
+    run's own values inside the program, as a traced scalar, so that growth past the bound is
+    detected there too; None only where the loads cannot be sampled under the trace.
+
+    The loads are sampled at up to 1025 times (one ``vmap`` over time, jitted and compiled
+    once per load set and size on the host), so a short pulse in a long run is not missed;
+    loads that cannot be vmapped over t fall back to 33 samples.
     """
-    try:
-        x = disc.points
-        if is_traced((x, material.E, material.rho, material.nu, U0, V0)):
+    x = disc.points
+    lay = layout(disc.structure)
+    nB = max(len(lay.plan.t_particle) + len(lay.plan.v_particle), 1)
+    # a fixed count (not tied to n_steps) so the kernel is compiled once per size
+    n_t = int(min(1025, max(33, 20_000_000 // (nB + len(lay.plan.interior)))))
+    arrays, static = split_static((bcs, body_force))
+    key = (lay, static)
+    leaves = (x, material.E, material.rho, material.nu, U0, V0, arrays)
+    if under_trace() or is_traced(leaves):
+        try:
+            return _traced_scale(key, disc.dim, x, arrays, material, t_end, n_t, U0, V0)
+        except _SAMPLE_ERRORS:
             return None
+    try:
         L = float(np.max(np.ptp(np.asarray(x), axis=0)))
         E = float(material.E)
         c = float(material.wave_speed(disc.dim))
-        lay = layout(disc.structure)
-        nB = max(len(lay.plan.t_particle) + len(lay.plan.v_particle), 1)
-        # a fixed count (not tied to n_steps) so the kernel is compiled once per size
-        n_t = int(min(1025, max(33, 20_000_000 // (nB + len(lay.plan.interior)))))
-        arrays, static = split_static((bcs, body_force))
-        if is_traced(arrays):
-            return None
         ts = jnp.asarray(np.linspace(0.0, float(t_end), max(n_t, 2)), x.dtype)
         try:
-            scale = float(jitted(_peaks, (lay, static))(x, arrays, L, E, ts))
-        except (
-            jax.errors.ConcretizationTypeError,
-            jax.errors.TracerBoolConversionError,
-            TypeError,
-            ValueError,
-        ):
+            scale = float(jitted(_peaks, key)(x, arrays, L, E, ts))
+        except _SAMPLE_ERRORS:
             with eager():
                 scale = max(
-                    float(_peak_at((lay, static), x, arrays, L, E, float(t)))
+                    float(_peak_at(key, x, arrays, L, E, float(t)))
                     for t in np.linspace(0.0, float(t_end), 33)
                 )
         scale = max(scale, float(jnp.max(jnp.abs(U0))), float(jnp.max(jnp.abs(V0))) * L / c)
         return scale if scale > 0 else 1.0
     except (jax.errors.ConcretizationTypeError, TypeError):
         return None
+
+
+def _traced_scale(key, dim, x, arrays, material, t_end, n_t, U0, V0):
+    """:func:`displacement_scale` as a traced scalar (held out of differentiation)."""
+    x = jnp.asarray(x)
+    L = jnp.max(jnp.ptp(x, axis=0))
+    E = jnp.asarray(material.E, x.dtype)
+    c = material.wave_speed(dim)
+    try:
+        ts = jnp.asarray(np.linspace(0.0, float(t_end), max(n_t, 2)), x.dtype)
+        peak = _peaks(key, x, arrays, L, E, ts)
+    except _SAMPLE_ERRORS:
+        ts = np.linspace(0.0, float(t_end), 33)
+        peak = jnp.max(jnp.stack([_peak_at(key, x, arrays, L, E, float(t)) for t in ts]))
+    scale = jnp.maximum(jnp.maximum(peak, jnp.max(jnp.abs(U0))), jnp.max(jnp.abs(V0)) * L / c)
+    return jax.lax.stop_gradient(jnp.where(scale > 0, scale, 1.0))
 
 
 def plan_steps(disc, base, stab, t_end, dt, save_every, max_steps):

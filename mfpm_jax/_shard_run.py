@@ -25,10 +25,11 @@ from . import _checkpoint
 from ._checks import is_traced
 from ._condense import blocks, boundary_method, check_boundary_solver
 from ._driver import blow_up_error, kept_frames, run_chunks, saved_times, schedule
+from ._prepare import displacement_scale
 from ._problem import evaluate
 from ._shard import Sharded, shard
 from ._shard_step import State, operator_values, program
-from ._solve import as_discretization, body_force_at, boundary_rhs, resolve
+from ._solve import as_discretization, resolve
 from ._stabilize import DEFAULT_STABILIZATION, as_stabilization, resolve_stabilization
 
 __all__ = ["simulate_sharded", "state_to_particles", "state_from_particles"]
@@ -68,41 +69,6 @@ def _initial(value, x, dim):
             f"expected [N, dim] = {x.shape}."
         )
     return v
-
-
-def _displacement_scale(disc, material, bcs, body_force, t_end, U0, V0):
-    """A characteristic displacement for the growth bound (host), or None when traced.
-
-    The same measure as the single-device step: load peaks sampled over [0, t_end], the
-    initial displacement, and the initial velocity times L / c.
-    """
-    try:
-        x = disc.points
-        L = float(np.max(np.ptp(np.asarray(x), axis=0)))
-        E, c = float(material.E), float(material.wave_speed(disc.dim))
-
-        def peaks(t):
-            gT, gV = boundary_rhs(disc, bcs, t)
-            out = [jnp.max(jnp.abs(gV), initial=0.0), jnp.max(jnp.abs(gT), initial=0.0) * L / E]
-            if body_force is not None:
-                out.append(jnp.max(jnp.abs(body_force_at(disc, body_force, t))) * L * L / E)
-            return jnp.max(jnp.stack(out))
-
-        ts = np.linspace(0.0, float(t_end), 257)
-        cache = disc._cache.setdefault("shard_scale", {})
-        key = (id(bcs), id(body_force), L / E)
-        try:
-            if key not in cache:  # the entry keeps bcs and body_force alive: ids stay unique
-                cache.clear()
-                cache[key] = (bcs, body_force, jax.jit(lambda t: jnp.max(jax.vmap(peaks)(t))))
-            scale = float(cache[key][2](ts))
-        except (jax.errors.ConcretizationTypeError, TypeError, ValueError):
-            cache.pop(key, None)
-            scale = max(float(peaks(float(t))) for t in ts[::8])
-        scale = max(scale, float(jnp.max(jnp.abs(U0))), float(jnp.max(jnp.abs(V0))) * L / c)
-        return scale if scale > 0 else 1.0
-    except (jax.errors.ConcretizationTypeError, TypeError):
-        return None
 
 
 def _particle_order(sh: Sharded) -> np.ndarray:
@@ -260,7 +226,8 @@ def simulate_sharded(
     interior = disc.plan.interior
     U0 = _initial(u0, x, dim)[interior]
     V0 = _initial(v0, x, dim)[interior]
-    scale = _displacement_scale(disc, material, bcs, body_force, t_end, U0, V0)
+    # the single-device run's measure (traced inside a traced run)
+    scale = displacement_scale(disc, material, bcs, body_force, t_end, U0, V0)
     bound = jnp.inf if scale is None else GROWTH_BOUND * scale
     lam, mu = material.lame(dim)
     dtype = x.dtype

@@ -1,5 +1,7 @@
 """Elastodynamics: exact condensation, leapfrog, critical step, scenes."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -137,6 +139,26 @@ def test_blow_up_in_the_last_steps_after_the_saved_groups_is_reported():
     assert int(traj.result) in (1, 2) and int(traj.failed_step) > 0
     assert len(traj.times) == len(traj.displacement) == 1 and float(traj.times[0]) == 0.0
     assert np.all(np.isfinite(np.asarray(traj.displacement)))
+
+
+def test_growth_past_the_bound_is_detected_inside_jit_as_outside():
+    # E ten times the problem's: the step planned on the problem's own material (API.md) is
+    # about 3x the critical one, and the run grows without becoming non-finite for a while.
+    sc = mf.scenes.impulse_bar(n=300)
+    disc = sc.discretize()
+    stiff = dataclasses.replace(sc.problem.material, E=10 * sc.problem.material.E)
+    eager = mf.simulate(disc, 2.0, save_every=50, material=stiff, throw=False)
+    run = jax.jit(
+        lambda E: mf.simulate(disc, 2.0, save_every=50, material=dataclasses.replace(stiff, E=E))
+    )
+    traced = run(stiff.E)
+    assert int(eager.result) == 2 and int(eager.failed_step) > 0
+    # the same bound inside the program: the same failure at the same step, NaN after it
+    assert int(traced.result) == 2 and int(traced.failed_step) == int(eager.failed_step)
+    frames = np.asarray(traced.displacement)
+    after = np.asarray(traced.times) > int(traced.failed_step) * traced.dt
+    assert after.any() and np.isnan(frames[after]).all()
+    assert np.isfinite(frames[~after]).all()
 
 
 def test_grad_through_simulate_wrt_E_and_load_amplitude():
