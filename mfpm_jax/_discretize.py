@@ -382,6 +382,19 @@ def _split_weights(w, interior, tp, *, first, second):
     return d2, d1, jnp.stack([w[a] for a in first], axis=-1)
 
 
+def _host_only(fn):
+    """Run a host-side builder eagerly when it is called inside a user's ``jit`` or ``grad``
+    (on its concrete inputs), instead of staging its JAX work into the caller's trace."""
+
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        with eager():
+            return fn(*args, **kwargs)
+
+    return wrapped
+
+
+@_host_only
 def discretize(
     problem: Problem,
     k: int | None = None,

@@ -112,6 +112,30 @@ def test_dynamic_gradients_match_central_differences(bar_disc):
         assert float(g) == pytest.approx(float(fd), rel=RTOL), f"argument {i}"
 
 
+def test_a_problem_built_inside_jit_with_a_traced_material_solves_and_differentiates():
+    # discretize is host-only and runs on the concrete cloud, eagerly, inside the caller's
+    # trace; the traced material then flows as an override would
+    p = mf.scenes.kirsch(n=300).problem
+    disc = mf.discretize(p)
+
+    def inside(E):
+        prob = mf.Problem(p.cloud, dataclasses.replace(p.material, E=E), p.bcs)
+        return 1e6 * jnp.sum(mf.solve_static(prob).displacement ** 2)
+
+    def override(E):
+        mat = dataclasses.replace(p.material, E=E)
+        return 1e6 * jnp.sum(mf.solve_static(disc, material=mat).displacement ** 2)
+
+    E = p.material.E
+    assert float(jax.jit(inside)(E)) == pytest.approx(float(override(E)), rel=1e-12)
+    assert float(jax.grad(inside)(E)) == pytest.approx(float(jax.grad(override)(E)), rel=1e-10)
+    # the host-only spectral functions say so for a traced material
+    for f in (mf.critical_dt, mf.stability.spectrum):
+        prob = lambda E: mf.Problem(p.cloud, dataclasses.replace(p.material, E=E), p.bcs)
+        with pytest.raises(ValueError, match="host-only"):
+            jax.jit(lambda E, f=f: f(prob(E)) and 0.0)(E)
+
+
 def test_simulate_differentiates_through_with_points_under_grad_and_jit(bar_disc):
     # API.md: gradients flow to particle positions through with_points, and simulate supports
     # jit and grad; its step is planned on the cloud's own (concrete) positions.
