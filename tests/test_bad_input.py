@@ -208,3 +208,11 @@ def test_traced_material_values_have_the_documented_outcome():
     )
     assert int(run(0.0)) == 0
     assert int(run(0.5)) == 1  # non-finite state, recorded instead of a traceback
+    # a static solve has no result code: its host solve stops, and the message names the cause
+    square = mf.discretize(_square())
+    solve = jax.jit(
+        lambda nu: mf.solve_static(square, material=mf.Material(E=1.0, nu=nu)).displacement
+    )
+    assert np.isfinite(np.asarray(solve(0.3))).all()
+    with pytest.raises(Exception, match=r"nu must lie in \(-1, 0.5\)"):
+        solve(0.5)

@@ -222,7 +222,12 @@ class HostSolver:
 
     def _make(self, data, persistent: bool = False, first=None):
         if not np.all(np.isfinite(data)):
-            raise FloatingPointError("the stiffness matrix has NaN or inf entries")
+            raise FloatingPointError(
+                "the stiffness matrix has NaN or inf entries. Under jit, grad or vmap the "
+                "material is not checked before the solve: nu must lie in (-1, 0.5) and E be "
+                "> 0 (mf.Material checks concrete values); positions passed to with_points "
+                "must not coincide."
+            )
         # The factor keeps A. Its values are a copy unless the caller's array outlives the
         # factor (``persistent``: a concrete JAX array's host view, say); a callback's views
         # of XLA's buffers do not outlive the callback. pyamg's hierarchy writes into A.
