@@ -208,6 +208,14 @@ def check_bcs(bcs, tags: tuple[int, ...], dim: int, where: str = "Problem") -> d
                 raise ValueError(
                     f"{where}: bcs[{t}] names component(s) {bad} outside 0..{dim - 1}."
                 )
+            for kind, table in (("displacement", bc.displacement), ("traction", bc.traction)):
+                for c, v in table.items():
+                    if not callable(v) and jnp.ndim(v) != 0:
+                        raise ValueError(
+                            f"{where}: bcs[{t}] (Mixed {kind} of component {c}) is a constant "
+                            f"of shape {jnp.shape(v)}; use a scalar, or a function f(x, t) -> "
+                            f"[n] for values that vary along the boundary."
+                        )
     return bcs
 
 

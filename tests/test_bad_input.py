@@ -147,6 +147,12 @@ CASES = {
         lambda: mf.stress(mf.discretize(_rod()), np.zeros((3, 1))),
         "`u` has shape (3, 1); expected (20, 1)",
     ),
+    "Mixed array value": (
+        lambda: _square(
+            {1: mf.Displacement(0.0), 2: mf.Mixed(displacement={0: np.ones(6)}, traction={1: 0.0})}
+        ),
+        "bcs[2] (Mixed displacement of component 0) is a constant of shape (6,)",
+    ),
     # simulate
     "t_end": (lambda: mf.simulate(_rod(), -1.0), "`t_end` = -1.0; use a finite time > 0"),
     "save_every": (lambda: mf.simulate(_rod(), 1.0, save_every=0), "`save_every` = 0"),
