@@ -2,6 +2,7 @@
 
 python benchmarks/probes.py annulus_order   # annulus displacement_l2 over 4 sizes, order
 python benchmarks/probes.py float32         # bar stress_l2 in float64 and float32
+python benchmarks/probes.py kirsch_float32 1000,4000  # Kirsch order 4 errors, float64 / float32
 python benchmarks/probes.py arpack          # critical_dt ARPACK settings: |lambda|, matvecs, s
 python benchmarks/probes.py first_call      # annulus N=1e3: discretize, critical_dt, simulate
 python benchmarks/probes.py caughey_cost    # default damping vs plain: ms/step, total time
@@ -62,6 +63,24 @@ def float32():
             f"x64={x64}: N {r['n_particles']} stress_l2 {r['errors']['stress_l2']:.6e} "
             f"stable {r['stable']}"
         )
+
+
+def kirsch_float32():
+    """Kirsch at the scene defaults (order 4): errors in float64, then float32, each size a
+    scene run of its own. The stencil table is the same in both (tests/test_high_order.py), so
+    the difference is the float32 weights and stresses. ``argv``: sizes."""
+    sizes = [int(v) for v in (sys.argv[2] if len(sys.argv) > 2 else "1000,4000").split(",")]
+    for x64 in (True, False):
+        jax.config.update("jax_enable_x64", x64)
+        for n in sizes:
+            r = mf.scenes.kirsch(n=n).run(timing=False)
+            e = r["errors"]
+            print(
+                f"x64={x64}: N {r['n_particles']} sif_error {e['sif_error']:.3e} "
+                f"displacement_l2 {e['displacement_l2']:.3e} "
+                f"hole_stress_max {e['hole_stress_max']:.3e} stress_l2 {e['stress_l2']:.3e}",
+                flush=True,
+            )
 
 
 def arpack():
@@ -1078,6 +1097,7 @@ if __name__ == "__main__":
     probes = {
         "annulus_order": annulus_order,
         "float32": float32,
+        "kirsch_float32": kirsch_float32,
         "arpack": arpack,
         "first_call": first_call,
         "caughey_cost": caughey_cost,

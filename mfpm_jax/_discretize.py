@@ -561,12 +561,21 @@ def _structure(cloud, st: Stencils, k, weights, variant, volumes, plan, order) -
     )
 
 
+# How much wider a float32 pivot screens for the exact host check (see _grow).
+FLOAT32_SCREEN = 1e3
+
+
 def _grow(query, points, st: Stencils, structure: Structure, pivot, tie_rtol) -> Stencils:
     """Grow the ill-conditioned stencils, screened by their pivot (``cond > COND_MAX``
     implies ``pivot < m / COND_MAX``, see ``build_weights``) and checked exactly on the host."""
     m = len(unknowns(structure.dim, structure.variant, structure.order))
+    pivot = np.asarray(pivot)
+    # A float32 kernel (x64 off) estimates the pivots of matrices near COND_MAX (beyond
+    # float32's 1/eps) only to within a factor of about ten: screening wider, the exact host
+    # check sees every stencil float64 would grow, so the table does not depend on the dtype.
+    wide = FLOAT32_SCREEN if pivot.dtype.itemsize < 8 else 1.0
     # `not >=` also takes NaN pivots (a moment matrix that is not positive definite).
-    check = np.flatnonzero(~(np.asarray(pivot) >= m / COND_MAX))
+    check = np.flatnonzero(~(pivot >= wide * m / COND_MAX))
     if not check.size:
         return st
     grown = grow(

@@ -1,6 +1,7 @@
 """Taylor order 3 and 4 operators: exactness, convergence rates, stencils, Kirsch, gradients."""
 
 import functools
+import hashlib
 import itertools
 
 import jax
@@ -228,6 +229,28 @@ def test_ill_conditioned_stencils_grow_or_fail_clearly():
     pr = mf.Problem(cl, mf.Material(E=1.0, nu=0.3), {1: mf.Displacement([0.0, 0.0])})
     with pytest.raises(ValueError, match=r"stays ill-conditioned \(condition number"):
         mf.discretize(pr, weights="unit", order=4)
+
+
+def test_the_grown_stencil_table_does_not_depend_on_x64():
+    # The growth screen reads the kernel's pivots, which a float32 kernel (x64 off) estimates
+    # loosely near the bound; the exact host check decides, so both give one table.
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import hashlib, jax, mfpm_jax as mf; "
+        "d = mf.discretize(mf.scenes.kirsch(n=2000).problem, order=4); "
+        "print(len(d.structure.grown), hashlib.sha256(d.neighbours.tobytes() + "
+        "d.mask.tobytes()).hexdigest())"
+    )
+    env = {**os.environ, "JAX_ENABLE_X64": "0"}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
+    )
+    d = mf.discretize(mf.scenes.kirsch(n=2000).problem, order=4)  # this process: x64 on
+    digest = hashlib.sha256(d.neighbours.tobytes() + d.mask.tobytes()).hexdigest()
+    assert out.stdout.split() == [str(len(d.structure.grown)), digest]
 
 
 def kirsch_errors(disc, sol, scene):
