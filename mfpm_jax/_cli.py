@@ -82,7 +82,8 @@ def _parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         metavar="P",
-        help="degree of the Taylor fit, passed to discretize(order=P) (default: the library's)",
+        help="degree of the Taylor fit, 2, 3 or 4, passed to discretize(order=P) (default: "
+        "the scene's own: 4 for kirsch and annulus, 2 for the others)",
     )
     ap.add_argument(
         "--boundary-stencils",

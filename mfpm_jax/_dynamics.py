@@ -117,6 +117,12 @@ class Trajectory:
         """``[N, dim, dim]`` stress at saved frame i."""
         if self.displacement is None:
             raise ValueError("Trajectory.stress: frames were not stored (observe= was given).")
+        n = len(self.displacement)
+        if not is_traced(i) and not -n <= int(i) < n:
+            raise ValueError(
+                f"Trajectory.stress: frame `i` = {int(i)} is out of range; the trajectory has "
+                f"{n} saved frames (traj.times), so use -{n} <= i < {n}."
+            )
         disc = self.disc
         if self.points is not None and is_traced(disc.points):
             # the run's positions came out of a trace (with_points under jit): rebuild the

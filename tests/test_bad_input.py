@@ -153,6 +153,14 @@ CASES = {
         ),
         "bcs[2] (Mixed displacement of component 0) is a constant of shape (6,)",
     ),
+    "lame layout": (
+        lambda: mf.scenes.lame_sphere(n=1000, layout="x"),
+        "or None for the default 'cubesphere'",
+    ),
+    "stress frame": (
+        lambda: mf.simulate(_rod(), 0.1, save_every=1000).stress(5),
+        "frame `i` = 5 is out of range; the trajectory has 2 saved frames",
+    ),
     # simulate
     "t_end": (lambda: mf.simulate(_rod(), -1.0), "`t_end` = -1.0; use a finite time > 0"),
     "save_every": (lambda: mf.simulate(_rod(), 1.0, save_every=0), "`save_every` = 0"),

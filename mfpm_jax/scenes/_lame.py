@@ -39,6 +39,11 @@ def lame_sphere(n=4000, layout=None, jitter=0.0, seed=0, *, radial_refinement=1.
     """
     E, nu, pr = 1.0, 0.3, 1.0
     layout = "cubesphere" if layout is None else layout
+    if not isinstance(layout, str) or layout not in _layouts._SPHERE_LAYOUTS:
+        raise ValueError(
+            f"lame_sphere: unknown layout={layout!r}; choose one of "
+            f"{list(_layouts._SPHERE_LAYOUTS)}, or None for the default 'cubesphere'."
+        )
     p, tags, nrm = _layouts.lame_sphere_layout(
         n, layout, jitter, seed, radial_refinement=radial_refinement
     )
