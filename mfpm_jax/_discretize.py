@@ -139,7 +139,20 @@ class Discretization:
     # -- API.md attributes --
     neighbours = property(lambda self: self.structure.neighbours)
     mask = property(lambda self: self.structure.mask)
-    volumes = property(lambda self: self.structure.volumes)
+    @property
+    def volumes(self) -> np.ndarray:
+        """``[N]`` particle volumes: those the voronoi weights use, else the cloud's own, else
+        bounded Voronoi volumes computed on first access (host; kernel and unit weights need
+        none, so discretize does not compute them)."""
+        if self.structure.volumes is not None:
+            return self.structure.volumes
+        cloud = self.problem.cloud
+        if cloud.volumes is not None:
+            return cloud.volumes
+        if "volumes" not in self._cache:
+            self._cache["volumes"] = voronoi_volumes(cloud.points, cloud.normals)
+        return self._cache["volumes"]
+
     k = property(lambda self: self.structure.k)
     order = property(lambda self: self.structure.order)
     k_rows = property(lambda self: self.structure.k_rows)

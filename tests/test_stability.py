@@ -213,11 +213,7 @@ def test_long_annulus_run_keeps_energy_history():
     sc = mf.scenes.annulus(n=510)
     disc = sc.discretize()
     W_of = _observer()(disc)
-    vol = jnp.asarray(
-        mf.voronoi_volumes(np.asarray(disc.points), np.asarray(disc.normals))
-        if disc.volumes is None
-        else disc.volumes
-    )
+    vol = jnp.asarray(disc.volumes)  # bounded Voronoi volumes (kernel weights use none)
     rho = float(disc.problem.material.rho)
     dt = 0.9 * mf.critical_dt(disc, stabilization="caughey")
     v0 = lambda x: exact.annulus_velocity(x, 0.0)

@@ -260,3 +260,18 @@ def test_bad_inputs():
         voronoi_volumes(p, np.zeros_like(p), boundary=np.ones(3, bool))
     with pytest.raises(ValueError, match="host-only"):
         jax.jit(voronoi_volumes)(jnp.asarray(p))
+
+
+def test_a_discretisation_gives_volumes_whatever_its_weights():
+    # API.md lists disc.volumes; kernel weights (the default) need none, so they are the
+    # bounded Voronoi volumes of the cloud, computed when asked for
+    import mfpm_jax as mf
+
+    p = mf.scenes.kirsch(n=400).problem
+    kernel = mf.discretize(p)
+    voronoi = mf.discretize(p, weights="voronoi", k=21)
+    assert kernel.structure.volumes is None
+    np.testing.assert_array_equal(kernel.volumes, voronoi.volumes)
+    x = np.asarray(p.cloud.points)
+    np.testing.assert_allclose(kernel.volumes, voronoi_volumes(x, p.cloud.normals), rtol=0)
+    assert kernel.volumes.shape == (len(x),) and np.all(kernel.volumes > 0)
