@@ -139,6 +139,7 @@ class Discretization:
     # -- API.md attributes --
     neighbours = property(lambda self: self.structure.neighbours)
     mask = property(lambda self: self.structure.mask)
+
     @property
     def volumes(self) -> np.ndarray:
         """``[N]`` particle volumes: those the voronoi weights use, else the cloud's own, else

@@ -34,6 +34,10 @@ def annulus(n=4000, layout=None, jitter=0.0, seed=0) -> Scene:
     Tags: 1 r=1 (exact displacement), 2 r=2 (exact traction), 3 x=0 and 4 y=0 (symmetry).
     Starts from s = 0 with the exact velocity. ``displacement_l2`` is
     ``||u - u_exact||(t_end) / max_t ||u_exact(t)||`` (the exact field vanishes at t = 1).
+
+    ``n`` is the target particle count; ``layout`` is ``"polar"`` (the default: rings of
+    equal spacing) or ``"structured"``; ``jitter`` moves each interior particle by up to that
+    fraction of the local spacing, drawn with ``seed`` (``_layouts.annulus_layout``).
     """
     E, nu, rho = 1.0, 0.25, 1.0
     p, tags, nrm = _layouts.annulus_layout(n, layout, jitter, seed)

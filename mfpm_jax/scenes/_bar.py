@@ -82,12 +82,20 @@ def impulse_bar(n=2000, layout=None, jitter=0.0, seed=0) -> Scene:
     """2D bar under a quasi-impulsive end load (paper 4.2), plane strain, nu = 0, c = 1.
 
     Tags: 1 x=0 (clamped), 2 y=0 and y=H (free), 3 x=L (sigma_xx = sigma(t)).
+
+    ``n`` is the target particle count; the one layout is ``"grid"`` (the default, a regular
+    grid); ``jitter`` moves each interior particle by up to that fraction of the spacing,
+    drawn with ``seed`` (``_layouts.bar_layout``).
     """
     return _bar_scene("impulse_bar", n, layout, jitter, seed, 2)
 
 
 def impulse_bar_3d(n=20000, layout=None, jitter=0.0, seed=0) -> Scene:
-    """The impulse bar in 3D (L x H x H); with nu = 0 the exact solution is the 1D one."""
+    """The impulse bar in 3D (L x H x H); with nu = 0 the exact solution is the 1D one.
+
+    ``n``, ``layout`` (``"grid"``, the one layout), ``jitter`` and ``seed`` as in
+    :func:`impulse_bar`.
+    """
     return _bar_scene("impulse_bar_3d", n, layout, jitter, seed, 3)
 
 

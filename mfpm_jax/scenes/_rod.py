@@ -26,6 +26,10 @@ def rod_1d(n=200, layout=None, jitter=0.0, seed=0) -> Scene:
     The report also gives the first 5 angular frequencies of the fixed-free rod on the same
     particles (``frequency_error``, max relative error against ``(2j - 1) pi / 2``), with the
     rod's stable dynamic stencil ``ROD_DYNAMIC_K`` whatever k the statics use.
+
+    ``n`` is the particle count; ``layout`` is ``"uniform"`` (the default) or
+    ``"chebyshev"``; ``jitter`` and ``seed`` move the particles as in the other scenes
+    (``_layouts.rod_layout``).
     """
     p, tags, nrm = _layouts.rod_layout(n, layout, jitter, seed)
     u0 = lambda x, t: _exact.rod_displacement(x)
