@@ -77,7 +77,9 @@ class Scene:
         is then the first solve, compile included, and ``timings["compile"]`` is None);
         dynamic scenes also take ``t_end``, ``dt``, ``save_every``, ``stabilization``,
         ``boundary_solver`` (``simulate``'s), ``progress`` and ``keep_frames`` (store every
-        frame's displacement, so that the last frame can be written out).
+        frame's displacement, so that the last frame can be written out) and
+        ``spectrum_max``: the report's ``growth_rate`` comes from a dense spectrum when the
+        run has at most that many interior dofs (default 0: None; the CLI passes 1500).
         """
         opts = self.options(**options)
 
