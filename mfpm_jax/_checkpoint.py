@@ -2,8 +2,9 @@
 
 A checkpoint directory holds
 
-* ``manifest.json``: the run's fingerprint (particle count, dim, dt, step count, saved-frame
-  spacing, chunk, scheme, material), progress (``saves_done``, ``step``, ``status``,
+* ``manifest.json``: the run's fingerprint (float precision, particle count, dim, the
+  cloud's digests, dt, step count, saved-frame spacing, chunk, scheme, material, loads,
+  initial fields, observer), progress (``saves_done``, ``step``, ``status``,
   ``failed``), the name of the state file and the list of frame segments;
 * ``state-<step>.npz``: ``u_prev`` and ``u_cur``, each ``[N, dim]`` in the cloud's particle
   order: the interior values of the leapfrog's ``s^{n-1}`` and ``s^n``, and in ``u_prev`` the
@@ -24,11 +25,16 @@ machinery is not needed for arrays gathered in the cloud's order.
 from __future__ import annotations
 
 import glob
+import hashlib
 import json
 import os
 import tempfile
+import zipfile
 
+import jax
 import numpy as np
+
+from ._solve import body_force_at, boundary_rhs
 
 __all__ = [
     "FORMAT",
@@ -44,14 +50,42 @@ FORMAT = "mfpm_jax.simulate.checkpoint/1"
 MANIFEST = "manifest.json"
 
 
-def fingerprint(disc, t_end, dt, n_steps, save_every, chunk, res, material, observe) -> dict:
+def fingerprint(
+    disc,
+    t_end,
+    dt,
+    n_steps,
+    save_every,
+    chunk,
+    res,
+    material,
+    observe,
+    *,
+    bcs,
+    body_force,
+    u0,
+    v0,
+    frame0,
+) -> dict:
     """What a checkpoint must match to be resumed: the run's arguments after resolution.
 
-    The cloud enters by its structure's and positions' digests. The device count and the
-    boundary solver are not in it: they change the trajectory only at round-off, so a state
-    written by ``mf.simulate`` on one device resumes on a mesh of any size and back.
+    The cloud enters by its structure's and positions' digests; the loads by their values at
+    four times (``0, t_end/3, 2 t_end/3, t_end``), the initial fields ``u0`` and ``v0`` (the
+    interior particles' values, ``[nI, dim]`` in the cloud's order) by theirs, and
+    ``observe`` by its code and the shapes of its first output (``frame0``). Values enter as
+    :func:`_summary` moments, equal where two partitions of one run differ at round-off. The
+    device count and the boundary solver are not in it: they change the trajectory only at
+    round-off, so a state written by ``mf.simulate`` on one device resumes on a mesh of any
+    size and back.
     """
+    loads = []
+    for t in np.linspace(0.0, float(t_end), 4):
+        loads += [*boundary_rhs(disc, bcs, float(t)), body_force_at(disc, body_force, float(t))]
+    code = getattr(observe, "__code__", None)
+    leaves = [np.asarray(v) for v in jax.tree_util.tree_leaves(frame0)]
     return {
+        # first, so that a resume with x64 switched says so before the positions' digest
+        "dtype": str(np.asarray(disc.points).dtype),
         "n": disc.n,
         "dim": disc.dim,
         # the cloud itself: another cloud of the same size (another seed, say) is another run
@@ -64,8 +98,44 @@ def fingerprint(disc, t_end, dt, n_steps, save_every, chunk, res, material, obse
         "chunk": chunk,
         "stabilization": [res.kind, res.beta, res.gamma, res.p],
         "material": [float(material.E), float(material.nu), float(material.rho), material.plane],
-        "observe": observe is not None,
+        "loads": _summary(*loads),
+        "initial": _summary(u0, v0),
+        "observe": None
+        if observe is None
+        else {
+            "code": None if code is None else _code_digest(code),
+            "output": [
+                str(jax.tree_util.tree_structure(frame0)),
+                [[list(v.shape), str(v.dtype)] for v in leaves],
+            ],
+        },
     }
+
+
+def _summary(*arrays) -> list:
+    """Per array: its size, largest magnitude and three moments relative to it, rounded to
+    nine digits (JSON floats): equal for one run's values up to round-off, different for
+    another run's."""
+    out = []
+    for a in arrays:
+        v = np.asarray(a, np.float64).ravel()
+        scale = float(np.max(np.abs(v))) if v.size else 0.0
+        if not np.isfinite(scale):
+            out.append([int(v.size), "non-finite"])
+            continue
+        u = v / scale if scale > 0 else v
+        w = np.cos(0.7071 * np.arange(v.size))  # fixed weights: the order of values counts
+        moments = [float(np.sum(u)), float(np.sum(u * u)), float(np.sum(w * u))]
+        out.append([int(v.size), float(f"{scale:.9g}"), *(round(m, 9) + 0.0 for m in moments)])
+    return out
+
+
+def _code_digest(code) -> str:
+    """A digest of a function's byte code and constants (nested functions included)."""
+    h = hashlib.sha256(code.co_code)
+    for c in code.co_consts:
+        h.update(_code_digest(c).encode() if hasattr(c, "co_code") else repr(c).encode())
+    return h.hexdigest()[:16]
 
 
 def interrupted(path, step, n_steps, trajectory) -> KeyboardInterrupt:
@@ -135,35 +205,85 @@ def write_state(directory, fingerprint, progress, u_prev, u_cur, segments):
 def read(directory, fingerprint):
     """``(progress, u_prev, u_cur, [leaves per segment])`` or None if there is no manifest.
 
-    Raises ``ValueError`` naming each fingerprint entry that differs from this run's.
+    Raises ``ValueError`` naming each fingerprint entry that differs from this run's, and
+    naming the directory when its files cannot be read or do not fit together (a truncated,
+    edited or foreign checkpoint).
     """
     path = os.path.join(directory, MANIFEST)
     if not os.path.exists(path):
         return None
-    with open(path) as f:
-        man = json.load(f)
-    if man.get("format") != FORMAT:
+    try:
+        with open(path) as f:
+            man = json.load(f)
+        fmt = man.get("format")
+    except (OSError, ValueError, AttributeError) as e:
+        raise _unreadable(directory, MANIFEST, e) from None
+    if fmt != FORMAT:
         raise ValueError(
-            f"simulate: {path} has format {man.get('format')!r}, not {FORMAT!r}; "
+            f"simulate: {path} has format {fmt!r}, not {FORMAT!r}; "
             "use another checkpoint_dir or resume=False to start afresh."
         )
-    old = man["fingerprint"]
-    diff = [
-        f"{k}: checkpoint {old.get(k)!r}, this call {v!r}"
-        for k, v in fingerprint.items()
-        if old.get(k) != v
-    ]
+    old = man.get("fingerprint")
+    if not isinstance(old, dict):
+        raise _unreadable(directory, MANIFEST, KeyError("fingerprint"))
+    diff = [_difference(k, old.get(k), v) for k, v in fingerprint.items() if old.get(k) != v]
     if diff:
+        hint = (
+            " (the float precision differs: JAX's x64 setting must be the one of the run that "
+            "wrote the checkpoint)"
+            if old.get("dtype") != fingerprint.get("dtype")
+            else ""
+        )
         raise ValueError(
             f"simulate: the checkpoint in {directory} is of another run ("
             + "; ".join(diff)
-            + "); call with the same arguments to resume, or "
+            + f"){hint}; call with the same arguments to resume, or "
             "resume=False to start afresh."
         )
-    with np.load(os.path.join(directory, man["state"])) as z:
-        u_prev, u_cur = z["u_prev"], z["u_cur"]
-    segs = []
-    for name in man["segments"]:
+    name = MANIFEST
+    try:
+        progress, name = man["progress"], man["state"]
+        n_saves, status = int(progress["saves_done"]), int(progress["status"])
+        int(progress["step"]), int(progress["failed"])
         with np.load(os.path.join(directory, name)) as z:
-            segs.append([z[f"leaf_{i}"] for i in range(len(z.files))])
-    return man["progress"], u_prev, u_cur, segs
+            u_prev, u_cur = z["u_prev"], z["u_cur"]
+        segs = []
+        for name in man["segments"]:
+            with np.load(os.path.join(directory, name)) as z:
+                segs.append([z[f"leaf_{i}"] for i in range(len(z.files))])
+    except (OSError, KeyError, TypeError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise _unreadable(directory, name, e) from None
+    shape = (fingerprint["n"], fingerprint["dim"])
+    frames = sum(len(seg[0]) for seg in segs if seg)
+    if u_prev.shape != shape or u_cur.shape != shape:
+        problem = f"its state has shape {u_cur.shape}, not {shape}"
+    elif status == 0 and not (np.isfinite(u_prev).all() and np.isfinite(u_cur).all()):
+        problem = "its state is not finite although the run had not failed"
+    elif frames != n_saves + 1 or any(len(v) != len(seg[0]) for seg in segs for v in seg):
+        problem = f"its segments hold {frames} frames where {n_saves + 1} were saved"
+    else:
+        return progress, u_prev, u_cur, segs
+    raise ValueError(
+        f"simulate: the checkpoint in {directory} is inconsistent: {problem}; use "
+        "resume=False to start afresh, or another checkpoint_dir."
+    )
+
+
+_DIFFERENT = {
+    "loads": "loads: other boundary or body-force values",
+    "initial": "initial: another u0 or v0",
+    "observe": "observe: another function, or other outputs",
+}
+
+
+def _difference(key, old, new) -> str:
+    text = f"{key}: checkpoint {old!r}, this call {new!r}"
+    return _DIFFERENT[key] if key in _DIFFERENT else text
+
+
+def _unreadable(directory, name, err) -> ValueError:
+    return ValueError(
+        f"simulate: the checkpoint in {directory} cannot be read ({name}: "
+        f"{type(err).__name__}: {err}); it is truncated or was edited. Use resume=False to "
+        "start afresh, or another checkpoint_dir."
+    )

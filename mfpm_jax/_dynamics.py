@@ -295,8 +295,8 @@ def simulate(
     save_every = int(save_every)
     lay = layout(disc.structure)
     x, interior = disc.points, disc.plan.interior
-    U0 = initial(u0, x, disc.dim, "u0", interior).reshape(-1)[lay.I]
-    V0 = initial(v0, x, disc.dim, "v0", interior).reshape(-1)[lay.I]
+    u0_at, v0_at = (initial(v, x, disc.dim, n, interior) for v, n in ((u0, "u0"), (v0, "v0")))
+    U0, V0 = u0_at.reshape(-1)[lay.I], v0_at.reshape(-1)[lay.I]
     _check_growth(check_stability, ref, material, bcs, body_force, plan, U0, V0)
     scale = displacement_scale(disc, material, bcs, body_force, plan.t_end, U0, V0)
     bound = jnp.inf if scale is None else GROWTH_BOUND * scale
@@ -321,7 +321,20 @@ def simulate(
     if checkpoint_dir is not None:
         os.makedirs(checkpoint_dir, exist_ok=True)
         fp = _checkpoint.fingerprint(
-            disc, plan.t_end, plan.dt, plan.n_steps, save_every, chunk, plan.res, material, observe
+            disc,
+            plan.t_end,
+            plan.dt,
+            plan.n_steps,
+            save_every,
+            chunk,
+            plan.res,
+            material,
+            observe,
+            bcs=bcs,
+            body_force=body_force,
+            u0=u0_at[interior],
+            v0=v0_at[interior],
+            frame0=frame0,
         )
         loaded = _checkpoint.read(checkpoint_dir, fp) if resume else None
         if loaded is None:

@@ -293,7 +293,20 @@ def simulate_sharded(
     if checkpoint_dir is not None:
         os.makedirs(checkpoint_dir, exist_ok=True)
         fp = _checkpoint.fingerprint(
-            disc, t_end, dt, n_steps, save_every, chunk, res, material, observe
+            disc,
+            t_end,
+            dt,
+            n_steps,
+            save_every,
+            chunk,
+            res,
+            material,
+            observe,
+            bcs=bcs,
+            body_force=body_force,
+            u0=U0,
+            v0=V0,
+            frame0=None,  # no observe with a checkpoint on a mesh
         )
         loaded = _checkpoint.read(checkpoint_dir, fp) if resume else None
         if loaded is None:

@@ -448,6 +448,63 @@ def test_resume_after_a_crash_continues_from_the_last_checkpoint(bar150, tmp_pat
         mf.simulate(other, 60 * dt, checkpoint_dir=d, resume=True, **kw)
 
 
+def test_resume_refuses_other_loads_initial_values_and_observers(bar150, tmp_path):
+    # the checkpoint of one run; each call below is another run: a resume must not continue
+    # it with its frames as though they were the new run's
+    dt = 0.5 * mf.critical_dt(bar150)
+    obs = lambda t, u: u[:, 0].max()  # noqa: E731
+    kw = dict(dt=dt, save_every=3, chunk=2, check_stability="off")
+    d = tmp_path / "ck"
+    with pytest.raises(KeyboardInterrupt):
+        mf.simulate(bar150, 30 * dt, checkpoint_dir=d, observe=obs, progress=stop_after(2), **kw)
+    bcs = {**bar150.problem.bcs, 3: mf.Traction([-2.0, 0.0])}
+    u0 = lambda x: 1e-3 * jnp.sin(jnp.pi * x[:, :1]) * jnp.ones((1, 2))  # noqa: E731
+    others = {
+        "loads: other boundary or body-force values": dict(bcs=bcs, observe=obs),
+        "initial: another u0 or v0": dict(u0=u0, observe=obs),
+        "observe: another function, or other outputs": dict(observe=lambda t, u: u[:5]),
+    }
+    for phrase, extra in others.items():
+        with pytest.raises(ValueError, match=phrase):
+            mf.simulate(bar150, 30 * dt, checkpoint_dir=d, resume=True, **kw, **extra)
+    got = mf.simulate(bar150, 30 * dt, checkpoint_dir=d, resume=True, observe=obs, **kw)
+    ref = mf.simulate(bar150, 30 * dt, observe=obs, **kw)
+    np.testing.assert_array_equal(np.asarray(got.observed), np.asarray(ref.observed))
+
+
+def test_a_damaged_checkpoint_is_refused_naming_its_directory(bar150, tmp_path):
+    import json
+    import re
+    import shutil
+
+    dt = 0.5 * mf.critical_dt(bar150)
+    kw = dict(dt=dt, save_every=3, chunk=2, check_stability="off")
+    good = tmp_path / "good"
+    with pytest.raises(KeyboardInterrupt):
+        mf.simulate(bar150, 30 * dt, checkpoint_dir=good, progress=stop_after(3), **kw)
+
+    def manifest(m):
+        m["segments"] = m["segments"][:1]  # frames lost: times and frames out of step
+        return m
+
+    damage = {
+        "cannot be read (manifest.json: JSONDecodeError": lambda d: (
+            d / "manifest.json"
+        ).write_text((good / "manifest.json").read_text()[:60]),
+        "cannot be read (state-": lambda d: next(d.glob("state-*.npz")).write_bytes(b"x"),
+        "inconsistent: its segments hold 3 frames where 7 were saved": lambda d: (
+            d / "manifest.json"
+        ).write_text(json.dumps(manifest(json.loads((d / "manifest.json").read_text())))),
+    }
+    for i, (phrase, edit) in enumerate(damage.items()):
+        d = tmp_path / f"bad{i}"
+        shutil.copytree(good, d)
+        edit(d)
+        with pytest.raises(ValueError, match=re.escape(phrase)) as info:
+            mf.simulate(bar150, 30 * dt, checkpoint_dir=d, resume=True, **kw)
+        assert str(d) in str(info.value) and "resume=False" in str(info.value)
+
+
 def test_simulate_refuses_absurd_runs_and_non_finite_initial_values(bar150):
     with pytest.raises(ValueError, match=r"1e\+12 steps.*max_steps") as info:
         mf.simulate(bar150, 1.0, dt=1e-12)
