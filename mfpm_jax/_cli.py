@@ -12,10 +12,12 @@ from __future__ import annotations
 
 import argparse
 import errno
+import hashlib
 import importlib.util
 import inspect
 import math
 import os
+import shutil
 import sys
 import warnings
 
@@ -30,6 +32,9 @@ SCENE_DIM = {
     "annulus": 2,
 }
 EXIT_BLOWUP, EXIT_USAGE, EXIT_INTERRUPT = 1, 2, 130
+# A dynamic run's checkpoint: at most this often (and on Ctrl-C), so that its writes stay a
+# small part of a run with many short chunks.
+CHECKPOINT_SECONDS = 30.0
 # simulate's boundary_solver values (_condense.BOUNDARY_SOLVERS), spelled out here so that
 # parsing the command line imports no JAX; a test keeps the two equal.
 BOUNDARY_SOLVERS = ("auto", "dense", "host", "gmres")
@@ -114,6 +119,20 @@ def _parser() -> argparse.ArgumentParser:
         help="dynamic scenes: how each step recovers the traction-boundary values (default "
         "auto: a dense inverse for small boundaries, else the host LU; gmres runs on the "
         "device)",
+    )
+    ap.add_argument(
+        "--checkpoint",
+        default=None,
+        metavar="DIR",
+        help="dynamic scenes: save the run's state and frames in DIR every 30 s and on "
+        "Ctrl-C, so that an interrupt or a crash keeps the work done (default: a folder in "
+        "the user cache, removed when the run ends; none with MFPM_JAX_NO_CACHE set)",
+    )
+    ap.add_argument(
+        "--resume",
+        action="store_true",
+        help="dynamic scenes: continue the interrupted run of the same command from its "
+        "checkpoint (a fresh run if there is none)",
     )
     ap.add_argument(
         "--json",
@@ -248,12 +267,17 @@ def _precheck(args) -> None:
             f"{', '.join(STATIC_SCENES + DYNAMIC_SCENES)} or bench."
         )
     if args.scene in STATIC_SCENES:
-        for flag in ("t_end", "dt", "stabilization", "boundary_solver"):
+        for flag in ("t_end", "dt", "stabilization", "boundary_solver", "checkpoint"):
             if getattr(args, flag) is not None:
                 raise UserError(
                     f"--{flag.replace('_', '-')} applies to the dynamic scenes "
                     f"({', '.join(DYNAMIC_SCENES)}), not to {args.scene}."
                 )
+        if args.resume:
+            raise UserError(
+                f"--resume applies to the dynamic scenes ({', '.join(DYNAMIC_SCENES)}), "
+                f"not to {args.scene}."
+            )
     for flag, val in (("--t-end", args.t_end), ("--dt", args.dt), ("--jitter", args.jitter)):
         if val is not None and not math.isfinite(val):
             raise UserError(f"{flag} {val}: give a finite number.")
@@ -316,6 +340,28 @@ def _blowup_message(traj) -> str | None:
     )
 
 
+def _checkpoint_dir(args) -> str | None:
+    """``--checkpoint``, else a folder of the user cache named by the run's options (the same
+    command finds it again for ``--resume``), else None when the cache is off or not
+    writable."""
+    if args.checkpoint is not None:
+        return args.checkpoint
+    from ._cache import ENV_OFF, cache_dir
+
+    if os.environ.get(ENV_OFF, "") not in ("", "0"):
+        return None
+    keys = ("scene", "n", "k", "layout", "jitter", "seed", "weights", "order", "t_end", "dt")
+    keys += ("stabilization", "boundary_solver", "boundary_stencils")
+    run = repr([(k, getattr(args, k, None)) for k in keys] + [bool(args.vtk)]).encode()
+    name = f"{args.scene}-{hashlib.sha256(run).hexdigest()[:16]}"
+    path = os.path.join(os.path.dirname(cache_dir()), "checkpoints", name)
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return None
+    return path if os.access(path, os.W_OK) else None
+
+
 def _run(args) -> int:
     import jax
 
@@ -338,9 +384,13 @@ def _run(args) -> int:
             "order": args.order,
             "boundary_stencils": args.boundary_stencils,
         }
+        checkpoint = _checkpoint_dir(args) if dynamic else None
         if dynamic:
             # growth_rate from a dense spectrum when it is cheap (up to 1500 interior dofs)
             opts.update(
+                checkpoint_dir=checkpoint,
+                resume=args.resume,
+                checkpoint_seconds=CHECKPOINT_SECONDS,
                 t_end=args.t_end,
                 dt=args.dt,
                 progress=args.json != "-",
@@ -352,6 +402,8 @@ def _run(args) -> int:
         rep = scene.run(**opts)
     except ValueError as err:
         raise UserError(str(err)) from err
+    if checkpoint is not None and args.checkpoint is None:
+        shutil.rmtree(checkpoint, ignore_errors=True)  # the run is done: the default goes
     disc, sol, series = rep.disc, rep.solution, rep.series
     blowup = _blowup_message(sol) if dynamic else None
     # The numbers first: an interrupt or a failed figure later keeps them.
@@ -423,12 +475,16 @@ def _main(args) -> int:
     except MemoryError:
         print("mfpm-jax: out of memory; use a smaller --n or --k.", file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        print(
-            "mfpm-jax: interrupted; the outputs written so far are complete, no file was "
-            "left half-written.",
-            file=sys.stderr,
+    except KeyboardInterrupt as err:
+        saved = getattr(err, "checkpoint", None)
+        where = (
+            f"the state and the frames so far are saved in {os.path.dirname(saved)}; run the "
+            "same command with --resume to continue"
+            if saved
+            else "the outputs written so far are complete, no file was left half-written"
         )
+        # after a progress bar's carriage return, on a line of its own
+        print(f"\nmfpm-jax: interrupted; {where}.", file=sys.stderr)
         return EXIT_INTERRUPT
 
 

@@ -162,6 +162,15 @@ def schedule(n_steps: int, save_every: int, chunk=None, traced: bool = False) ->
     return Schedule(int(n_steps), int(save_every), int(chunk))
 
 
+def check_checkpoint_seconds(value, func: str) -> None:
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if value is not None and not (number and 0 < value < math.inf):
+        raise ValueError(
+            f"{func}: `checkpoint_seconds` = {value!r}; use a number of seconds > 0, or None "
+            "to checkpoint every `checkpoint_every` chunks."
+        )
+
+
 def run_chunks(
     advance,
     finish,
@@ -173,6 +182,7 @@ def run_chunks(
     *,
     save=None,
     checkpoint_every=1,
+    checkpoint_seconds=None,
     progress=False,
     partial=None,
 ):
@@ -186,7 +196,8 @@ def run_chunks(
             far (extended in place) and the saved groups done.
         plan: the run's :class:`Schedule`.
         save: ``save(state, n_done, n_frames) -> path`` writes a checkpoint (None: none),
-            every ``checkpoint_every`` chunks and after the last full one.
+            every ``checkpoint_every`` chunks, or where ``checkpoint_seconds`` is given once
+            that many seconds have passed since the last one, and after the last full one.
         progress: ``True`` for a bar on stderr, or ``f(step, n_steps)`` after each chunk.
         partial: ``partial(state, frames, n_done) -> Trajectory``, the frames so far, which
             a ``KeyboardInterrupt`` carries (``.trajectory``); with ``save``, it is re-raised
@@ -200,7 +211,7 @@ def run_chunks(
     n_saves, rest, chunk = plan.n_saves, plan.rest, plan.chunk
     save_every, n_steps = plan.save_every, plan.n_steps
     t0, fail = time.perf_counter(), failed(state)
-    committed, since = (state, done, len(frames)), 0
+    committed, since, last = (state, done, len(frames)), 0, t0
     try:
         while done < n_saves and not fail:
             m = min(chunk, n_saves - done)
@@ -210,9 +221,14 @@ def run_chunks(
             fail = failed(state)
             committed = (state, done, len(frames))
             since += 1
-            if save is not None and not fail and (since >= checkpoint_every or done == n_saves):
+            due = (
+                since >= checkpoint_every
+                if checkpoint_seconds is None
+                else time.perf_counter() - last >= checkpoint_seconds
+            )
+            if save is not None and not fail and (due or done == n_saves):
                 save(*committed)
-                since = 0
+                since, last = 0, time.perf_counter()
             if callable(progress):
                 progress(done * save_every, n_steps)
             elif progress:

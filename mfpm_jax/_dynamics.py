@@ -25,7 +25,15 @@ from . import _checkpoint
 from ._checks import eager, is_traced
 from ._condense import check_boundary_solver
 from ._discretize import Discretization
-from ._driver import blow_up_error, kept_frames, kernels, run_chunks, saved_times, schedule
+from ._driver import (
+    blow_up_error,
+    check_checkpoint_seconds,
+    kept_frames,
+    kernels,
+    run_chunks,
+    saved_times,
+    schedule,
+)
 from ._lru import kept
 from ._prepare import (
     GROWTH_BOUND,
@@ -152,6 +160,7 @@ def simulate(
     checkpoint_dir=None,
     resume: bool = False,
     checkpoint_every: int = 1,
+    checkpoint_seconds: float | None = None,
     max_steps: int = MAX_STEPS,
     check_stability: str = "warn",
     boundary_solver: str = "auto",
@@ -208,6 +217,9 @@ def simulate(
             raises ``ValueError`` naming what differs); with no checkpoint there the run starts
             from step 0. ``resume=False`` starts afresh and replaces the directory's checkpoint.
         checkpoint_every: chunks between checkpoints (int >= 1).
+        checkpoint_seconds: instead, a checkpoint once this many seconds of the run have
+            passed since the last one (and after the last full chunk, and on Ctrl-C): a
+            bounded cost where chunks are short and each checkpoint writes the state.
         max_steps: the largest step count accepted (default ``MAX_STEPS`` = 1e7); a longer run
             raises ``ValueError`` with the count, before any eigensolve when dt is given.
         check_stability: what to do, before the first step, when the scheme's growth rate
@@ -268,6 +280,7 @@ def simulate(
             checkpoint_dir=checkpoint_dir,
             resume=resume,
             checkpoint_every=checkpoint_every,
+            checkpoint_seconds=checkpoint_seconds,
         )
     disc = as_discretization(problem_or_disc)
     material, bcs, body_force = resolve(disc, material, bcs, body_force)
@@ -277,6 +290,7 @@ def simulate(
         or checkpoint_every < 1
     ):
         raise ValueError(f"simulate: `checkpoint_every` = {checkpoint_every!r}; use an int >= 1.")
+    check_checkpoint_seconds(checkpoint_seconds, "simulate")
     if resume and checkpoint_dir is None:
         raise ValueError(
             "simulate: `resume=True` needs `checkpoint_dir=` (the directory a "
@@ -389,6 +403,7 @@ def simulate(
         sched,
         save=None if checkpoint_dir is None else save,
         checkpoint_every=checkpoint_every,
+        checkpoint_seconds=checkpoint_seconds,
         progress=False if traced else progress,
         partial=None
         if traced

@@ -24,7 +24,14 @@ from jax.sharding import PartitionSpec as P
 from . import _checkpoint
 from ._checks import is_traced
 from ._condense import blocks, boundary_method, check_boundary_solver
-from ._driver import blow_up_error, kept_frames, run_chunks, saved_times, schedule
+from ._driver import (
+    blow_up_error,
+    check_checkpoint_seconds,
+    kept_frames,
+    run_chunks,
+    saved_times,
+    schedule,
+)
 from ._prepare import displacement_scale
 from ._problem import evaluate
 from ._shard import Sharded, shard
@@ -121,6 +128,7 @@ def simulate_sharded(
     checkpoint_dir=None,
     resume: bool = False,
     checkpoint_every: int = 1,
+    checkpoint_seconds: float | None = None,
 ):
     """:func:`mfpm_jax.simulate` with the particles partitioned over a device mesh.
 
@@ -141,7 +149,8 @@ def simulate_sharded(
         chunk: saved frames per jitted chunk (the blow-up check runs once per chunk).
         boundary_solver: ``"auto"``, ``"dense"`` or ``"gmres"`` (:func:`mfpm_jax.simulate`;
             ``"host"`` is not offered on a mesh).
-        progress, checkpoint_dir, resume, checkpoint_every: as :func:`mfpm_jax.simulate`
+        progress, checkpoint_dir, resume, checkpoint_every, checkpoint_seconds: as
+            :func:`mfpm_jax.simulate`
             (host runs only). The checkpoint stores the state in the cloud's particle order,
             so a run checkpointed on P devices resumes on any other number, or on one device
             with ``mf.simulate``, and back. With ``observe`` there is no checkpoint on a mesh
@@ -181,6 +190,7 @@ def simulate_sharded(
         raise ValueError(
             f"simulate_sharded: `checkpoint_every` = {checkpoint_every!r}; use an int >= 1."
         )
+    check_checkpoint_seconds(checkpoint_seconds, "simulate_sharded")
     if resume and checkpoint_dir is None:
         raise ValueError(
             "simulate_sharded: `resume=True` needs `checkpoint_dir=` (the directory a "
@@ -366,6 +376,7 @@ def simulate_sharded(
         sched,
         save=None if checkpoint_dir is None else lambda st, *a: save(st[0], *a),
         checkpoint_every=checkpoint_every,
+        checkpoint_seconds=checkpoint_seconds,
         progress=progress,
         partial=lambda st, fr, n_done: traj_of(st, fr, n_done),
     )

@@ -165,6 +165,38 @@ def test_ctrl_c_exits_130_with_one_line(fake_kirsch, capsys):
     _one_line_error(capsys, "interrupted")
 
 
+def test_ctrl_c_in_a_dynamic_run_keeps_its_checkpoint_and_resume_continues(
+    tmp_path, capsys, monkeypatch
+):
+    from mfpm_jax import _driver
+
+    bar, calls = _driver._bar, []
+
+    def interrupt_at_the_second_chunk(*a):  # the progress bar runs after each chunk
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return bar(*a)
+
+    ck, out, fresh = tmp_path / "ck", tmp_path / "run.json", tmp_path / "fresh.json"
+    argv = ["impulse_bar", "--n", "150", "--t-end", "20", "--checkpoint", str(ck)]
+    monkeypatch.setattr(_driver, "_bar", interrupt_at_the_second_chunk)
+    assert main(argv + ["--json", str(out)]) == 130
+    err = capsys.readouterr().err
+    last = err.splitlines()[-1]  # after the progress bar, a line of its own
+    assert "Traceback" not in err and last.startswith("mfpm-jax: interrupted"), err
+    assert f"saved in {ck}; run the same command with --resume" in last, last
+    assert (ck / "manifest.json").exists() and not out.exists()
+    monkeypatch.setattr(_driver, "_bar", bar)
+    assert main(argv + ["--json", str(out), "--resume"]) == 0
+    assert main(["impulse_bar", "--n", "150", "--t-end", "20", "--json", str(fresh)]) == 0
+    resumed, plain = json.loads(out.read_text()), json.loads(fresh.read_text())
+    assert resumed["errors"] == plain["errors"]  # the same run, continued
+    capsys.readouterr()
+    assert main(["kirsch", "--checkpoint", str(ck)]) == 2  # a static scene has no steps
+    _one_line_error(capsys, "--checkpoint applies to the dynamic scenes")
+
+
 def test_value_error_from_the_scene_is_one_line(fake_kirsch, capsys):
     fake_kirsch.append({"raise": ValueError("discretize: `k` = 1; use k >= 6.")})
     assert main(["kirsch"]) == 2

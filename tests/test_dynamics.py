@@ -448,6 +448,28 @@ def test_resume_after_a_crash_continues_from_the_last_checkpoint(bar150, tmp_pat
         mf.simulate(other, 60 * dt, checkpoint_dir=d, resume=True, **kw)
 
 
+def test_checkpoint_seconds_bounds_the_writes_and_an_interrupt_still_saves(bar150, tmp_path):
+    dt = 0.5 * mf.critical_dt(bar150)
+    kw = dict(dt=dt, save_every=2, chunk=5)
+    ref = mf.simulate(bar150, 103 * dt, **kw)
+    d, seen = tmp_path / "ck", []
+
+    def progress(step, n_steps):  # after each chunk: no checkpoint yet, then Ctrl-C
+        seen.append((d / "manifest.json").exists())
+        if len(seen) == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt, match="resume=True"):
+        mf.simulate(
+            bar150, 103 * dt, checkpoint_dir=d, checkpoint_seconds=1e9, progress=progress, **kw
+        )
+    assert seen == [False, False, False] and (d / "manifest.json").exists()
+    got = mf.simulate(bar150, 103 * dt, checkpoint_dir=d, resume=True, **kw)
+    np.testing.assert_array_equal(np.asarray(got.displacement), np.asarray(ref.displacement))
+    with pytest.raises(ValueError, match="`checkpoint_seconds` = 0"):
+        mf.simulate(bar150, 103 * dt, checkpoint_dir=d, checkpoint_seconds=0, **kw)
+
+
 def test_resume_refuses_other_loads_initial_values_and_observers(bar150, tmp_path):
     # the checkpoint of one run; each call below is another run: a resume must not continue
     # it with its frames as though they were the new run's

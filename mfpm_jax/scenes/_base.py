@@ -77,7 +77,8 @@ class Scene:
         is then the first solve, compile included, and ``timings["compile"]`` is None);
         dynamic scenes also take ``t_end``, ``dt``, ``save_every``, ``stabilization``,
         ``boundary_solver`` (``simulate``'s), ``progress`` and ``keep_frames`` (store every
-        frame's displacement, so that the last frame can be written out) and
+        frame's displacement, so that the last frame can be written out),
+        ``checkpoint_dir``, ``resume`` and ``checkpoint_seconds`` (``simulate``'s) and
         ``spectrum_max``: the report's ``growth_rate`` comes from a dense spectrum when the
         run has at most that many interior dofs (default 0: None; the CLI passes 1500).
         """
@@ -173,6 +174,9 @@ def simulate_scene(scene: Scene, disc, opts: dict):
         progress=opts.get("progress", False),
         stabilization=opts.get("stabilization"),
         boundary_solver=opts.get("boundary_solver") or "auto",
+        checkpoint_dir=opts.get("checkpoint_dir"),
+        resume=bool(opts.get("resume", False)),
+        checkpoint_seconds=opts.get("checkpoint_seconds"),
         **extra,
     )
     if opts.get("keep_frames") and "observe" in extra:
