@@ -171,10 +171,11 @@ def simulate_sharded(
             )
     else:
         disc = as_discretization(disc_or_sharded)
-        if mesh is None:
+        if not isinstance(mesh, Mesh):
             raise ValueError(
-                "simulate_sharded: pass `mesh=jax.sharding.Mesh(devices, ('p',))` "
-                "or a partition from mf.shard(disc, mesh)."
+                f"simulate_sharded: `mesh` is {type(mesh).__name__}; pass "
+                "`mesh=jax.sharding.Mesh(devices, ('p',))` or a partition from "
+                "mf.shard(disc, mesh)."
             )
         cache = disc._cache.setdefault("shard", {})
         if mesh not in cache:

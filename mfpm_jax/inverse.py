@@ -45,6 +45,8 @@ def sensors(disc, n: int, *, interior: bool = True, seed: int = 0) -> np.ndarray
     """
     x = np.asarray(disc.points, np.float64)
     pool = np.asarray(disc.plan.interior) if interior else np.arange(len(x))
+    if isinstance(n, bool) or int(n) != n:
+        raise ValueError(f"sensors: `n` = {n!r}; use an int (the number of sensors).")
     n = int(n)
     if not 1 <= n <= len(pool):
         raise ValueError(f"sensors: `n` = {n}; use 1 <= n <= {len(pool)} (candidate particles).")
@@ -126,8 +128,13 @@ def fit(
     """
     import optax
 
-    if int(n_steps) < 1:
-        raise ValueError(f"fit: `n_steps` = {n_steps}; use at least 1 iteration.")
+    if isinstance(n_steps, bool) or int(n_steps) != n_steps or n_steps < 1:
+        raise ValueError(f"fit: `n_steps` = {n_steps!r}; use an int >= 1 (iterations).")
+    if not (hasattr(optimizer, "init") and hasattr(optimizer, "update")):
+        raise ValueError(
+            f"fit: `optimizer` is {type(optimizer).__name__}; pass an optax "
+            "GradientTransformation, e.g. optax.adam(0.05) or optax.lbfgs()."
+        )
     vg = jax.value_and_grad(loss)
     if jit:
         vg = jax.jit(vg)

@@ -210,6 +210,14 @@ def test_inverse_helpers_validate_input(kirsch_disc):
         mf.inverse.noisy(np.ones(3), -1.0)
     with pytest.raises(ValueError, match="`n_steps`"):
         mf.inverse.fit(lambda p: p**2, 1.0, optax.sgd(0.1), n_steps=0)
+    with pytest.raises(ValueError, match="`n_steps` = 2.5; use an int"):
+        mf.inverse.fit(lambda p: p**2, 1.0, optax.sgd(0.1), n_steps=2.5)
+    with pytest.raises(ValueError, match="`optimizer` is str; pass an optax"):
+        mf.inverse.fit(lambda p: p**2, 1.0, "adam")
+    with pytest.raises(ValueError, match="`n` = 2.5; use an int"):
+        mf.inverse.sensors(kirsch_disc, 2.5)
+    with pytest.raises(ValueError, match="`mesh` is list; pass"):
+        mf.simulate(mf.scenes.rod_1d(n=20).problem, 0.1, mesh=jax.devices())
     with pytest.raises(FloatingPointError, match="iteration"):
         mf.inverse.fit(lambda p: jnp.log(p), -1.0, optax.sgd(0.1), n_steps=3)
     idx = mf.inverse.sensors(kirsch_disc, 10)
