@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._assembly import Pattern, boundary_sources, matrix_values, navier_block, value_blocks
+from ._checks import eager
 from ._discretize import Structure
 from ._linsolve import HostSolver, linear_solve
 
@@ -404,7 +405,7 @@ def _index_arrays(structure: Structure) -> dict:
     was a constant of every program that applies the operator (the stepping chunks, ARPACK's
     matvec), compiled into each and copied into each persistent-cache entry."""
     bl = blocks(structure)
-    with jax.ensure_compile_time_eval():  # concrete even when first asked for under a trace
+    with eager():  # concrete even when first asked for under a trace
         return {"nav_idx": jnp.asarray(bl.nav_idx), "BI_cols": jnp.asarray(bl.ell["BI"][1])}
 
 

@@ -276,43 +276,34 @@ def displacement_scale(disc, material, bcs, body_force, t_end, U0, V0):
     key = (lay, static)
     leaves = (x, material.E, material.rho, material.nu, U0, V0, arrays)
     if under_trace() or is_traced(leaves):
-        try:
-            return _traced_scale(key, disc.dim, x, arrays, material, t_end, n_t, U0, V0)
+        try:  # inline: the estimate joins the traced program
+            scale = _scale(key, disc.dim, x, arrays, material, t_end, n_t, U0, V0, _peaks)
         except _SAMPLE_ERRORS:
             return None
+        return jax.lax.stop_gradient(scale)
     try:
-        L = float(np.max(np.ptp(np.asarray(x), axis=0)))
-        E = float(material.E)
-        c = float(material.wave_speed(disc.dim))
-        ts = jnp.asarray(np.linspace(0.0, float(t_end), max(n_t, 2)), x.dtype)
-        try:
-            scale = float(jitted(_peaks, key)(x, arrays, L, E, ts))
-        except _SAMPLE_ERRORS:
-            with eager():
-                scale = max(
-                    float(_peak_at(key, x, arrays, L, E, float(t)))
-                    for t in np.linspace(0.0, float(t_end), 33)
-                )
-        scale = max(scale, float(jnp.max(jnp.abs(U0))), float(jnp.max(jnp.abs(V0))) * L / c)
-        return scale if scale > 0 else 1.0
+        peaks = lambda key, *a: jitted(_peaks, key)(*a)  # noqa: E731  compiled once, kept
+        return float(_scale(key, disc.dim, x, arrays, material, t_end, n_t, U0, V0, peaks))
     except (jax.errors.ConcretizationTypeError, TypeError):
         return None
 
 
-def _traced_scale(key, dim, x, arrays, material, t_end, n_t, U0, V0):
-    """:func:`displacement_scale` as a traced scalar (held out of differentiation)."""
+def _scale(key, dim, x, arrays, material, t_end, n_t, U0, V0, peaks):
+    """:func:`displacement_scale`'s estimate as a JAX scalar, the loads' peak sampled by
+    ``peaks`` over ``n_t`` times, or at 33 by :func:`_peak_at` where they cannot be vmapped
+    over t."""
     x = jnp.asarray(x)
     L = jnp.max(jnp.ptp(x, axis=0))
     E = jnp.asarray(material.E, x.dtype)
     c = material.wave_speed(dim)
     try:
         ts = jnp.asarray(np.linspace(0.0, float(t_end), max(n_t, 2)), x.dtype)
-        peak = _peaks(key, x, arrays, L, E, ts)
+        peak = peaks(key, x, arrays, L, E, ts)
     except _SAMPLE_ERRORS:
         ts = np.linspace(0.0, float(t_end), 33)
         peak = jnp.max(jnp.stack([_peak_at(key, x, arrays, L, E, float(t)) for t in ts]))
     scale = jnp.maximum(jnp.maximum(peak, jnp.max(jnp.abs(U0))), jnp.max(jnp.abs(V0)) * L / c)
-    return jax.lax.stop_gradient(jnp.where(scale > 0, scale, 1.0))
+    return jnp.where(scale > 0, scale, 1.0)
 
 
 def plan_steps(disc, base, stab, t_end, dt, save_every, max_steps):
@@ -404,7 +395,7 @@ def prepare(
 @functools.lru_cache(maxsize=8)
 def _index(lay: Layout, with_neighbours: bool) -> dict:
     """:attr:`Prepared.index` of a layout, made once (concrete even under a trace)."""
-    with jax.ensure_compile_time_eval():
+    with eager():
         out = {"I": jnp.asarray(lay.I, jnp.int32), "B": jnp.asarray(lay.B, jnp.int32)}
         if with_neighbours:
             out["nbr"] = jnp.asarray(lay.structure.neighbours)
